@@ -1,0 +1,111 @@
+"""Typed, padded batches of windows."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, fields, replace
+
+import torch
+
+from trajbench.datasets.graph import Kernel, build_laplacian
+from trajbench.datasets.window import DT, OBS_LEN, Window
+
+
+@dataclass(frozen=True)
+class TrajBatch:
+    """B windows padded to V agents.
+
+    positions, rel: (B, T, V, 2) absolute positions and per-frame displacements
+    (rel[:, 0] = 0). laplacian: (B, T, V, V) per-frame graph over all T frames (the
+    observed part feeds predictors, the full one a CVAE's recognition network).
+    mask: (B, V) real agents. scored: (B, V) agents whose future is scored.
+    """
+
+    positions: torch.Tensor
+    rel: torch.Tensor
+    laplacian: torch.Tensor
+    mask: torch.Tensor
+    scored: torch.Tensor
+    obs_len: int = OBS_LEN
+    dt: float = DT
+
+    @property
+    def batch_size(self) -> int:
+        return self.positions.shape[0]
+
+    @property
+    def max_agents(self) -> int:
+        return self.positions.shape[2]
+
+    @property
+    def pred_len(self) -> int:
+        return self.positions.shape[1] - self.obs_len
+
+    @property
+    def num_agents(self) -> torch.Tensor:
+        return self.mask.sum(-1)
+
+    @property
+    def obs(self) -> torch.Tensor:
+        return self.positions[:, : self.obs_len]
+
+    @property
+    def fut(self) -> torch.Tensor:
+        return self.positions[:, self.obs_len :]
+
+    @property
+    def obs_rel(self) -> torch.Tensor:
+        return self.rel[:, : self.obs_len]
+
+    @property
+    def fut_rel(self) -> torch.Tensor:
+        return self.rel[:, self.obs_len :]
+
+    @property
+    def obs_laplacian(self) -> torch.Tensor:
+        return self.laplacian[:, : self.obs_len]
+
+    @property
+    def last_obs(self) -> torch.Tensor:
+        return self.positions[:, self.obs_len - 1]
+
+    def to(self, device: torch.device | str) -> TrajBatch:
+        moved = {
+            f.name: getattr(self, f.name).to(device)
+            for f in fields(self)
+            if isinstance(getattr(self, f.name), torch.Tensor)
+        }
+        return replace(self, **moved)
+
+
+def collate(windows: Sequence[Window], kernel: Kernel = "displacement") -> TrajBatch:
+    """Pad windows to the largest agent count and build their graphs in one pass."""
+    if not windows:
+        raise ValueError("collate needs at least one window")
+    obs_len = windows[0].obs_len
+    seq_len = windows[0].positions.shape[0]
+    for w in windows:
+        if w.positions.shape[0] != seq_len or w.obs_len != obs_len:
+            raise ValueError(f"window from {w.source} has a different length than the first")
+    b, v = len(windows), max(w.num_agents for w in windows)
+    positions = torch.zeros(b, seq_len, v, 2)
+    mask = torch.zeros(b, v, dtype=torch.bool)
+    scored = torch.zeros(b, v, dtype=torch.bool)
+    for i, w in enumerate(windows):
+        n = w.num_agents
+        positions[i, :, :n] = w.positions
+        mask[i, :n] = True
+        scored[i, :n] = w.scored
+    rel = torch.zeros_like(positions)
+    rel[:, 1:] = positions[:, 1:] - positions[:, :-1]
+    rel = rel * mask[:, None, :, None]
+    laplacian = build_laplacian(rel, positions, mask, kernel)
+    return TrajBatch(positions, rel, laplacian, mask, scored, obs_len=obs_len)
+
+
+def iter_batches(
+    windows: Sequence[Window], batch_size: int, kernel: Kernel = "displacement"
+) -> Iterator[TrajBatch]:
+    """Batches in the given order; windows are sorted by the caller if padding matters."""
+    for start in range(0, len(windows), batch_size):
+        yield collate(windows[start : start + batch_size], kernel)

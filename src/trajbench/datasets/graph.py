@@ -1,0 +1,58 @@
+"""Social-STGCNN's graph: inverse-distance kernel, self loops, normalised Laplacian.
+
+Upstream builds ``a_ij = 1 / ||x_i - x_j||`` (0 where the norm is 0) with ``a_ii = 1`` and
+multiplies its features by networkx's ``normalized_laplacian_matrix``:
+``L = I - D^-1/2 A D^-1/2`` with D the row sums including the self loop. Upstream's ``x``
+is the per-frame *displacement*, not the position; ``kernel="position"`` offers the latter.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+
+Kernel = Literal["displacement", "position"]
+
+
+def inverse_distance_adjacency(x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Adjacency (..., V, V) from node features x (..., V, 2); padded nodes get no edges."""
+    x = x.to(torch.float64)
+    norm = torch.linalg.vector_norm(x.unsqueeze(-2) - x.unsqueeze(-3), dim=-1)
+    a = torch.where(norm > 0, 1.0 / torch.where(norm > 0, norm, 1.0), 0.0)
+    eye = torch.eye(x.shape[-2], dtype=a.dtype, device=a.device)
+    a = a * (1 - eye) + eye
+    if mask is not None:
+        m = mask.to(a.dtype)
+        a = a * m.unsqueeze(-1) * m.unsqueeze(-2)
+    return a
+
+
+def normalized_laplacian(a: torch.Tensor) -> torch.Tensor:
+    """``I - D^-1/2 A D^-1/2`` on rows with positive degree, 0 on isolated (padded) rows."""
+    d = a.sum(-1)
+    inv_sqrt = torch.where(d > 0, d.clamp_min(1e-300).rsqrt(), 0.0)
+    eye = torch.diag_embed((d > 0).to(a.dtype))
+    return eye - inv_sqrt.unsqueeze(-1) * a * inv_sqrt.unsqueeze(-2)
+
+
+def build_laplacian(
+    rel: torch.Tensor,
+    positions: torch.Tensor | None = None,
+    mask: torch.Tensor | None = None,
+    kernel: Kernel = "displacement",
+) -> torch.Tensor:
+    """Laplacians (..., T, V, V) for frames of shape (..., T, V, 2), in float32.
+
+    ``mask`` (..., V) marks real agents; it is broadcast over time.
+    """
+    if kernel == "displacement":
+        x = rel
+    elif kernel == "position":
+        if positions is None:
+            raise ValueError("kernel='position' needs positions")
+        x = positions
+    else:
+        raise ValueError(f"unknown kernel {kernel!r}; expected 'displacement' or 'position'")
+    m = None if mask is None else mask.unsqueeze(-2).expand(x.shape[:-1])
+    return normalized_laplacian(inverse_distance_adjacency(x, m)).to(torch.float32)

@@ -1,0 +1,88 @@
+"""``trajbench eval``: evaluate a model on ETH/UCY (or the robot set) and write JSON."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from tabulate import tabulate
+from tqdm import tqdm
+
+from trajbench.bench.run_eval import EvalSpec, average_row, parse_scenes, run_eval
+from trajbench.datasets.scenes import load_split, resolve_data_root
+from trajbench.protocols.metric_registry import resolve_metrics
+from trajbench.protocols.results import EvalResult
+
+
+def add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", required=True, help="registered model name (see trajbench list)")
+    p.add_argument("--weights", default=None, help="checkpoint file/dir, or 'official'")
+    p.add_argument("--scenes", default="all", help="'all' or comma-separated scene names")
+    p.add_argument("--k", type=int, default=20, help="samples per agent for best-of-K")
+    p.add_argument("--seed", type=int, default=0, help="first sampling seed")
+    p.add_argument("--seeds", type=int, default=1, help="number of sampling seeds")
+    p.add_argument("--metrics", default="core", help="'core', 'all', or comma-separated names")
+    p.add_argument("--data-root", default=None, help="data folder (default $TRAJBENCH_DATA)")
+    p.add_argument("--batch-size", type=int, default=512)
+    p.add_argument("--strict", action="store_true", help="windows may not span frame gaps")
+
+
+def register(sub) -> None:
+    p = sub.add_parser("eval", help="evaluate a model and print a per-scene table")
+    add_common(p)
+    p.add_argument("--protocol", choices=("eth_ucy", "robot"), default="eth_ucy")
+    p.add_argument("--no-robot-node", action="store_true", help="robot protocol: drop robot")
+    p.add_argument("--output", default=None, help="write results JSON here")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=run)
+
+
+def spec_from_args(args) -> EvalSpec:
+    return EvalSpec(
+        model=args.model,
+        weights=args.weights,
+        scenes=parse_scenes(args.scenes),
+        k=args.k,
+        seeds=list(range(args.seed, args.seed + args.seeds)),
+        metrics=resolve_metrics(args.metrics),
+        batch_size=args.batch_size,
+        strict=args.strict,
+    )
+
+
+def fmt(value: float | None, std: float | None = None) -> str:
+    if value is None:
+        return "n/a"
+    return f"{value:.3f}" if not std else f"{value:.3f}±{std:.3f}"
+
+
+def result_table(result: EvalResult) -> str:
+    names = list(result.scenes[0].metrics)
+    rows = [
+        [s.scene, s.num_windows, s.num_agents]
+        + [fmt(s.metrics[n], s.metrics_std.get(n)) for n in names]
+        for s in result.scenes
+    ]
+    if len(result.scenes) > 1:
+        avg = average_row(result)
+        rows.append(["AVG", "", ""] + [fmt(avg[n]) for n in names])
+    return tabulate(rows, headers=["scene", "windows", "agents", *names], tablefmt="github")
+
+
+def run(args) -> int:
+    if args.protocol == "robot":
+        from trajbench.bench.robot_eval import run_robot_cmd
+
+        return run_robot_cmd(args)
+    data_root = resolve_data_root(args.data_root)
+    spec = spec_from_args(args)
+    windows = {s: load_split(data_root, s, spec.split, strict=spec.strict) for s in spec.scenes}
+    total = sum(len(w) for w in windows.values()) * len(spec.seeds)
+    with tqdm(total=total, unit="win", disable=args.no_progress, file=sys.stderr) as bar:
+        result = run_eval(spec, data_root, progress=bar.update)
+    print(f"{spec.model}  K={spec.k}  seeds={spec.seeds}")
+    print(result_table(result))
+    if args.output:
+        result.save(args.output)
+        print(f"wrote {args.output}")
+    return 0

@@ -1,0 +1,148 @@
+"""Evaluate one registered model on ETH/UCY scenes over one or more sampling seeds."""
+
+from __future__ import annotations
+
+import statistics
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from trajbench.bench.provenance import provenance
+from trajbench.bench.weights import resolve_weights
+from trajbench.datasets.scenes import SCENES, data_checksums, load_split, split_files
+from trajbench.datasets.window import Window
+from trajbench.models.registry import create_model
+from trajbench.protocols.evaluate import SceneEvaluation, evaluate_windows
+from trajbench.protocols.results import EvalResult, SceneResult
+
+
+@dataclass
+class EvalSpec:
+    model: str
+    weights: str | None = None
+    scenes: Sequence[str] = SCENES
+    split: str = "test"
+    k: int = 20
+    seeds: Sequence[int] = (0,)
+    metrics: Sequence[str] = ("ade", "fde", "ade_joint", "fde_joint")
+    batch_size: int = 512
+    strict: bool = False
+    overrides: dict = field(default_factory=dict)
+
+    def config(self) -> dict:
+        return {
+            "model": self.model,
+            "weights": self.weights,
+            "scenes": list(self.scenes),
+            "split": self.split,
+            "k": self.k,
+            "seeds": list(self.seeds),
+            "metrics": list(self.metrics),
+            "strict": self.strict,
+            "overrides": dict(self.overrides),
+        }
+
+
+def parse_scenes(value: str) -> list[str]:
+    if value == "all":
+        return list(SCENES)
+    scenes = [s.strip().lower() for s in value.split(",") if s.strip()]
+    for s in scenes:
+        if s not in SCENES:
+            raise ValueError(f"unknown scene {s!r}; expected 'all' or some of {', '.join(SCENES)}")
+    return scenes
+
+
+def default_weights(model_name: str) -> str | None:
+    model = create_model(model_name)
+    return model.meta.default_weights
+
+
+def build_model(spec: EvalSpec, scene: str, data_root: Path):
+    weights_spec = spec.weights if spec.weights is not None else default_weights(spec.model)
+    path = resolve_weights(weights_spec, scene, data_root)
+    model = create_model(spec.model, weights=path, **spec.overrides)
+    if getattr(model.meta, "trainable", False) and path is None:
+        raise ValueError(f"{spec.model} is trainable but no --weights were given")
+    if hasattr(model, "eval"):
+        model.eval()
+    return model, path
+
+
+def mean_std(values: list[float | None]) -> tuple[float | None, float | None]:
+    if any(v is None for v in values):
+        return None, None
+    mean = statistics.fmean(values)
+    std = statistics.stdev(values) if len(values) > 1 else 0.0
+    return mean, std
+
+
+def summarise(scene: str, runs: list[SceneEvaluation], extra: dict) -> SceneResult:
+    names = list(runs[0].values)
+    metrics, stds = {}, {}
+    for n in names:
+        metrics[n], stds[n] = mean_std([r.values[n] for r in runs])
+    return SceneResult(
+        scene=scene,
+        metrics=metrics,
+        num_windows=runs[0].num_windows,
+        num_agents=runs[0].num_agents,
+        metrics_std=stds if len(runs) > 1 else {},
+        extra=extra,
+    )
+
+
+def run_eval(
+    spec: EvalSpec,
+    data_root: Path,
+    *,
+    windows_by_scene: dict[str, list[Window]] | None = None,
+    progress: Callable[[int], None] | None = None,
+    keep_stats: dict | None = None,
+) -> EvalResult:
+    """Evaluate ``spec`` on every scene; ``keep_stats[(scene, seed)]`` receives raw stats."""
+    scenes_out, checksums, weights_used = [], {}, {}
+    for scene in spec.scenes:
+        if windows_by_scene is not None:
+            windows = windows_by_scene[scene]
+        else:
+            files = split_files(data_root, scene, spec.split)
+            checksums.update(data_checksums(files))
+            windows = load_split(data_root, scene, spec.split, strict=spec.strict)
+        model, path = build_model(spec, scene, data_root)
+        weights_used[scene] = path
+        runs = []
+        for seed in spec.seeds:
+            ev = evaluate_windows(
+                model,
+                windows,
+                metrics=spec.metrics,
+                k=spec.k,
+                seed=seed,
+                batch_size=spec.batch_size,
+                on_batch=progress,
+            )
+            runs.append(ev)
+            if keep_stats is not None:
+                keep_stats[(scene, seed)] = ev.stats
+        scenes_out.append(summarise(scene, runs, {"weights": path}))
+    config = spec.config()
+    return EvalResult(
+        model=spec.model,
+        weights=str(spec.weights),
+        protocol="eth_ucy",
+        k=spec.k,
+        seeds=list(spec.seeds),
+        scenes=scenes_out,
+        config=config,
+        provenance=provenance(config=config, data_sha256=checksums, seeds=list(spec.seeds)),
+    )
+
+
+def average_row(result: EvalResult) -> dict[str, float | None]:
+    """Unweighted mean over scenes, as the paper's AVG column."""
+    out: dict[str, float | None] = {}
+    for name in result.scenes[0].metrics:
+        vals = [s.metrics[name] for s in result.scenes]
+        out[name] = None if any(v is None for v in vals) else statistics.fmean(vals)
+    return out

@@ -1,0 +1,81 @@
+"""Evaluate a predictor on a list of windows: batched, seeded, metric by metric."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import torch
+
+from trajbench.datasets.batch import collate
+from trajbench.datasets.graph import Kernel
+from trajbench.datasets.window import Window
+from trajbench.models.base import Predictor
+from trajbench.protocols.metric_registry import MetricContext, MetricStats, get_metric
+
+
+@dataclass
+class SceneEvaluation:
+    values: dict[str, float | None]
+    stats: dict[str, MetricStats | None]
+    num_windows: int
+    num_agents: int
+
+
+def padding_order(windows: Sequence[Window]) -> list[int]:
+    """Window indices sorted by agent count (stable), so batches carry little padding."""
+    return sorted(range(len(windows)), key=lambda i: windows[i].num_agents)
+
+
+def evaluate_windows(
+    model: Predictor,
+    windows: Sequence[Window],
+    *,
+    metrics: Sequence[str],
+    k: int = 20,
+    seed: int = 0,
+    batch_size: int = 512,
+    kernel: Kernel = "displacement",
+    options: dict | None = None,
+    on_batch: Callable[[int], None] | None = None,
+) -> SceneEvaluation:
+    """Metrics of ``model`` on ``windows`` with K samples from a generator seeded by seed."""
+    if not windows:
+        raise ValueError("no windows to evaluate")
+    generator = torch.Generator().manual_seed(seed)
+    order = padding_order(windows)
+    parts: dict[str, list[MetricStats]] = {m: [] for m in metrics}
+    undefined: set[str] = set()
+    with torch.inference_mode():
+        for start in range(0, len(order), batch_size):
+            idx = order[start : start + batch_size]
+            batch = collate([windows[i] for i in idx], kernel)
+            pred = model.predict(batch, num_samples=k, generator=generator)
+            ctx = MetricContext(
+                prediction=pred,
+                batch=batch,
+                window_index=torch.tensor(idx),
+                generator=generator,
+                model=model,
+                options=options or {},
+            )
+            for name in metrics:
+                if name in undefined:
+                    continue
+                st = get_metric(name).compute(ctx)
+                if st is None:
+                    undefined.add(name)
+                else:
+                    parts[name].append(st)
+            if on_batch is not None:
+                on_batch(len(idx))
+    values: dict[str, float | None] = {}
+    stats: dict[str, MetricStats | None] = {}
+    for name in metrics:
+        if name in undefined:
+            values[name], stats[name] = None, None
+        else:
+            stats[name] = MetricStats.cat(parts[name])
+            values[name] = get_metric(name).aggregate(stats[name].rows)
+    num_agents = sum(int(w.scored.sum()) for w in windows)
+    return SceneEvaluation(values, stats, len(windows), num_agents)

@@ -1,0 +1,115 @@
+"""Metrics with metadata: name, direction, how per-unit statistics aggregate.
+
+A metric's ``compute`` turns one batch's prediction into rows of statistics, each tagged
+with the window it came from; ``aggregate`` turns the concatenated rows of a whole scene
+into one number. Keeping rows (not batch means) makes aggregation exact across batches
+and lets a paired bootstrap resample windows.
+"""
+
+from __future__ import annotations
+
+import difflib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+
+from trajbench.datasets.batch import TrajBatch
+from trajbench.models.base import Prediction
+
+
+@dataclass(frozen=True)
+class MetricContext:
+    prediction: Prediction
+    batch: TrajBatch
+    window_index: torch.Tensor  # (B,) global index of each window of the batch in its scene
+    generator: torch.Generator
+    model: Any = None
+    options: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class MetricStats:
+    """rows: (n, d) float64 statistics; window: (n,) the window each row belongs to."""
+
+    rows: torch.Tensor
+    window: torch.Tensor
+
+    @staticmethod
+    def cat(parts: list[MetricStats]) -> MetricStats:
+        return MetricStats(
+            torch.cat([p.rows for p in parts]), torch.cat([p.window for p in parts])
+        )
+
+
+def mean_of_first(rows: torch.Tensor) -> float:
+    return float(rows[:, 0].mean()) if rows.numel() else float("nan")
+
+
+def ratio_of_sums(rows: torch.Tensor) -> float:
+    """sum(col 0) / sum(col 1): e.g. per-window error sums over per-window agent counts."""
+    return float(rows[:, 0].sum() / rows[:, 1].sum()) if rows.numel() else float("nan")
+
+
+@dataclass(frozen=True)
+class Metric:
+    name: str
+    description: str
+    higher_is_better: bool
+    compute: Callable[[MetricContext], MetricStats | None]
+    aggregate: Callable[[torch.Tensor], float] = mean_of_first
+    unit: str = "m"
+    group: str = "core"
+    aggregation: str = "mean over scored agents"
+
+
+_METRICS: dict[str, Metric] = {}
+_BUILTIN_MODULES = ("trajbench.protocols.best_of_k", "trajbench.protocols.probabilistic")
+_loaded = False
+
+
+def register_metric(metric: Metric) -> Metric:
+    if metric.name in _METRICS and _METRICS[metric.name] != metric:
+        raise ValueError(f"metric {metric.name!r} is registered twice")
+    _METRICS[metric.name] = metric
+    return metric
+
+
+def _load() -> None:
+    global _loaded
+    if _loaded:
+        return
+    _loaded = True
+    import importlib
+
+    for mod in _BUILTIN_MODULES:
+        try:
+            importlib.import_module(mod)
+        except ModuleNotFoundError as e:
+            if e.name != mod:
+                raise
+
+
+def list_metrics(group: str | None = None) -> list[str]:
+    _load()
+    return [n for n, m in _METRICS.items() if group is None or m.group == group]
+
+
+def get_metric(name: str) -> Metric:
+    _load()
+    if name not in _METRICS:
+        close = difflib.get_close_matches(name, _METRICS, n=3, cutoff=0.5)
+        hint = f" Did you mean {', '.join(repr(c) for c in close)}?" if close else ""
+        raise KeyError(f"unknown metric {name!r}.{hint} Registered: {', '.join(_METRICS)}")
+    return _METRICS[name]
+
+
+def resolve_metrics(spec: str) -> list[str]:
+    """'core', 'all', or a comma-separated list of names."""
+    if spec in ("core", "all"):
+        return list_metrics(None if spec == "all" else "core")
+    names = [s.strip() for s in spec.split(",") if s.strip()]
+    for n in names:
+        get_metric(n)
+    return names

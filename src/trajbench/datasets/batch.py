@@ -78,8 +78,14 @@ class TrajBatch:
         return replace(self, **moved)
 
 
-def collate(windows: Sequence[Window], kernel: Kernel = "displacement") -> TrajBatch:
-    """Pad windows to the largest agent count and build their graphs in one pass."""
+def collate(
+    windows: Sequence[Window], kernel: Kernel = "displacement", graph_frames: int | None = None
+) -> TrajBatch:
+    """Pad windows to the largest agent count and build their graphs in one pass.
+
+    ``graph_frames`` limits the graph to the first frames (evaluation needs only the
+    observed ones); by default every frame gets one, as a CVAE's recognition net needs.
+    """
     if not windows:
         raise ValueError("collate needs at least one window")
     obs_len = windows[0].obs_len
@@ -99,7 +105,8 @@ def collate(windows: Sequence[Window], kernel: Kernel = "displacement") -> TrajB
     rel = torch.zeros_like(positions)
     rel[:, 1:] = positions[:, 1:] - positions[:, :-1]
     rel = rel * mask[:, None, :, None]
-    laplacian = build_laplacian(rel, positions, mask, kernel)
+    t = seq_len if graph_frames is None else graph_frames
+    laplacian = build_laplacian(rel[:, :t], positions[:, :t], mask, kernel)
     return TrajBatch(positions, rel, laplacian, mask, scored, obs_len=obs_len)
 
 

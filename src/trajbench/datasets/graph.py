@@ -18,10 +18,10 @@ Kernel = Literal["displacement", "position"]
 def inverse_distance_adjacency(x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
     """Adjacency (..., V, V) from node features x (..., V, 2); padded nodes get no edges."""
     x = x.to(torch.float64)
-    norm = torch.linalg.vector_norm(x.unsqueeze(-2) - x.unsqueeze(-3), dim=-1)
-    a = torch.where(norm > 0, 1.0 / torch.where(norm > 0, norm, 1.0), 0.0)
-    eye = torch.eye(x.shape[-2], dtype=a.dtype, device=a.device)
-    a = a * (1 - eye) + eye
+    diff = x.unsqueeze(-2) - x.unsqueeze(-3)
+    sq = diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1]
+    a = torch.where(sq > 0, sq.clamp_min(1e-300).rsqrt(), 0.0)
+    a.diagonal(dim1=-2, dim2=-1).fill_(1.0)
     if mask is not None:
         m = mask.to(a.dtype)
         a = a * m.unsqueeze(-1) * m.unsqueeze(-2)

@@ -26,9 +26,14 @@ def displacement_errors(samples: torch.Tensor, truth: torch.Tensor) -> torch.Ten
     return torch.linalg.vector_norm(samples - truth.unsqueeze(0), dim=-1)
 
 
+def sample_errors(ctx: MetricContext, final: bool) -> torch.Tensor:
+    """(S, B, V) final or average displacement error of every sample, computed once."""
+    err = ctx.memo("errors", lambda: displacement_errors(ctx.prediction.samples, ctx.batch.fut))
+    return err[:, :, -1] if final else ctx.memo("ade_per_sample", lambda: err.mean(2))
+
+
 def per_agent_min(ctx: MetricContext, final: bool) -> MetricStats:
-    err = displacement_errors(ctx.prediction.samples, ctx.batch.fut)
-    per_sample = err[:, :, -1] if final else err.mean(2)  # (S, B, V)
+    per_sample = sample_errors(ctx, final)
     best = per_sample.min(0).values  # (B, V)
     scored = ctx.batch.scored & ctx.batch.mask
     b_idx, v_idx = scored.nonzero(as_tuple=True)
@@ -36,8 +41,7 @@ def per_agent_min(ctx: MetricContext, final: bool) -> MetricStats:
 
 
 def joint_min(ctx: MetricContext, final: bool) -> MetricStats:
-    err = displacement_errors(ctx.prediction.samples, ctx.batch.fut)
-    per_sample = err[:, :, -1] if final else err.mean(2)  # (S, B, V)
+    per_sample = sample_errors(ctx, final)
     scored = (ctx.batch.scored & ctx.batch.mask).to(per_sample.dtype)
     summed = (per_sample * scored).sum(-1)  # (S, B)
     best = summed.min(0).values

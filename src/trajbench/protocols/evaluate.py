@@ -34,7 +34,7 @@ def evaluate_windows(
     metrics: Sequence[str],
     k: int = 20,
     seed: int = 0,
-    batch_size: int = 512,
+    batch_size: int = 256,
     kernel: Kernel = "displacement",
     options: dict | None = None,
     on_batch: Callable[[int], None] | None = None,
@@ -49,7 +49,8 @@ def evaluate_windows(
     with torch.inference_mode():
         for start in range(0, len(order), batch_size):
             idx = order[start : start + batch_size]
-            batch = collate([windows[i] for i in idx], kernel)
+            chunk = [windows[i] for i in idx]
+            batch = collate(chunk, kernel, graph_frames=chunk[0].obs_len)
             pred = model.predict(batch, num_samples=k, generator=generator)
             ctx = MetricContext(
                 prediction=pred,

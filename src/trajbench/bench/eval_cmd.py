@@ -56,14 +56,14 @@ def fmt(value: float | None, std: float | None = None) -> str:
     return f"{value:.3f}" if not std else f"{value:.3f}±{std:.3f}"
 
 
-def result_table(result: EvalResult) -> str:
+def result_table(result: EvalResult, average: bool = True) -> str:
     names = list(result.scenes[0].metrics)
     rows = [
         [s.scene, s.num_windows, s.num_agents]
         + [fmt(s.metrics[n], s.metrics_std.get(n)) for n in names]
         for s in result.scenes
     ]
-    if len(result.scenes) > 1:
+    if average and len(result.scenes) > 1:
         avg = average_row(result)
         rows.append(["AVG", "", ""] + [fmt(avg[n]) for n in names])
     return tabulate(rows, headers=["scene", "windows", "agents", *names], tablefmt="github")

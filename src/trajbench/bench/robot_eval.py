@@ -1,0 +1,124 @@
+"""The robot protocol: ETH/UCY-pretrained models on PAMELA, without fine-tuning.
+
+Each of a model's five leave-one-out checkpoints (one per ETH/UCY test scene) is
+evaluated on every robot-set window; a row reports the mean ± std over those
+checkpoints. Rows: all robot scenarios together (S2-S4), each scenario, and S1 (no
+robot) as a control. A model without weights is evaluated once.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from tqdm import tqdm
+
+from trajbench.bench.provenance import provenance
+from trajbench.bench.run_eval import EvalSpec, build_model, mean_std
+from trajbench.datasets.pamela import SCENARIOS, load_pamela
+from trajbench.datasets.scenes import SCENES, data_checksums
+from trajbench.protocols.evaluate import evaluate_windows
+from trajbench.protocols.results import EvalResult, SceneResult
+
+ROBOT_SCENARIOS = ("S2", "S3", "S4")
+ALL_ROBOT = "S2-S4"
+
+
+def robot_rows(pamela) -> dict[str, list]:
+    rows = {ALL_ROBOT: [w for s in ROBOT_SCENARIOS for w in pamela.scenario_windows(s)]}
+    for s in (*ROBOT_SCENARIOS, "S1"):
+        rows[s] = pamela.scenario_windows(s)
+    return rows
+
+
+def checkpoint_scenes(spec: EvalSpec, data_root: Path) -> list[str | None]:
+    """The leave-one-out scenes whose checkpoints get evaluated (None: no weights)."""
+    _, path = build_model(spec, SCENES[0], data_root)
+    return [None] if path is None else list(SCENES)
+
+
+def run_robot(
+    spec: EvalSpec,
+    data_root: Path,
+    *,
+    include_robot: bool = True,
+    progress=None,
+) -> EvalResult:
+    pamela_root = data_root / "pamela"
+    pamela = load_pamela(pamela_root, scenarios=SCENARIOS, include_robot=include_robot)
+    rows = robot_rows(pamela)
+    ckpts = checkpoint_scenes(spec, data_root)
+    per_ckpt: dict[str, dict[str, dict]] = {r: {} for r in rows}
+    weights_used = {}
+    for ck in ckpts:
+        model, path = build_model(spec, ck or SCENES[0], data_root)
+        weights_used[ck or "-"] = path
+        for row, windows in rows.items():
+            runs = [
+                evaluate_windows(
+                    model,
+                    windows,
+                    metrics=spec.metrics,
+                    k=spec.k,
+                    seed=s,
+                    batch_size=spec.batch_size,
+                    on_batch=progress,
+                ).values
+                for s in spec.seeds
+            ]
+            per_ckpt[row][ck or "-"] = {m: mean_std([r[m] for r in runs])[0] for m in spec.metrics}
+    scenes = []
+    for row, windows in rows.items():
+        metrics, stds = {}, {}
+        for m in spec.metrics:
+            metrics[m], stds[m] = mean_std([v[m] for v in per_ckpt[row].values()])
+        counts = (
+            pamela.scenario_counts(row).__dict__ if row != ALL_ROBOT else {"windows": len(windows)}
+        )
+        scenes.append(
+            SceneResult(
+                scene=row,
+                metrics=metrics,
+                num_windows=len(windows),
+                num_agents=sum(int(w.scored.sum()) for w in windows),
+                metrics_std=stds if len(ckpts) > 1 else {},
+                extra={
+                    "per_checkpoint": per_ckpt[row],
+                    "robot_windows": sum(int((~w.scored).any()) for w in windows),
+                    "counts": counts,
+                },
+            )
+        )
+    files = sorted(pamela_root.glob("S*/run*/traj.txt"))
+    config = {**spec.config(), "include_robot": include_robot, "checkpoints": weights_used}
+    return EvalResult(
+        model=spec.model,
+        weights=str(spec.weights),
+        protocol="robot" if include_robot else "robot_no_node",
+        k=spec.k,
+        seeds=list(spec.seeds),
+        scenes=scenes,
+        config=config,
+        provenance=provenance(
+            config=config, data_sha256=data_checksums(files), seeds=list(spec.seeds)
+        ),
+    )
+
+
+def run_robot_cmd(args) -> int:
+    from trajbench.bench.eval_cmd import result_table, spec_from_args
+    from trajbench.datasets.scenes import resolve_data_root
+
+    data_root = resolve_data_root(args.data_root)
+    spec = spec_from_args(args)
+    with tqdm(unit="win", disable=args.no_progress, file=sys.stderr) as bar:
+        result = run_robot(
+            spec, data_root, include_robot=not args.no_robot_node, progress=bar.update
+        )
+    label = "without" if args.no_robot_node else "with"
+    print(f"{spec.model} on the robot set ({label} the robot node), K={spec.k}")
+    print(result_table(result, average=False))
+    if args.output:
+        result.save(args.output)
+        print(f"wrote {args.output}")
+    return 0

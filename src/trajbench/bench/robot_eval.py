@@ -100,7 +100,7 @@ def run_robot(
         scenes=scenes,
         config=config,
         provenance=provenance(
-            config=config, data_sha256=data_checksums(files), seeds=list(spec.seeds)
+            config=config, data_sha256=data_checksums(files, root=data_root), seeds=list(spec.seeds)
         ),
     )
 

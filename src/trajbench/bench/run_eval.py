@@ -107,7 +107,7 @@ def run_eval(
             windows = windows_by_scene[scene]
         else:
             files = split_files(data_root, scene, spec.split)
-            checksums.update(data_checksums(files))
+            checksums.update(data_checksums(files, root=data_root))
             windows = load_split(data_root, scene, spec.split, strict=spec.strict)
         model, path = build_model(spec, scene, data_root)
         weights_used[scene] = path

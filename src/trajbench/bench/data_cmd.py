@@ -1,0 +1,62 @@
+"""``trajbench data fetch`` and ``trajbench data verify``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections import Counter
+
+from tabulate import tabulate
+
+from trajbench.datasets.fetch import GROUPS, FetchError, fetch, verify
+from trajbench.datasets.scenes import resolve_data_root
+
+_ROOT_HELP = "data folder (default: $TRAJBENCH_DATA, else ./data)"
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    data = sub.add_parser("data", help="download and check the data files")
+    data_sub = data.add_subparsers(dest="data_command", required=True, metavar="ACTION")
+
+    p = data_sub.add_parser("fetch", help="download the data files and check their sha256")
+    p.add_argument("--data-root", help=_ROOT_HELP)
+    p.add_argument("--only", choices=GROUPS, help="only this data group")
+    p.add_argument("--timeout", type=float, default=30.0, help="seconds per download")
+    p.set_defaults(func=_fetch)
+
+    p = data_sub.add_parser("verify", help="check the data files against their sha256")
+    p.add_argument("--data-root", help=_ROOT_HELP)
+    p.add_argument("--only", choices=GROUPS, help="only this data group")
+    p.set_defaults(func=_verify)
+
+
+def _fetch(args: argparse.Namespace) -> int:
+    root = resolve_data_root(args.data_root, must_exist=False)
+    print(f"fetching into {root}", file=sys.stderr)
+
+    def progress(path: str, status: str) -> None:
+        print(f"  {status:10s} {path}", file=sys.stderr)
+
+    try:
+        done = fetch(root, only=args.only, timeout=args.timeout, progress=progress)
+    except FetchError as e:
+        print(f"trajbench data fetch: error: {e}", file=sys.stderr)
+        return 1
+    counts = Counter(status for _, status in done)
+    print(", ".join(f"{n} {status}" for status, n in sorted(counts.items())))
+    return 0
+
+
+def _verify(args: argparse.Namespace) -> int:
+    root = resolve_data_root(args.data_root)
+    rows = verify(root, only=args.only)
+    print(tabulate(rows, headers=["file", "status"]))
+    counts = Counter(status for _, status in rows)
+    print(f"\n{root}: " + ", ".join(f"{n} {status}" for status, n in sorted(counts.items())))
+    bad = counts["missing"] + counts["mismatch"]
+    if bad:
+        print(
+            f"{bad} file(s) missing or changed; run `trajbench data fetch --data-root {root}`",
+            file=sys.stderr,
+        )
+    return 1 if bad else 0

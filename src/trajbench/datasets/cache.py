@@ -1,0 +1,125 @@
+"""Window cache keyed on everything that made it: file bytes, window params, code version.
+
+An entry is a ``torch.save`` of plain tensors and ints (loads with ``weights_only=True``),
+written atomically. Its file name says what made it; the full key is stored inside and
+checked on load, so a stale, foreign or corrupt entry is rebuilt, never trusted.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import os
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from trajbench.atomic import atomic_write_bytes
+from trajbench.datasets.parse import parse_trajectory
+from trajbench.datasets.windows import DEFAULT_PARAMS, WindowParams, WindowTable, window_table
+
+# Bump whenever parsing or windowing changes what a file produces.
+CODE_VERSION = 1
+_TENSORS = ("positions", "agent_ids", "counts", "start_frames")
+
+
+def sha256_bytes(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """Hex sha256 of a file's bytes."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def cache_root() -> Path:
+    """``$TRAJBENCH_CACHE``, else ``~/.cache/trajbench``; read at call time."""
+    env = os.environ.get("TRAJBENCH_CACHE")
+    return Path(env).expanduser() if env else Path.home() / ".cache" / "trajbench"
+
+
+def cache_key(sha256: str, params: WindowParams) -> dict[str, Any]:
+    return {
+        "sha256": sha256,
+        "obs_len": params.obs_len,
+        "pred_len": params.pred_len,
+        "min_agents": params.min_agents,
+        "strict": params.strict,
+        "code_version": CODE_VERSION,
+    }
+
+
+def cache_path(name: str, sha256: str, params: WindowParams) -> Path:
+    """E.g. ``windows/biwi_eth-cf8d3fd342a1-obs8-pred12-min2-span-v1.pt``."""
+    mode = "strict" if params.strict else "span"
+    stem = Path(name).stem
+    file = (
+        f"{stem}-{sha256[:12]}-obs{params.obs_len}-pred{params.pred_len}"
+        f"-min{params.min_agents}-{mode}-v{CODE_VERSION}.pt"
+    )
+    return cache_root() / "windows" / file
+
+
+def _load_entry(path: Path, key: dict[str, Any], params: WindowParams) -> WindowTable | None:
+    if not path.is_file():
+        return None
+    try:
+        entry = torch.load(path, map_location="cpu", weights_only=True)
+        if entry["key"] != key:
+            raise ValueError("key mismatch")
+        table = WindowTable(*(entry[name] for name in _TENSORS), obs_len=entry["obs_len"])
+        _check_table(table, params)
+        return table
+    except Exception as e:  # any unreadable or inconsistent entry is rebuilt
+        warnings.warn(f"rebuilding cache entry {path}: {e}", stacklevel=3)
+        return None
+
+
+def _check_table(t: WindowTable, params: WindowParams) -> None:
+    n = t.agent_ids.numel()
+    if t.positions.dtype != torch.float32 or tuple(t.positions.shape) != (params.seq_len, n, 2):
+        raise ValueError(f"positions have shape {tuple(t.positions.shape)}")
+    if int(t.counts.sum()) != n or t.counts.numel() != t.start_frames.numel():
+        raise ValueError("window counts do not match the agents")
+    if t.obs_len != params.obs_len or not np.isfinite(t.positions.numpy()).all():
+        raise ValueError("inconsistent contents")
+
+
+def _save_entry(path: Path, key: dict[str, Any], table: WindowTable) -> None:
+    entry = {"key": key, "obs_len": table.obs_len}
+    entry.update({name: getattr(table, name) for name in _TENSORS})
+    buf = io.BytesIO()
+    torch.save(entry, buf)
+    try:
+        atomic_write_bytes(path, buf.getvalue())
+    except OSError as e:  # a read-only cache must not stop anyone from loading data
+        warnings.warn(f"could not write cache entry {path}: {e}", stacklevel=3)
+
+
+def cached_window_table(
+    path: str | os.PathLike,
+    params: WindowParams = DEFAULT_PARAMS,
+    *,
+    use_cache: bool = True,
+    rebuild: bool = False,
+) -> WindowTable:
+    """Windows of one file, from the cache when an entry with the same key exists."""
+    path = Path(path)
+    data = path.read_bytes()
+    if not use_cache:
+        return window_table(parse_trajectory(data, path), params)
+    sha = sha256_bytes(data)
+    key = cache_key(sha, params)
+    entry_path = cache_path(path.name, sha, params)
+    table = None if rebuild else _load_entry(entry_path, key, params)
+    if table is None:
+        table = window_table(parse_trajectory(data, path), params)
+        _save_entry(entry_path, key, table)
+    return table

@@ -1,0 +1,106 @@
+"""Download the data files from their upstream URLs and check them against sha256 sums.
+
+``manifest.json`` lists every file trajbench reads; a download is written (atomically)
+only after its sha256 matches, so a data root holds verified bytes or nothing.
+"""
+
+from __future__ import annotations
+
+import http.client
+import json
+import os
+import urllib.error
+import urllib.request
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+from trajbench.atomic import atomic_write_bytes
+from trajbench.datasets.cache import file_sha256, sha256_bytes
+
+GROUPS = ("eth_ucy", "pamela")
+
+
+class FetchError(RuntimeError):
+    """A download that failed or did not match its checksum."""
+
+
+@dataclass(frozen=True)
+class ManifestEntry:
+    path: str  # relative to the data root, POSIX separators
+    group: str
+    url: str
+    sha256: str
+
+
+def load_manifest(only: Iterable[str] | None = None) -> list[ManifestEntry]:
+    """Manifest entries, optionally only those of the given groups."""
+    text = resources.files("trajbench.datasets").joinpath("manifest.json").read_text("utf-8")
+    entries = [ManifestEntry(**e) for e in json.loads(text)["files"]]
+    if only is None:
+        return entries
+    groups = {only} if isinstance(only, str) else set(only)
+    unknown = groups - set(GROUPS)
+    if unknown:
+        raise ValueError(f"unknown data group(s) {sorted(unknown)}; expected one of {GROUPS}")
+    return [e for e in entries if e.group in groups]
+
+
+def _status(root: Path, entry: ManifestEntry) -> str:
+    path = root / entry.path
+    if not path.is_file():
+        return "missing"
+    return "ok" if file_sha256(path) == entry.sha256 else "mismatch"
+
+
+def verify(root: str | os.PathLike, *, only: Iterable[str] | None = None) -> list[tuple[str, str]]:
+    """(path, "ok" | "missing" | "mismatch") for every manifest file under ``root``."""
+    root = Path(root)
+    return [(e.path, _status(root, e)) for e in load_manifest(only)]
+
+
+def _download(url: str, timeout: float) -> bytes:
+    try:
+        with urllib.request.urlopen(url, timeout=timeout) as response:
+            return response.read()
+    except (OSError, ValueError, http.client.HTTPException) as e:  # URLError is an OSError
+        reason = getattr(e, "reason", e)
+        raise FetchError(
+            f"could not download {url}: {reason}. If this machine is offline, copy the data "
+            "from a machine that has it and pass --data-root PATH (or set TRAJBENCH_DATA)."
+        ) from e
+
+
+def fetch(
+    root: str | os.PathLike,
+    *,
+    only: Iterable[str] | None = None,
+    timeout: float = 30.0,
+    progress: Callable[[str, str], None] | None = None,
+) -> list[tuple[str, str]]:
+    """Download every missing or mismatching manifest file into ``root``.
+
+    Returns (path, "present" | "downloaded" | "replaced"); stops at the first failure
+    with a FetchError that names the URL.
+    """
+    root = Path(root)
+    done: list[tuple[str, str]] = []
+    for entry in load_manifest(only):
+        before = _status(root, entry)
+        if before == "ok":
+            status = "present"
+        else:
+            data = _download(entry.url, timeout)
+            got = sha256_bytes(data)
+            if got != entry.sha256:
+                raise FetchError(
+                    f"sha256 mismatch for {entry.url}: got {got}, expected {entry.sha256}; "
+                    f"nothing written to {root / entry.path}"
+                )
+            atomic_write_bytes(root / entry.path, data)
+            status = "downloaded" if before == "missing" else "replaced"
+        done.append((entry.path, status))
+        if progress is not None:
+            progress(entry.path, status)
+    return done

@@ -1,0 +1,104 @@
+"""The five ETH/UCY leave-one-out scenes in the standard ``<root>/eth_ucy/<scene>/<split>/``.
+
+For scene S, ``test/`` holds S's own recordings and ``train/``, ``val/`` the parts of
+every other recording (the Social-GAN / Social-STGCNN split).
+"""
+
+from __future__ import annotations
+
+import difflib
+import os
+from collections.abc import Iterable
+from pathlib import Path
+
+from trajbench.datasets.cache import cached_window_table, file_sha256
+from trajbench.datasets.window import OBS_LEN, PRED_LEN, Window
+from trajbench.datasets.windows import WindowParams
+
+SCENES = ("eth", "hotel", "univ", "zara1", "zara2")
+SPLITS = ("train", "val", "test")
+ETH_UCY_DIR = "eth_ucy"
+_HOW_TO_GET_DATA = (
+    "pass --data-root PATH or set TRAJBENCH_DATA to a folder holding eth_ucy/, "
+    "or download the data with `trajbench data fetch`"
+)
+
+
+def resolve_data_root(value: str | os.PathLike | None = None, *, must_exist: bool = True) -> Path:
+    """The data root: ``value`` (``--data-root``), else ``$TRAJBENCH_DATA``, else ``./data``."""
+    if value:
+        root, origin = Path(value), "--data-root"
+    elif os.environ.get("TRAJBENCH_DATA"):
+        root, origin = Path(os.environ["TRAJBENCH_DATA"]), "TRAJBENCH_DATA"
+    else:
+        root, origin = Path("data"), "the default ./data"
+    root = root.expanduser()
+    if must_exist and not root.is_dir():
+        raise FileNotFoundError(
+            f"data root {root} (from {origin}) is not a folder; {_HOW_TO_GET_DATA}"
+        )
+    return root
+
+
+def _check_name(value: str, allowed: tuple[str, ...], what: str) -> None:
+    if value not in allowed:
+        close = difflib.get_close_matches(value, allowed, n=1)
+        hint = f"did you mean {close[0]!r}? " if close else ""
+        raise ValueError(f"unknown {what} {value!r}; {hint}expected one of {', '.join(allowed)}")
+
+
+def split_files(root: str | os.PathLike, scene: str, split: str) -> list[Path]:
+    """The sorted ``.txt`` files of one scene's split; a missing or empty folder is an error."""
+    _check_name(scene, SCENES, "scene")
+    _check_name(split, SPLITS, "split")
+    folder = Path(root) / ETH_UCY_DIR / scene / split
+    if not folder.is_dir():
+        raise FileNotFoundError(
+            f"missing split folder {folder}; expected the layout "
+            f"<root>/{ETH_UCY_DIR}/<scene>/{{train,val,test}}/*.txt under {root}: "
+            f"{_HOW_TO_GET_DATA}, and check it with `trajbench data verify`"
+        )
+    files = sorted(p for p in folder.glob("*.txt") if p.is_file())
+    if not files:
+        raise FileNotFoundError(
+            f"split folder {folder} has no .txt files; expected the trajectory files of "
+            f"{scene}/{split} (`trajbench data verify` lists what should be there)"
+        )
+    return files
+
+
+def load_split(
+    root: str | os.PathLike,
+    scene: str,
+    split: str,
+    *,
+    strict: bool = False,
+    min_agents: int = 2,
+    use_cache: bool = True,
+    rebuild_cache: bool = False,
+    obs_len: int = OBS_LEN,
+    pred_len: int = PRED_LEN,
+) -> list[Window]:
+    """All windows of a split: files in sorted order, each file's windows in frame order.
+
+    Each window's ``source`` is its file's path relative to ``root``.
+    """
+    params = WindowParams(obs_len, pred_len, min_agents, strict)
+    root = Path(root)
+    windows: list[Window] = []
+    for path in split_files(root, scene, split):
+        table = cached_window_table(path, params, use_cache=use_cache, rebuild=rebuild_cache)
+        windows.extend(table.to_windows(path.relative_to(root).as_posix()))
+    return windows
+
+
+def data_checksums(
+    paths: Iterable[str | os.PathLike], root: str | os.PathLike | None = None
+) -> dict[str, str]:
+    """sha256 per file for provenance; keys are relative to ``root`` when it is given."""
+    out: dict[str, str] = {}
+    for p in paths:
+        p = Path(p)
+        name = p.relative_to(root).as_posix() if root is not None else p.as_posix()
+        out[name] = file_sha256(p)
+    return out

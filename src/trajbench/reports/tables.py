@@ -1,0 +1,923 @@
+"""Report tables as pure functions: results in, a ``Table`` out, rendered to text.
+
+Every builder returns a ``Table`` (display cells plus the numbers behind them); the
+renderers turn it into markdown (tabulate ``pipe``), LaTeX (booktabs, written here),
+CSV and JSON. Nothing reads files, clocks or the registry, so regenerating from the same
+results is byte-identical.
+
+Cells. A measured cell combines every ``EvalResult`` given for its row (``combine``):
+one result shows its value, ± its ``metrics_std`` (std over sampling seeds) when present;
+several results (checkpoints, training seeds) show their mean ± the sample std
+(ddof 1) across them. A metric that is ``None`` (undefined for the model) shows ``n/a``;
+one that was never evaluated shows ``—``. ADE/FDE use 2 decimals: ``0.45 ± 0.01``.
+
+AVG. The mean of the per-scene means. Its ± is shown only when it can be computed
+honestly: several results that each cover every scene (std of their per-result
+averages). Per-scene seed stds do not give the std of an average, so none is shown.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import statistics
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from tabulate import tabulate
+
+from trajbench.protocols.results import EvalResult
+from trajbench.reports import paper_numbers as paper
+from trajbench.reports.paper_numbers import AVG, REPORTED_SUFFIX, SCENE_LABELS, SCENES
+
+Status = Literal["ok", "n/a", "missing"]
+Number = float | int
+
+
+# ---------------------------------------------------------------------------- cells
+
+
+@dataclass(frozen=True)
+class Cell:
+    """A number with its spread: ``n`` results went into ``mean`` (and ``std``)."""
+
+    mean: float | None
+    std: float | None = None
+    n: int = 1
+    status: Status = "ok"
+
+    @staticmethod
+    def of(value: Cell | Number | None) -> Cell:
+        """Accept a plain number (or None: not measured) wherever a Cell is expected."""
+        if isinstance(value, Cell):
+            return value
+        if value is None:
+            return MISSING
+        return Cell(float(value))
+
+
+MISSING = Cell(None, n=0, status="missing")
+UNDEFINED = Cell(None, n=0, status="n/a")
+
+
+def _finite(x: float | None) -> bool:
+    return x is not None and math.isfinite(x)
+
+
+def combine(results: Sequence[EvalResult], scene: str, metric: str) -> Cell:
+    """The cell for ``metric`` on ``scene`` over every result that has that scene."""
+    values: list[float | None] = []
+    stds: list[float | None] = []
+    for r in results:
+        for s in r.scenes:
+            if s.scene == scene and metric in s.metrics:
+                values.append(s.metrics[metric])
+                stds.append(s.metrics_std.get(metric))
+    if not values:
+        return MISSING
+    defined = [_finite(v) for v in values]
+    if not any(defined):
+        return UNDEFINED
+    if not all(defined):
+        models = sorted({r.model for r in results})
+        raise ValueError(f"{metric} on {scene} is defined for some results of {models} only")
+    vals = [float(v) for v in values if v is not None]
+    if len(vals) == 1:
+        std = stds[0] if _finite(stds[0]) else None
+        return Cell(vals[0], std, 1)
+    return Cell(statistics.fmean(vals), statistics.stdev(vals), len(vals))
+
+
+def average(results: Sequence[EvalResult], scenes: Sequence[str], metric: str) -> Cell:
+    """The AVG cell: mean of scene means; ± only from per-result averages (module doc)."""
+    cells = [combine(results, s, metric) for s in scenes]
+    if any(c.status == "missing" for c in cells):
+        return MISSING
+    if any(c.status == "n/a" for c in cells):
+        return UNDEFINED
+    mean = statistics.fmean(c.mean for c in cells if c.mean is not None)
+    per_result = []
+    for r in results:
+        got = {s.scene: s.metrics.get(metric) for s in r.scenes}
+        vals = [got.get(s) for s in scenes]
+        if all(_finite(v) for v in vals):
+            per_result.append(statistics.fmean(float(v) for v in vals if v is not None))
+    if len(results) > 1 and len(per_result) == len(results):
+        return Cell(mean, statistics.stdev(per_result), len(results))
+    return Cell(mean, None, min(c.n for c in cells))
+
+
+def fmt_number(x: float, digits: int = 2) -> str:
+    """Fixed decimals, never ``-0.00``."""
+    s = f"{x:.{digits}f}"
+    return s[1:] if s.startswith("-") and float(s) == 0 else s
+
+
+def fmt_cell(cell: Cell, digits: int = 2) -> str:
+    """``0.45 ± 0.01``, ``0.45``, ``n/a`` (undefined) or ``—`` (not evaluated)."""
+    if cell.status == "missing":
+        return "—"
+    if cell.status == "n/a" or cell.mean is None:
+        return "n/a"
+    text = fmt_number(cell.mean, digits)
+    if cell.std is not None:
+        text += f" ± {fmt_number(cell.std, digits)}"
+    return text
+
+
+def fmt_pair(a: Cell, b: Cell, digits: int = 2) -> str:
+    """ADE / FDE in one cell, as the paper prints them."""
+    if a.status == b.status and a.status != "ok":
+        return fmt_cell(a)
+    return f"{fmt_cell(a, digits)} / {fmt_cell(b, digits)}"
+
+
+def scene_label(scene: str) -> str:
+    return SCENE_LABELS.get(scene, scene)
+
+
+def default_row_label(result: EvalResult) -> str:
+    """``model (weights)``: results with different weights never merge by default."""
+    return f"{result.model} ({result.weights})" if result.weights else result.model
+
+
+def group_results(
+    results: Sequence[EvalResult], key: Callable[[EvalResult], str] = default_row_label
+) -> dict[str, list[EvalResult]]:
+    """Rows for the builders: results grouped by ``key``, rows sorted by label."""
+    groups: dict[str, list[EvalResult]] = {}
+    for r in results:
+        groups.setdefault(key(r), []).append(r)
+    return {k: groups[k] for k in sorted(groups)}
+
+
+def ordered_scenes(results: Sequence[EvalResult], preferred: Sequence[str] = SCENES) -> list[str]:
+    """Scenes present in ``results``: ``preferred`` order first, then the rest sorted."""
+    present = {s.scene for r in results for s in r.scenes}
+    rest = sorted(present - set(preferred) - {AVG, "all"})
+    tail = [s for s in ("all", AVG) if s in present]
+    return [s for s in preferred if s in present] + rest + tail
+
+
+# ---------------------------------------------------------------------------- tables
+
+
+@dataclass(frozen=True)
+class Record:
+    """One number behind a table cell, for the CSV/JSON beside the table."""
+
+    row: str
+    column: str
+    metric: str
+    value: Number | None
+    std: float | None = None
+    n: int = 1
+    source: Literal["measured", "reported"] = "measured"
+
+    @staticmethod
+    def of(row: str, column: str, metric: str, cell: Cell) -> Record:
+        return Record(row, column, metric, cell.mean, cell.std, cell.n)
+
+
+@dataclass(frozen=True)
+class Table:
+    """What a table shows (``groups`` of display rows) and the numbers behind it.
+
+    ``key`` names the files and the LaTeX label; ``align`` holds one of l/c/r per column;
+    groups are separated by ``\\midrule`` in LaTeX.
+    """
+
+    key: str
+    title: str
+    header: tuple[str, ...]
+    groups: tuple[tuple[tuple[str, ...], ...], ...]
+    align: tuple[str, ...]
+    preamble: tuple[str, ...] = ()
+    notes: tuple[str, ...] = ()
+    records: tuple[Record, ...] = ()
+    wide: bool = False
+    extra: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        width = len(self.header)
+        if len(self.align) != width or any(a not in "lcr" for a in self.align):
+            raise ValueError(f"{self.key}: align {self.align!r} does not fit {width} columns")
+        for group in self.groups:
+            for row in group:
+                if len(row) != width:
+                    raise ValueError(f"{self.key}: row {row!r} has not {width} cells")
+
+    @property
+    def rows(self) -> list[tuple[str, ...]]:
+        return [row for group in self.groups for row in group]
+
+
+_ALIGN = {"l": "left", "c": "center", "r": "right"}
+
+
+def to_markdown(table: Table) -> str:
+    """GitHub markdown: bold title, preamble, a pipe table, notes."""
+    body = tabulate(
+        table.rows,
+        headers=list(table.header),
+        tablefmt="pipe",
+        colalign=[_ALIGN[a] for a in table.align],
+        disable_numparse=True,
+    )
+    parts = [f"**{table.title}**", ""]
+    if table.preamble:
+        parts += [*table.preamble, ""]
+    parts += [body, ""]
+    if table.notes:
+        parts += [f"- {n}" for n in table.notes] + [""]
+    return "\n".join(parts)
+
+
+_LATEX_CHARS = {
+    "\\": r"\textbackslash{}",
+    "&": r"\&",
+    "%": r"\%",
+    "$": r"\$",
+    "#": r"\#",
+    "_": r"\_",
+    "{": r"\{",
+    "}": r"\}",
+    "~": r"\textasciitilde{}",
+    "^": r"\textasciicircum{}",
+    "<": r"\textless{}",
+    ">": r"\textgreater{}",
+    "|": r"\textbar{}",
+    "±": r"$\pm$",
+    "×": r"$\times$",
+    "↓": r"$\downarrow$",
+    "↑": r"$\uparrow$",
+    "σ": r"$\sigma$",
+    "≈": r"$\approx$",
+    "—": "---",
+    "–": "--",
+    "Δ": r"$\Delta$",
+    "²": r"$^2$",
+}
+
+
+def latex_escape(text: str) -> str:
+    """Escape LaTeX specials and map the few non-ASCII symbols the tables use."""
+    return "".join(_LATEX_CHARS.get(ch, ch) for ch in text)
+
+
+def to_latex(table: Table) -> str:
+    """A booktabs float (``table*`` when wide), caption = title, preamble and notes."""
+    env = "table*" if table.wide else "table"
+    caption = " ".join([table.title, *table.preamble, *table.notes])
+    lines = [
+        "% Generated by trajbench.reports.tables; do not edit by hand.",
+        f"\\begin{{{env}}}[t]",
+        "\\centering",
+    ]
+    if table.wide:
+        lines.append("\\small")
+    lines += [
+        f"\\caption{{{latex_escape(caption)}}}",
+        f"\\label{{tab:{table.key}}}",
+        f"\\begin{{tabular}}{{{''.join(table.align)}}}",
+        "\\toprule",
+        " & ".join(latex_escape(h) for h in table.header) + " \\\\",
+        "\\midrule",
+    ]
+    for i, group in enumerate(table.groups):
+        if i:
+            lines.append("\\midrule")
+        lines += [" & ".join(latex_escape(c) for c in row) + " \\\\" for row in group]
+    lines += ["\\bottomrule", "\\end{tabular}", f"\\end{{{env}}}", ""]
+    return "\n".join(lines)
+
+
+_CSV_FIELDS = ("row", "column", "metric", "value", "std", "n", "source")
+
+
+def _csv_value(x: Any) -> str:
+    if x is None:
+        return ""
+    return repr(float(x)) if isinstance(x, float) else str(x)
+
+
+def to_csv(table: Table) -> str:
+    """The numbers behind the table, long format, full precision (``repr`` of floats)."""
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(_CSV_FIELDS)
+    for rec in table.records:
+        writer.writerow([_csv_value(getattr(rec, f)) for f in _CSV_FIELDS])
+    return buf.getvalue()
+
+
+def to_json(table: Table) -> str:
+    """Title, header, display rows, notes and records; stable key order."""
+    doc = {
+        "key": table.key,
+        "title": table.title,
+        "preamble": list(table.preamble),
+        "header": list(table.header),
+        "rows": [list(r) for r in table.rows],
+        "notes": list(table.notes),
+        "records": [{f: getattr(rec, f) for f in _CSV_FIELDS} for rec in table.records],
+        "extra": dict(table.extra),
+    }
+    return json.dumps(doc, indent=2, ensure_ascii=False, allow_nan=False) + "\n"
+
+
+def table_files(table: Table) -> dict[str, str]:
+    """File name -> content for the four renderings; the caller writes them atomically."""
+    return {
+        f"{table.key}.md": to_markdown(table),
+        f"{table.key}.tex": to_latex(table),
+        f"{table.key}.csv": to_csv(table),
+        f"{table.key}.json": to_json(table),
+    }
+
+
+# ---------------------------------------------------------------------------- Table I
+
+
+def _reported_label(label: str) -> str:
+    return f"{label} {REPORTED_SUFFIX}"
+
+
+def _k_note(rows: Mapping[str, Sequence[EvalResult]]) -> tuple[str, dict[str, str]]:
+    """A note on K, or per-row suffixes when rows were evaluated with different K."""
+    ks = {label: sorted({r.k for r in rs}) for label, rs in rows.items()}
+    distinct = sorted({k for v in ks.values() for k in v})
+    if len(distinct) <= 1:
+        k = distinct[0] if distinct else 20
+        return f"best-of-{k} samples", {}
+    return "best-of-K samples, K per row", {
+        label: f" [K={'/'.join(map(str, v))}]" for label, v in ks.items()
+    }
+
+
+def comparison_table(
+    rows: Mapping[str, Sequence[EvalResult]],
+    *,
+    reported: Sequence[paper.ReportedAdeFde] | None = paper.TABLE1,
+    scenes: Sequence[str] = SCENES,
+    metrics: tuple[str, str] = ("ade", "fde"),
+    key: str = "table1_compare",
+) -> Table:
+    """Table I: ADE / FDE per scene and AVG; paper rows first, labelled ``(reported)``.
+
+    ``rows`` maps a row label to the results behind it (e.g. the five leave-one-out
+    evaluations, or several seeds of each); order is kept as given.
+    """
+    ade, fde = metrics
+    header = ("Model", *(scene_label(s) for s in scenes), "AVG")
+    records: list[Record] = []
+    groups: list[tuple[tuple[str, ...], ...]] = []
+    if reported:
+        by_group: dict[str, list[tuple[str, ...]]] = {}
+        for rep in reported:
+            label = _reported_label(rep.label)
+            cells = []
+            for s in (*scenes, AVG):
+                a, f = rep.ade.get(s), rep.fde.get(s)
+                cells.append(fmt_pair(Cell.of(a), Cell.of(f)))
+                for metric, v in ((ade, a), (fde, f)):
+                    records.append(Record(rep.label, s, metric, v, source="reported"))
+            by_group.setdefault(rep.group, []).append((label, *cells))
+        groups += [tuple(g) for g in by_group.values()]
+    k_note, k_suffix = _k_note(rows)
+    measured = []
+    for label, results in rows.items():
+        cells = []
+        for s in scenes:
+            a, f = combine(results, s, ade), combine(results, s, fde)
+            cells.append(fmt_pair(a, f))
+            records += [Record.of(label, s, ade, a), Record.of(label, s, fde, f)]
+        a, f = average(results, scenes, ade), average(results, scenes, fde)
+        cells.append(fmt_pair(a, f))
+        records += [Record.of(label, AVG, ade, a), Record.of(label, AVG, fde, f)]
+        measured.append((label + k_suffix.get(label, ""), *cells))
+    if measured:
+        groups.append(tuple(measured))
+    notes = [
+        f"Cells: ADE / FDE in metres, {k_note}, lower is better.",
+        "Rows marked (reported) are quoted from the seed paper's Table I, not measured "
+        "by trajbench; the other rows come from this code.",
+        "± is the std over sampling seeds (one result) or the sample std over "
+        "checkpoints/runs (several results); AVG is the mean over the scenes.",
+    ]
+    return Table(
+        key=key,
+        title="Table I. Best-of-K ADE / FDE (m) on ETH/UCY, leave-one-scene-out.",
+        header=header,
+        groups=tuple(groups),
+        align=("l", *("r" * (len(header) - 1))),
+        notes=tuple(notes),
+        records=tuple(records),
+        wide=True,
+    )
+
+
+# ---------------------------------------------------------------------------- Table II
+
+
+@dataclass(frozen=True)
+class LatentRow:
+    """One row of Table II. ``results`` are ETH evaluations; ``reported`` a TABLE2 key."""
+
+    label: str
+    results: Sequence[EvalResult]
+    params: int | None = None
+    latency_s: Cell | float | None = None
+    reported: str | None = None
+
+
+def _params_text(n: int | None) -> str:
+    return "—" if n is None else f"{n:,}"
+
+
+def _scaled(cell: Cell, factor: float) -> Cell:
+    if cell.mean is None:
+        return cell
+    std = None if cell.std is None else cell.std * factor
+    return Cell(cell.mean * factor, std, cell.n, cell.status)
+
+
+def latent_table(
+    rows: Sequence[LatentRow],
+    *,
+    scene: str = "eth",
+    machine: str = "this machine",
+    metrics: tuple[str, str] = ("ade", "fde"),
+    key: str = "table2_latent",
+) -> Table:
+    """Table II: parameters, inference time per step and ETH ADE/FDE, paper beside ours."""
+    ade, fde = metrics
+    sl = scene_label(scene)
+    header = (
+        "Model",
+        "Params",
+        f"Params {REPORTED_SUFFIX}",
+        "Inference ms/step",
+        f"Inference ms/step {REPORTED_SUFFIX}",
+        f"{sl} ADE / FDE",
+        f"{sl} ADE / FDE {REPORTED_SUFFIX}",
+    )
+    records: list[Record] = []
+    out = []
+    for row in rows:
+        rep = paper.TABLE2[row.reported] if row.reported else None
+        lat = _scaled(Cell.of(row.latency_s), 1000.0)
+        a, f = combine(row.results, scene, ade), combine(row.results, scene, fde)
+        out.append(
+            (
+                row.label,
+                _params_text(row.params),
+                rep.params_text if rep else "—",
+                fmt_cell(lat),
+                fmt_number(rep.inference_s * 1000, 1) if rep else "—",
+                fmt_pair(a, f),
+                f"{rep.eth_ade:.2f} / {rep.eth_fde:.2f}" if rep else "—",
+            )
+        )
+        records += [
+            Record(row.label, "params", "params", row.params, None, 1),
+            Record.of(row.label, "latency", "latency_ms", lat),
+            Record.of(row.label, scene, ade, a),
+            Record.of(row.label, scene, fde, f),
+        ]
+        if rep:
+            records += [
+                Record(rep.label, "params", "params", rep.params, source="reported"),
+                Record(
+                    rep.label, "latency", "latency_ms", rep.inference_s * 1000, None, 1, "reported"
+                ),
+                Record(rep.label, "eth", ade, rep.eth_ade, source="reported"),
+                Record(rep.label, "eth", fde, rep.eth_fde, source="reported"),
+            ]
+    notes = (
+        f"Measured columns: trajbench on {machine}; inference is one window, batch 1, "
+        "after warm-up (mean ± std over repeats).",
+        f"Columns marked {REPORTED_SUFFIX} are the seed paper's Table II "
+        f"(on an {paper.TABLE2_MACHINE}), quoted, not measured; the paper rounds parameter counts.",
+        f"ADE / FDE in metres, {_k_note({r.label: r.results for r in rows})[0]} on {sl}.",
+    )
+    return Table(
+        key=key,
+        title=f"Table II. Latent length: model size, inference time and {sl} accuracy.",
+        header=header,
+        groups=(tuple(out),) if out else (),
+        align=("l", "r", "r", "r", "r", "r", "r"),
+        notes=notes,
+        records=tuple(records),
+        wide=True,
+    )
+
+
+# ---------------------------------------------------------------------------- Table III
+
+ENCODER_FIELDS: Mapping[str, str] = {
+    "input": "Input",
+    "gcn_layers": "GCN layers",
+    "tcn_layers": "TCN layers",
+    "dropout": "Dropout",
+    "noise": "Gaussian noise",
+    "role": "Role",
+}
+_NETWORK_LABELS = {"prior": "Prior network", "recognition": "Recognition network"}
+_FLOAT_SYMBOL = {"dropout": "p", "noise": "σ"}
+
+
+def _encoder_value(field_name: str, value: Any) -> str:
+    if value is None:
+        return "—"
+    if isinstance(value, bool):
+        return "Yes" if value else "No"
+    if isinstance(value, float):
+        if value == 0:
+            return "No"
+        sym = _FLOAT_SYMBOL.get(field_name)
+        return f"Yes ({sym} = {value:g})" if sym else f"{value:g}"
+    if isinstance(value, (list, tuple)):
+        return ", ".join(str(v) for v in value)
+    return str(value)
+
+
+def _same(field_name: str, ours: Any, theirs: Any) -> bool:
+    if isinstance(theirs, bool):
+        return ours is not None and bool(ours) == theirs
+    return ours == theirs
+
+
+def encoder_table(
+    summary: Mapping[str, Mapping[str, Any]],
+    *,
+    model: str = "cvae_stgcnn",
+    reported: Mapping[str, Mapping[str, Any]] | None = paper.TABLE3,
+    key: str = "table3_encoders",
+) -> Table:
+    """Table III from the model's own ``encoder_summary()``, with the paper's beside it.
+
+    Expected shape (one entry per encoder network; ``prior`` and ``recognition`` first)::
+
+        {"prior": {"input": "Past trajectories (8 frames)", "gcn_layers": 3,
+                   "tcn_layers": 3, "dropout": False, "noise": False,
+                   "role": "Conditional prior"},
+         "recognition": {"input": "Past + future trajectories (20 frames)",
+                         "gcn_layers": 2, "tcn_layers": 2, "dropout": 0.1,
+                         "noise": 0.05, "role": "Approximate posterior"}}
+
+    Values: bool (Yes/No), int, str, or a float for ``dropout`` (probability) and
+    ``noise`` (std), shown as ``Yes (p = 0.1)``; 0.0 means No. Keys beyond the six
+    known ones become extra rows (sorted, label from the key). Non-text fields that
+    differ from the paper's Table III are listed in the notes.
+    """
+    nets = [n for n in _NETWORK_LABELS if n in summary] + sorted(
+        n for n in summary if n not in _NETWORK_LABELS
+    )
+    fields = [f for f in ENCODER_FIELDS if any(f in summary[n] for n in nets)]
+    fields += sorted({f for n in nets for f in summary[n]} - set(ENCODER_FIELDS))
+    rep_nets = [n for n in nets if reported and n in reported]
+    header = (
+        "Component",
+        *(_NETWORK_LABELS.get(n, n) for n in nets),
+        *(f"{_NETWORK_LABELS.get(n, n)} {REPORTED_SUFFIX}" for n in rep_nets),
+    )
+    rows = []
+    for f in fields:
+        label = ENCODER_FIELDS.get(f, f.replace("_", " ").capitalize())
+        ours = [_encoder_value(f, summary[n].get(f)) for n in nets]
+        theirs = [_encoder_value(f, reported[n].get(f)) for n in rep_nets] if reported else []
+        rows.append((label, *ours, *theirs))
+    differences = []
+    for n in rep_nets:
+        assert reported is not None
+        for f, theirs in reported[n].items():
+            if isinstance(theirs, str):
+                continue
+            ours = summary[n].get(f)
+            if not _same(f, ours, theirs):
+                differences.append(
+                    f"{_NETWORK_LABELS.get(n, n)} {ENCODER_FIELDS.get(f, f)}: "
+                    f"{_encoder_value(f, ours)} here, {_encoder_value(f, theirs)} in the paper"
+                )
+    notes = [f"Generated from {model}.encoder_summary(), not typed by hand."]
+    if rep_nets:
+        notes.append(
+            f"Columns marked {REPORTED_SUFFIX} are the seed paper's Table III."
+            + (
+                " Differences: " + "; ".join(differences) + "."
+                if differences
+                else " The structured fields (layers, dropout, noise) match it."
+            )
+        )
+    records = tuple(
+        Record(_NETWORK_LABELS.get(n, n), f, f, float(v), None, 1)
+        for n in nets
+        for f in fields
+        if isinstance((v := summary[n].get(f)), (int, float)) and not isinstance(v, bool)
+    )
+    return Table(
+        key=key,
+        title="Table III. Prior and recognition networks of the CVAE.",
+        header=header,
+        groups=(tuple(rows),),
+        align=("l", *("c" * (len(header) - 1))),
+        notes=tuple(notes),
+        records=records,
+        extra={"summary": {n: dict(summary[n]) for n in nets}},
+    )
+
+
+# ---------------------------------------------------------------------------- robot set
+
+
+def _counts(results: Sequence[EvalResult], scene: str) -> tuple[int, int] | None:
+    seen = {(s.num_windows, s.num_agents) for r in results for s in r.scenes if s.scene == scene}
+    if len(seen) > 1:
+        raise ValueError(f"results disagree on the windows/agents of {scene}: {sorted(seen)}")
+    return seen.pop() if seen else None
+
+
+def robot_table(
+    models: Mapping[str, Sequence[EvalResult]],
+    *,
+    scenarios: Sequence[str] | None = None,
+    scenario_labels: Mapping[str, str] | None = None,
+    reported_columns: Mapping[str, str] | None = None,
+    metrics: tuple[str, str] = ("ade", "fde"),
+    key: str = "robot",
+) -> Table:
+    """The robot-set table: a row per scenario with its window and scored-agent counts.
+
+    ``models`` maps a column label to its results, typically the five leave-one-out
+    ETH/UCY checkpoints of one model, each evaluated on every scenario: cells show their
+    mean ± std. ``reported_columns`` maps a column label to a ``paper_numbers.ROBOT`` key
+    ("Social-STGCNN", "CVAE") to add the paper's row (their data, not ours).
+    """
+    ade, fde = metrics
+    every = [r for rs in models.values() for r in rs]
+    scenarios = list(scenarios) if scenarios is not None else ordered_scenes(every, ())
+    labels = scenario_labels or {}
+    header = ("Scenario", "Windows", "Agents", *(f"{m} ADE / FDE" for m in models))
+    records: list[Record] = []
+    rows = []
+    for sc in scenarios:
+        counts = _counts(every, sc)
+        cells = []
+        for m, rs in models.items():
+            a, f = combine(rs, sc, ade), combine(rs, sc, fde)
+            cells.append(fmt_pair(a, f))
+            records += [Record.of(m, sc, ade, a), Record.of(m, sc, fde, f)]
+        win, agents = (str(c) for c in counts) if counts else ("—", "—")
+        if counts:
+            records += [
+                Record("counts", sc, "windows", counts[0]),
+                Record("counts", sc, "agents", counts[1]),
+            ]
+        rows.append((labels.get(sc, sc), win, agents, *cells))
+    groups = [tuple(rows)]
+    if reported_columns:
+        cells = []
+        for m in models:
+            pk = reported_columns.get(m)
+            cells.append("—" if pk is None else "{:.2f} / {:.2f}".format(*paper.ROBOT[pk]))
+        groups.append(((f"Paper's robot set {REPORTED_SUFFIX}", "—", "—", *cells),))
+    for pk, (a_rep, f_rep) in paper.ROBOT.items():
+        records += [
+            Record(pk, "paper robot set", ade, a_rep, source="reported"),
+            Record(pk, "paper robot set", fde, f_rep, source="reported"),
+        ]
+    ks = sorted({r.k for r in every})
+    rep_text = ", ".join(f"{k} {a:.2f} / {f:.2f}" for k, (a, f) in paper.ROBOT.items())
+    notes = (
+        f"ADE / FDE in metres, best-of-{'/'.join(map(str, ks)) or 'K'}; pretrained ETH/UCY "
+        "models, no fine-tuning; ± is the std over the checkpoints of each column.",
+        "Agents counts the scored pedestrians; a robot is a graph node, never scored.",
+        f"The seed paper reports {rep_text} on {paper.ROBOT_DATA}: different data, so "
+        "compare directions, not values.",
+    )
+    return Table(
+        key=key,
+        title="Robot set: pretrained models on pedestrians around a robot.",
+        header=header,
+        groups=tuple(groups),
+        align=("l", "r", "r", *("r" * len(models))),
+        notes=notes,
+        records=tuple(records),
+    )
+
+
+# ---------------------------------------------------------------------------- probabilistic
+
+
+@dataclass(frozen=True)
+class MetricColumn:
+    """A metric name in the results, its header label and decimals."""
+
+    metric: str
+    label: str
+    digits: int = 2
+
+
+# Names as registered in trajbench.protocols (nll, kde, amd, calibration, diversity,
+# collision, probabilistic).
+PROBABILISTIC_COLUMNS: tuple[MetricColumn, ...] = (
+    MetricColumn("nll", "NLL (nats) ↓"),
+    MetricColumn("kde_nll", "KDE-NLL (nats) ↓"),
+    MetricColumn("amd", "AMD ↓"),
+    MetricColumn("amv", "AMV (m²) ↓"),
+    MetricColumn("ece", "ECE ↓", 3),
+    MetricColumn("apd", "APD (m)"),
+    MetricColumn("fpd", "FPD (m)"),
+    MetricColumn("collision", "Col. ↓", 3),
+    MetricColumn("miss_rate", "Miss ↓", 3),
+)
+
+
+def probabilistic_table(
+    rows: Mapping[str, Sequence[EvalResult]],
+    *,
+    scenes: Sequence[str] | None = None,
+    columns: Sequence[MetricColumn] = PROBABILISTIC_COLUMNS,
+    key: str = "probabilistic",
+) -> Table:
+    """Distribution quality per model × scene; ``n/a`` where a metric is undefined."""
+    every = [r for rs in rows.values() for r in rs]
+    scenes = list(scenes) if scenes is not None else ordered_scenes(every)
+    header = ("Model", "Scene", *(c.label for c in columns))
+    records: list[Record] = []
+    groups = []
+    for label, results in rows.items():
+        group = []
+        for s in scenes:
+            cells = []
+            for c in columns:
+                cell = combine(results, s, c.metric)
+                cells.append(fmt_cell(cell, c.digits))
+                records.append(Record.of(label, s, c.metric, cell))
+            group.append((label, scene_label(s), *cells))
+        groups.append(tuple(group))
+    notes = (
+        "NLL: analytic, of the model's own distribution (n/a for sample-only models); "
+        "KDE-NLL from samples; AMD/AMV after Social-Implicit; ECE from coverage levels; "
+        "APD/FPD: average/final pairwise distance of the samples (a spread, not a score); "
+        "Col.: TrajNet++ Col-I, predicted agents within 0.2 m; Miss: fraction of agents "
+        "with best-of-K FDE > 2 m.",
+        "n/a: undefined for the model; —: not evaluated.",
+    )
+    return Table(
+        key=key,
+        title="Probabilistic metrics per model and scene.",
+        header=header,
+        groups=tuple(groups),
+        align=("l", "l", *("r" * len(columns))),
+        notes=notes,
+        records=tuple(records),
+        wide=True,
+    )
+
+
+# ---------------------------------------------------------------------------- best-of-K
+
+
+def best_of_k_table(
+    rows: Mapping[str, Sequence[EvalResult]],
+    *,
+    scenes: Sequence[str] = SCENES,
+    per_agent: tuple[str, str] = ("ade", "fde"),
+    joint: tuple[str, str] = ("ade_joint", "fde_joint"),
+    key: str = "best_of_k",
+) -> Table:
+    """Per-agent (Social-STGCNN) and joint (Social-GAN) best-of-K, one row each."""
+    header = ("Model", "Minimum", *(scene_label(s) for s in scenes), "AVG")
+    records: list[Record] = []
+    groups = []
+    for label, results in rows.items():
+        group = []
+        for name, (ade, fde) in (("per-agent", per_agent), ("joint", joint)):
+            cells = []
+            for s in scenes:
+                a, f = combine(results, s, ade), combine(results, s, fde)
+                cells.append(fmt_pair(a, f))
+                records += [Record.of(label, s, ade, a), Record.of(label, s, fde, f)]
+            a, f = average(results, scenes, ade), average(results, scenes, fde)
+            cells.append(fmt_pair(a, f))
+            records += [Record.of(label, AVG, ade, a), Record.of(label, AVG, fde, f)]
+            group.append((label, name, *cells))
+        groups.append(tuple(group))
+    notes = (
+        "ADE / FDE in metres. per-agent: each agent's minimum over the K samples, ADE and "
+        "FDE minimised independently (upstream Social-STGCNN test.py). joint: one sample "
+        "per window, the one minimising the sum over its agents (Social-GAN).",
+        "Joint is never below per-agent; the gap shows how much best-of-K rewards "
+        "independent per-agent sampling.",
+    )
+    return Table(
+        key=key,
+        title="Best-of-K: per-agent against joint minimum.",
+        header=header,
+        groups=tuple(groups),
+        align=("l", "l", *("r" * (len(scenes) + 1))),
+        notes=notes,
+        records=tuple(records),
+        wide=True,
+    )
+
+
+# ---------------------------------------------------------------------------- timing
+
+
+@dataclass(frozen=True)
+class TimingRow:
+    """Per model: parameters, batch-1 latency per step (s), windows/s, train epoch (s)."""
+
+    model: str
+    params: int | None
+    latency_s: Cell | float | None
+    throughput: Cell | float | None = None
+    train_epoch_s: Cell | float | None = None
+
+
+def machine_line(machine: Mapping[str, Any]) -> str:
+    """``Machine: <cpu> (<n> cores, <t> torch threads), <platform>; torch <v>``."""
+    cpu = machine.get("cpu") or machine.get("device") or "unknown CPU"
+    parts = []
+    if machine.get("cpu_count") is not None:
+        parts.append(f"{machine['cpu_count']} cores")
+    if machine.get("torch_threads") is not None:
+        parts.append(f"{machine['torch_threads']} torch threads")
+    text = f"Machine: {cpu}" + (f" ({', '.join(parts)})" if parts else "")
+    if machine.get("platform"):
+        text += f", {machine['platform']}"
+    torch_v = machine.get("torch_version") or machine.get("torch")
+    if torch_v:
+        text += f"; torch {torch_v}"
+    if machine.get("python"):
+        text += f"; Python {machine['python']}"
+    return text + "."
+
+
+def timing_table(
+    rows: Sequence[TimingRow],
+    *,
+    machine: Mapping[str, Any],
+    ratios: Sequence[tuple[str, str]] = (),
+    key: str = "timing",
+) -> Table:
+    """Timing per model with the machine in the preamble and latency ratios in the notes.
+
+    ``machine`` takes the keys of ``bench.provenance.machine()`` plus ``torch_version``;
+    ``ratios`` lists (numerator, denominator) model names, e.g. CVAE over Social-STGCNN.
+    """
+    header = ("Model", "Params", "Latency ms/step", "Throughput windows/s", "Train epoch s")
+    out = []
+    records: list[Record] = []
+    by_model = {r.model: r for r in rows}
+    for r in rows:
+        lat = _scaled(Cell.of(r.latency_s), 1000.0)
+        thr, ep = Cell.of(r.throughput), Cell.of(r.train_epoch_s)
+        out.append(
+            (r.model, _params_text(r.params), fmt_cell(lat), fmt_cell(thr, 0), fmt_cell(ep, 1))
+        )
+        records += [
+            Record(r.model, "params", "params", r.params),
+            Record.of(r.model, "latency", "latency_ms", lat),
+            Record.of(r.model, "throughput", "windows_per_s", thr),
+            Record.of(r.model, "train_epoch", "train_epoch_s", ep),
+        ]
+    notes = ["Latency: one window, batch 1, after warm-up; mean ± std over repeats."]
+    for num, den in ratios:
+        a, b = by_model.get(num), by_model.get(den)
+        ca = Cell.of(a.latency_s) if a else MISSING
+        cb = Cell.of(b.latency_s) if b else MISSING
+        if ca.mean is None or cb.mean is None or cb.mean <= 0:
+            notes.append(f"Latency ratio {num} / {den}: not measured.")
+            continue
+        ratio = ca.mean / cb.mean
+        records.append(Record(f"{num} / {den}", "latency", "latency_ratio", ratio))
+        notes.append(f"Latency ratio {num} / {den}: {ratio:.2f}×.")
+    rep = paper.TABLE2
+    paper_ratio = rep["z20"].inference_s / rep["social_stgcnn"].inference_s
+    notes.append(
+        f"The seed paper {REPORTED_SUFFIX} gives {rep['z20'].inference_s} s (CVAE z 20) "
+        f"against {rep['social_stgcnn'].inference_s} s (Social-STGCNN) per step on an "
+        f"{paper.TABLE2_MACHINE}: {paper_ratio:.2f}×."
+    )
+    records.append(
+        Record(
+            "paper z20 / social_stgcnn", "latency", "latency_ratio", paper_ratio, source="reported"
+        )
+    )
+    return Table(
+        key=key,
+        title="Timing per model.",
+        header=header,
+        groups=(tuple(out),) if out else (),
+        align=("l", "r", "r", "r", "r"),
+        preamble=(machine_line(machine),),
+        notes=tuple(notes),
+        records=tuple(records),
+    )

@@ -23,5 +23,5 @@ def bivariate_nll(g: BivariateGaussian, target: torch.Tensor, mask: torch.Tensor
     neg_rho = 1 - rho * rho
     density = torch.exp(-z / (2 * neg_rho)) / (2 * math.pi * sx * sy * torch.sqrt(neg_rho))
     nll = -torch.log(density.clamp_min(1e-20))  # (B, T, V)
-    m = mask[:, None, :].to(nll.dtype)
-    return (nll * m).sum((1, 2)) / (m.sum((1, 2)).clamp_min(1))
+    m = mask[:, None, :].to(nll.dtype).expand_as(nll)
+    return (nll * m).sum((1, 2)) / m.sum((1, 2)).clamp_min(1)

@@ -11,6 +11,7 @@ COMMAND_MODULES = (
     "trajbench.bench.eval_cmd",
     "trajbench.bench.data_cmd",
     "trajbench.bench.train_cmd",
+    "trajbench.bench.campaign_cmd",
     "trajbench.bench.compare_cmd",
     "trajbench.bench.paper_cmd",
     "trajbench.bench.check_cmd",

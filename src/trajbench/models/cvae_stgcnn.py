@@ -30,9 +30,11 @@ each choice. In short:
   30.8K.
 * **Loss.** Bivariate NLL (upstream's formula, density clamped at 1e-20; mean over
   (t, real agent) per window, then over windows: ``bivariate_nll_per_window``) on
-  ``nll_frames`` ("all" 20 reconstructed frames by default, as Fig. 1 says; "future"
-  for the 12 predicted, "all_but_first" to drop frame 0 whose displacement is
-  identically 0) plus w_KL(epoch) times the
+  ``nll_frames`` ("future", the 12 predicted frames, by default; "all" scores the 20
+  reconstructed frames as Fig. 1 suggests, "all_but_first" drops frame 0). The past
+  frames are decoder *inputs*, so their NLL is unbounded below (sigma -> 0 on a copy;
+  frame 0 is identically 0) and would swamp the future term; hence the default) plus
+  w_KL(epoch) times the
   analytic KL(q || p) summed over latent units, averaged over real agents per window.
   w_KL(epoch) = ``kl_anneal`` x epoch (2e-5 by default), optionally capped.
 * **Inference.** z ~ prior, one z per mixture component (M = ``num_components`` or
@@ -347,7 +349,7 @@ class LatentSTGCNBase(nn.Module):
         recog_dropout: float = 0.1,
         recog_noise_std: float = 0.05,
         recog_noise_at: Literal["embedding", "mean"] = "embedding",
-        nll_frames: NllFrames = "all",
+        nll_frames: NllFrames = "future",
         kl_anneal: float = 2e-5,
         kl_max: float | None = None,
         decode: Literal["sample", "mean"] = "sample",

@@ -1,0 +1,118 @@
+"""The training campaign: the paper's grid of runs, a few at a time, resumable.
+
+Every run lives in ``<reports>/runs/<model>/<scene>/seed<k>/`` and is a plain
+``trajbench train`` subprocess (one torch thread each, so ``jobs`` runs share the cores
+without oversubscribing them). A finished run is skipped; an interrupted one resumes
+from its ``last/`` state. Runs are ordered seed-major so that a stopped campaign
+still has one seed of every cell.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from trajbench.datasets.scenes import SCENES
+
+FULL = ("social_stgcnn", "cvae_stgcnn.z20", "spp_cvae")
+ETH_ONLY = ("cvae_stgcnn.z10", "cvae_stgcnn.z30")
+
+
+@dataclass(frozen=True)
+class Run:
+    model: str
+    scene: str
+    seed: int
+
+    def dir(self, reports: Path) -> Path:
+        return reports / "runs" / self.model / self.scene / f"seed{self.seed}"
+
+
+def paper_grid(seeds: int = 3) -> list[Run]:
+    runs = []
+    for seed in range(seeds):
+        for scene in SCENES:
+            runs += [Run(m, scene, seed) for m in FULL]
+            if scene == "eth":
+                runs += [Run(m, scene, seed) for m in ETH_ONLY]
+    return runs
+
+
+def running(run: Run, reports: Path) -> bool:
+    """Whether a campaign process is training this run now (its pid file is live)."""
+    pid_file = run.dir(reports) / "campaign.pid"
+    try:
+        pid = int(pid_file.read_text())
+    except (OSError, ValueError):
+        return False
+    return Path(f"/proc/{pid}").exists()
+
+
+def status(run: Run, reports: Path) -> str:
+    """'done', 'running', 'partial' (resumable) or 'new'."""
+    if running(run, reports):
+        return "running"
+    meta = run.dir(reports) / "last" / "meta.json"
+    if not meta.is_file():
+        return "done" if (run.dir(reports) / "best" / "weights.pt").is_file() else "new"
+    with open(meta) as f:
+        m = json.load(f)
+    return "done" if m["epochs_done"] >= m["config"]["epochs"] else "partial"
+
+
+def command(run: Run, reports: Path, data_root: str | None, resume: bool) -> list[str]:
+    cmd = [
+        sys.executable,
+        "-m",
+        "trajbench.bench.cli",
+        "train",
+        "--model",
+        run.model,
+        "--scene",
+        run.scene,
+        "--seed",
+        str(run.seed),
+        "--out",
+        str(run.dir(reports)),
+        "--threads",
+        "1",
+        "--no-progress",
+    ]
+    if data_root:
+        cmd += ["--data-root", data_root]
+    return cmd + (["--resume"] if resume else [])
+
+
+def run_campaign(
+    runs: list[Run], reports: Path, *, jobs: int = 2, data_root: str | None = None
+) -> list[tuple[Run, int]]:
+    todo = [r for r in runs if status(r, reports) not in ("done", "running")]
+    print(f"{len(runs) - len(todo)} of {len(runs)} runs done; {len(todo)} to go", flush=True)
+    active: list[tuple[Run, subprocess.Popen]] = []
+    finished: list[tuple[Run, int]] = []
+    while todo or active:
+        while todo and len(active) < jobs:
+            run = todo.pop(0)
+            out = run.dir(reports)
+            out.mkdir(parents=True, exist_ok=True)
+            resume = status(run, reports) == "partial"
+            log = open(out / "stdout.log", "a")
+            proc = subprocess.Popen(
+                command(run, reports, data_root, resume), stdout=log, stderr=subprocess.STDOUT
+            )
+            (out / "campaign.pid").write_text(str(proc.pid))
+            active.append((run, proc))
+            print(f"start {run.model} {run.scene} seed{run.seed}", flush=True)
+        time.sleep(5)
+        for run, proc in list(active):
+            if proc.poll() is not None:
+                active.remove((run, proc))
+                finished.append((run, proc.returncode))
+                print(
+                    f"end {run.model} {run.scene} seed{run.seed}: rc={proc.returncode}", flush=True
+                )
+    return finished

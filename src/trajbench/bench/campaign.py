@@ -33,12 +33,16 @@ class Run:
 
 
 def paper_grid(seeds: int = 3) -> list[Run]:
+    """Every run of the grid, most needed first: seed by seed, the ETH comparison
+    (Social-STGCNN, CVAE z20, SPP), then Table I's other scenes, then the latent-length
+    study, then the SPP ablation on the remaining scenes."""
+    others = [s for s in SCENES if s != "eth"]
     runs = []
     for seed in range(seeds):
-        for scene in SCENES:
-            runs += [Run(m, scene, seed) for m in FULL]
-            if scene == "eth":
-                runs += [Run(m, scene, seed) for m in ETH_ONLY]
+        runs += [Run(m, "eth", seed) for m in FULL]
+        runs += [Run(m, s, seed) for s in others for m in FULL[:2]]
+        runs += [Run(m, "eth", seed) for m in ETH_ONLY]
+        runs += [Run(FULL[2], s, seed) for s in others]
     return runs
 
 
@@ -90,12 +94,19 @@ def command(run: Run, reports: Path, data_root: str | None, resume: bool) -> lis
 def run_campaign(
     runs: list[Run], reports: Path, *, jobs: int = 2, data_root: str | None = None
 ) -> list[tuple[Run, int]]:
-    todo = [r for r in runs if status(r, reports) not in ("done", "running")]
-    print(f"{len(runs) - len(todo)} of {len(runs)} runs done; {len(todo)} to go", flush=True)
+    states = {r: status(r, reports) for r in runs}
+    todo = [r for r in runs if states[r] in ("new", "partial")]
+    elsewhere = [r for r in runs if states[r] == "running"]
+    done = sum(s == "done" for s in states.values())
+    print(
+        f"{done} of {len(runs)} runs done, {len(elsewhere)} running elsewhere; {len(todo)} to go",
+        flush=True,
+    )
     active: list[tuple[Run, subprocess.Popen]] = []
     finished: list[tuple[Run, int]] = []
     while todo or active:
-        while todo and len(active) < jobs:
+        elsewhere = [r for r in elsewhere if running(r, reports)]
+        while todo and len(active) + len(elsewhere) < jobs:
             run = todo.pop(0)
             out = run.dir(reports)
             out.mkdir(parents=True, exist_ok=True)

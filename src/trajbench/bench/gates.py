@@ -1,0 +1,131 @@
+"""CI regression gates: metrics of committed checkpoints, and machine-independent timing.
+
+The metric gate re-evaluates committed checkpoints on a fixed, seeded subset and compares
+with stored expected values. With a fixed seed the evaluation is deterministic up to
+floating-point summation order, so the tolerance only has to absorb that and BLAS
+differences between machines; a broken checkpoint or a changed protocol moves ADE/FDE
+by far more.
+
+The timing gate checks ratios measured in one run on one machine (CVAE latency over
+Social-STGCNN latency; batched throughput over a per-window loop), never absolute times.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+
+from trajbench.atomic import atomic_write_json
+from trajbench.bench.weights import resolve_weights
+from trajbench.datasets.batch import collate
+from trajbench.datasets.scenes import load_split
+from trajbench.models.registry import create_model
+from trajbench.protocols.evaluate import evaluate_windows
+
+GATE_METRICS = ("ade", "fde")
+
+
+@dataclass
+class MetricCase:
+    model: str
+    weights: str
+    scene: str
+    k: int = 20
+    seed: int = 0
+    expected: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class GateResult:
+    name: str
+    passed: bool
+    measured: float
+    bound: str
+    detail: str = ""
+
+
+def evaluate_case(case: MetricCase, data_root: Path, model=None) -> dict[str, float]:
+    if model is None:
+        path = resolve_weights(case.weights, case.scene, data_root)
+        model = create_model(case.model, weights=path)
+    windows = load_split(data_root, case.scene, "test")
+    ev = evaluate_windows(model, windows, metrics=GATE_METRICS, k=case.k, seed=case.seed)
+    return {m: float(ev.values[m]) for m in GATE_METRICS}
+
+
+def load_cases(path: Path) -> tuple[list[MetricCase], float]:
+    with open(path) as f:
+        spec = json.load(f)
+    return [MetricCase(**c) for c in spec["cases"]], float(spec["tolerance"])
+
+
+def save_cases(path: Path, cases: list[MetricCase], tolerance: float) -> None:
+    atomic_write_json(path, {"tolerance": tolerance, "cases": [asdict(c) for c in cases]})
+
+
+def metric_gate(
+    cases: list[MetricCase], tolerance: float, data_root: Path, models: dict | None = None
+) -> list[GateResult]:
+    """One result per case and metric; ``models`` may supply already-built models."""
+    out = []
+    for case in cases:
+        key = f"{case.model}:{case.scene}"
+        got = evaluate_case(case, data_root, (models or {}).get(key))
+        for m in GATE_METRICS:
+            exp = case.expected[m]
+            diff = abs(got[m] - exp)
+            out.append(
+                GateResult(
+                    name=f"{key} {m}",
+                    passed=diff <= tolerance,
+                    measured=got[m],
+                    bound=f"{exp:.4f} ± {tolerance}",
+                    detail=f"diff {diff:.2e}",
+                )
+            )
+    return out
+
+
+def _latency(model, batch, repeats: int) -> float:
+    gen = torch.Generator().manual_seed(0)
+    with torch.inference_mode():
+        for _ in range(3):
+            model.predict(batch, num_samples=20, generator=gen)
+        times = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            model.predict(batch, num_samples=20, generator=gen)
+            times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def timing_ratios(data_root: Path, repeats: int = 30) -> dict[str, float]:
+    """CVAE/Social-STGCNN latency (one window) and batched/per-window throughput."""
+    windows = load_split(data_root, "zara1", "test")
+    one = collate(windows[:1], graph_frames=8)
+    stgcnn = create_model("social_stgcnn")
+    cvae = create_model("cvae_stgcnn.z20")
+    ratio = _latency(cvae, one, repeats) / _latency(stgcnn, one, repeats)
+    subset = windows[:200]
+    t = time.perf_counter()
+    evaluate_windows(stgcnn, subset, metrics=GATE_METRICS, batch_size=1)
+    loop = time.perf_counter() - t
+    t = time.perf_counter()
+    evaluate_windows(stgcnn, subset, metrics=GATE_METRICS, batch_size=256)
+    batched = time.perf_counter() - t
+    return {"cvae_over_stgcnn_latency": ratio, "batched_speedup": loop / batched}
+
+
+def timing_gate(ratios: dict[str, float], bounds: dict[str, dict[str, float]]) -> list[GateResult]:
+    out = []
+    for name, b in bounds.items():
+        v = ratios[name]
+        ok = b.get("min", float("-inf")) <= v <= b.get("max", float("inf"))
+        rng = f"[{b.get('min', '-inf')}, {b.get('max', 'inf')}]"
+        out.append(GateResult(name=name, passed=ok, measured=v, bound=rng))
+    return out

@@ -1,0 +1,259 @@
+"""One Social-STGCNN training epoch on the ETH training split: batched vs one window per forward.
+
+All loops run in one process, on the same machine, over the same shuffled window order,
+with SGD steps of 128 windows:
+
+- ``batched``: ``Trainer.train_epoch``, the trainer's loop (graphs built once per run,
+  each step packed into a few padded forward passes by agent count);
+- ``per_window``: the same model, one window per forward, the 128 losses summed and
+  divided by 128 before one backward (upstream's ``train.py``), graphs prebuilt;
+- ``per_window_upstream_module``: the same loop with upstream's own module layout
+  (``tests/upstream_reference.py``: plain ``nn.BatchNorm2d``, no masks), graphs prebuilt;
+- ``per_window_building_graphs``: ``per_window`` building each window's graph in the loop
+  (``collate`` of one window), i.e. without any caching.
+
+One-off costs are reported beside: building every graph of the split batched
+(``WindowStore``) and upstream-style (Python loops + networkx, timed on a sample of
+windows and scaled to the split).
+
+``python benchmarks/bench_train.py [--threads 2] [--json FILE]`` prints the numbers;
+``measure_train_epoch()`` returns them for the timing report; under pytest-benchmark
+(``tox -e bench``) each loop is a benchmark.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from trajbench.bench.config import TrainConfig
+from trajbench.bench.provenance import machine
+from trajbench.bench.train import TrainData, Trainer, WindowStore, load_data
+from trajbench.datasets.batch import TrajBatch, collate
+from trajbench.datasets.window import Window
+from trajbench.models.base import BivariateGaussian
+from trajbench.models.losses import bivariate_nll
+
+TESTS_DIR = Path(__file__).resolve().parents[1] / "tests"
+BATCH = 128
+
+
+def _default_root() -> Path:
+    return Path(os.environ.get("TRAJBENCH_DATA", Path(__file__).parents[2] / "shared/data"))
+
+
+def _trainer(data: TrainData, packing: str = "bucket") -> Trainer:
+    cfg = TrainConfig(model="social_stgcnn", scene="eth", packing=packing)
+    return Trainer(cfg, data, progress=False)
+
+
+def _per_window_epoch(
+    model: torch.nn.Module,
+    batch_of: Callable[[int], TrajBatch],
+    loss_of: Callable[[torch.nn.Module, TrajBatch], torch.Tensor],
+    order: list[int],
+) -> None:
+    """Upstream's loop: one window per forward, sum over 128, one backward and step."""
+    model.train()
+    opt = torch.optim.SGD(model.parameters(), lr=0.01)
+    for start in range(0, len(order), BATCH):
+        step = order[start : start + BATCH]
+        opt.zero_grad()
+        total = sum(loss_of(model, batch_of(i)) for i in step)
+        (total / len(step)).backward()
+        opt.step()
+
+
+def _ours_loss(model: torch.nn.Module, batch: TrajBatch) -> torch.Tensor:
+    return model.training_loss(batch, epoch=0, generator=torch.Generator())[0]
+
+
+def _upstream_loss(model: torch.nn.Module, batch: TrajBatch) -> torch.Tensor:
+    v = batch.obs_rel.permute(0, 3, 1, 2)  # (1, 2, 8, V)
+    raw = model(v, batch.obs_laplacian[0]).permute(0, 2, 3, 1)  # (1, 12, V, 5)
+    g = BivariateGaussian.from_raw(raw.unsqueeze(0))
+    return bivariate_nll(g, batch.fut_rel, batch.mask).mean()
+
+
+def _upstream_graph_seconds(windows: list[Window], sample: int) -> float | None:
+    """Seconds upstream's graph code (loops + networkx) needs per window, on a sample."""
+    sys.path.insert(0, str(TESTS_DIR))
+    try:
+        from upstream_reference import ref_graph
+    except ImportError:
+        return None
+    finally:
+        sys.path.remove(str(TESTS_DIR))
+    idx = torch.randperm(len(windows), generator=torch.Generator().manual_seed(0))[:sample]
+    t = time.perf_counter()
+    for i in idx.tolist():
+        ref_graph(windows[i].rel.numpy())  # upstream builds graphs over all 20 frames
+    return (time.perf_counter() - t) / len(idx)
+
+
+def _timed(fn: Callable[[], Any], repeats: int) -> list[float]:
+    out = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t)
+    return out
+
+
+def _summary(times: list[float]) -> dict[str, Any]:
+    return {"median_s": statistics.median(times), "min_s": min(times), "runs_s": times}
+
+
+def measure_train_epoch(
+    data_root: str | Path | None = None,
+    *,
+    threads: int = 2,
+    batched_epochs: int = 5,
+    per_window_epochs: int = 1,
+    graph_sample: int = 100,
+) -> dict[str, Any]:
+    """Time the loops above on the ETH training split; returns seconds and provenance."""
+    root = Path(data_root) if data_root is not None else _default_root()
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        data = load_data(TrainConfig(scene="eth", data_root=str(root)))
+        windows = data.train
+        load_before = os.getloadavg()
+        t = time.perf_counter()
+        WindowStore(windows)
+        store_s = time.perf_counter() - t
+
+        trainer = _trainer(data)
+        trainer.train_epoch(0)  # warm-up
+        batched = _timed(lambda: trainer.train_epoch(1), batched_epochs)
+
+        order = torch.randperm(len(windows), generator=torch.Generator().manual_seed(0)).tolist()
+        singles = [collate([w]) for w in windows]  # prebuilt graphs, as upstream's dataset
+        torch.manual_seed(0)
+        ours = _trainer(data).model
+        per_window = _timed(
+            lambda: _per_window_epoch(ours, singles.__getitem__, _ours_loss, order),
+            per_window_epochs,
+        )
+        results: dict[str, Any] = {
+            "batched": _summary(batched),
+            "per_window": _summary(per_window),
+        }
+        sys.path.insert(0, str(TESTS_DIR))
+        try:
+            from upstream_reference import RefSocialSTGCNN
+
+            torch.manual_seed(0)
+            up = RefSocialSTGCNN()
+            results["per_window_upstream_module"] = _summary(
+                _timed(
+                    lambda: _per_window_epoch(up, singles.__getitem__, _upstream_loss, order),
+                    per_window_epochs,
+                )
+            )
+        except ImportError:
+            pass
+        finally:
+            sys.path.remove(str(TESTS_DIR))
+        results["per_window_building_graphs"] = _summary(
+            _timed(
+                lambda: _per_window_epoch(ours, lambda i: collate([windows[i]]), _ours_loss, order),
+                per_window_epochs,
+            )
+        )
+        per_graph = _upstream_graph_seconds(windows, graph_sample)
+        base = results["batched"]["median_s"]
+        return {
+            "benchmark": "social_stgcnn training epoch, ETH train split",
+            "windows": len(windows),
+            "agents": int(sum(w.num_agents for w in windows)),
+            "steps": -(-len(windows) // BATCH),
+            "threads": threads,
+            "loops": results,
+            "speedup_vs_batched": {
+                k: v["median_s"] / base for k, v in results.items() if k != "batched"
+            },
+            "one_off": {
+                "graphs_batched_s": store_s,
+                "graphs_upstream_style_s": None if per_graph is None else per_graph * len(windows),
+                "graphs_upstream_style_sample": graph_sample,
+            },
+            "loadavg_before": load_before,
+            "loadavg_after": os.getloadavg(),
+            "machine": machine(),
+            "torch": torch.__version__,
+            "python": platform.python_version(),
+        }
+    finally:
+        torch.set_num_threads(previous)
+
+
+# ---------------------------------------------------------------- pytest-benchmark
+
+
+def _bench_data(data_root: Path) -> TrainData:
+    return load_data(TrainConfig(scene="eth", data_root=str(data_root)))
+
+
+def test_train_epoch_batched(benchmark, data_root):
+    trainer = _trainer(_bench_data(data_root))
+    epoch = iter(range(10**6))
+    benchmark.pedantic(lambda: trainer.train_epoch(next(epoch)), rounds=5, warmup_rounds=1)
+
+
+def test_train_epoch_per_window(benchmark, data_root):
+    data = _bench_data(data_root)
+    singles = [collate([w]) for w in data.train]
+    order = torch.randperm(len(singles), generator=torch.Generator().manual_seed(0)).tolist()
+    model = _trainer(data).model
+    benchmark.pedantic(
+        lambda: _per_window_epoch(model, singles.__getitem__, _ours_loss, order),
+        rounds=1,
+        warmup_rounds=0,
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data-root", default=None)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--batched-epochs", type=int, default=5)
+    p.add_argument("--per-window-epochs", type=int, default=1)
+    p.add_argument("--json", type=Path, default=None, help="also write the numbers here")
+    args = p.parse_args(argv)
+    out = measure_train_epoch(
+        args.data_root,
+        threads=args.threads,
+        batched_epochs=args.batched_epochs,
+        per_window_epochs=args.per_window_epochs,
+    )
+    print(f"{out['benchmark']}: {out['windows']} windows, {out['steps']} steps, "
+          f"{out['threads']} threads, load {out['loadavg_before'][0]:.1f}")  # fmt: skip
+    for name, r in out["loops"].items():
+        ratio = out["speedup_vs_batched"].get(name)
+        extra = f"  ({ratio:.1f}x the batched epoch)" if ratio else ""
+        print(f"  {name:28s} median {r['median_s']:8.3f} s  min {r['min_s']:8.3f} s{extra}")
+    oo = out["one_off"]
+    print(f"  graphs, batched build        {oo['graphs_batched_s']:8.3f} s")
+    if oo["graphs_upstream_style_s"] is not None:
+        print(f"  graphs, upstream-style build {oo['graphs_upstream_style_s']:8.3f} s "
+              f"(scaled from {oo['graphs_upstream_style_sample']} windows)")  # fmt: skip
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(out, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,85 @@
+"""``trajbench train``: train a registered predictor on one ETH/UCY scene.
+
+Settings come from the defaults (the paper's), then ``--config FILE``, then the flags
+and ``--set KEY=VALUE``. ``--resume`` continues the run in ``--out`` from its own
+``config.toml`` when no ``--config`` is given, so ``trajbench train --resume --out DIR``
+is enough after an interruption (``--epochs`` may be raised to extend it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from trajbench.bench.config import TrainConfig, parse_assignment
+from trajbench.models.checkpoint import load_meta
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "train",
+        help="train a predictor on one scene (paper config by default)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--model", help="registered model name (e.g. social_stgcnn)")
+    p.add_argument("--scene", help="ETH/UCY scene left out: its train/val splits are used")
+    p.add_argument("--config", type=Path, help="TOML file with TrainConfig keys")
+    p.add_argument("--epochs", type=int)
+    p.add_argument("--seed", type=int)
+    p.add_argument("--out", help="run directory (default runs/<model>-<scene>-seed<seed>)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--data-root", help="folder holding eth_ucy/ (default $TRAJBENCH_DATA)")
+    p.add_argument("--threads", type=int, help="torch CPU threads")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="any config key, TOML value (e.g. lr=0.02, model_kwargs={z_len=10})",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def resolve_config(args: argparse.Namespace) -> TrainConfig:
+    """Defaults < --config (or the resumed run's config.toml) < flags < --set."""
+    base = TrainConfig()
+    if args.config is not None:
+        base = TrainConfig.from_toml(args.config)
+    elif args.resume and args.out and (Path(args.out) / "config.toml").is_file():
+        base = TrainConfig.from_toml(Path(args.out) / "config.toml")
+    flags = {
+        "model": args.model,
+        "scene": args.scene,
+        "epochs": args.epochs,
+        "seed": args.seed,
+        "out_dir": args.out,
+        "data_root": args.data_root,
+        "num_threads": args.threads,
+    }
+    config = base.with_overrides(flags, source="command line")
+    sets = dict(parse_assignment(a) for a in args.set)
+    return config.with_overrides(sets, source="--set") if sets else config
+
+
+def run(args: argparse.Namespace) -> int:
+    from trajbench.bench.train import train
+
+    config = resolve_config(args)
+    try:
+        run_dir = train(config, resume=args.resume, progress=not args.no_progress)
+    except FileExistsError as e:
+        print(f"trajbench train: error: {e}", file=sys.stderr)
+        return 2
+    meta = load_meta(run_dir / "best")
+    print(f"run: {run_dir}")
+    if meta:
+        print(
+            f"best: epoch {meta['epoch']}, val {meta['select_on']} {meta['best_value']} "
+            f"-> {run_dir / 'best'}"
+        )
+    else:
+        print("no epoch gave a finite validation loss; no best checkpoint", file=sys.stderr)
+    return 0

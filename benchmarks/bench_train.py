@@ -16,7 +16,11 @@ One-off costs are reported beside: building every graph of the split batched
 (``WindowStore``) and upstream-style (Python loops + networkx, timed on a sample of
 windows and scaled to the split).
 
-``python benchmarks/bench_train.py [--threads 2] [--json FILE]`` prints the numbers;
+Threads default to 1: on the shared 2-core development machine two intra-op threads
+made every loop slower (OpenMP threads spin-wait while other processes hold the cores);
+``--threads 2`` measures that case. Wall and process CPU time are both reported.
+
+``python benchmarks/bench_train.py [--threads N] [--json FILE]`` prints the numbers;
 ``measure_train_epoch()`` returns them for the timing report; under pytest-benchmark
 (``tox -e bench``) each loop is a benchmark.
 """
@@ -34,6 +38,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import pytest
 import torch
 
 from trajbench.bench.config import TrainConfig
@@ -101,23 +106,26 @@ def _upstream_graph_seconds(windows: list[Window], sample: int) -> float | None:
     return (time.perf_counter() - t) / len(idx)
 
 
-def _timed(fn: Callable[[], Any], repeats: int) -> list[float]:
-    out = []
+def _timed(fn: Callable[[], Any], repeats: int) -> dict[str, Any]:
+    """Wall and process CPU seconds per run: on a shared machine CPU time is the steadier."""
+    wall, cpu = [], []
     for _ in range(repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         fn()
-        out.append(time.perf_counter() - t)
-    return out
-
-
-def _summary(times: list[float]) -> dict[str, Any]:
-    return {"median_s": statistics.median(times), "min_s": min(times), "runs_s": times}
+        wall.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
+    return {
+        "median_s": statistics.median(wall),
+        "min_s": min(wall),
+        "cpu_median_s": statistics.median(cpu),
+        "runs_s": wall,
+    }
 
 
 def measure_train_epoch(
     data_root: str | Path | None = None,
     *,
-    threads: int = 2,
+    threads: int = 1,
     batched_epochs: int = 5,
     per_window_epochs: int = 1,
     graph_sample: int = 100,
@@ -147,8 +155,8 @@ def measure_train_epoch(
             per_window_epochs,
         )
         results: dict[str, Any] = {
-            "batched": _summary(batched),
-            "per_window": _summary(per_window),
+            "batched": batched,
+            "per_window": per_window,
         }
         sys.path.insert(0, str(TESTS_DIR))
         try:
@@ -156,24 +164,20 @@ def measure_train_epoch(
 
             torch.manual_seed(0)
             up = RefSocialSTGCNN()
-            results["per_window_upstream_module"] = _summary(
-                _timed(
-                    lambda: _per_window_epoch(up, singles.__getitem__, _upstream_loss, order),
-                    per_window_epochs,
-                )
+            results["per_window_upstream_module"] = _timed(
+                lambda: _per_window_epoch(up, singles.__getitem__, _upstream_loss, order),
+                per_window_epochs,
             )
         except ImportError:
             pass
         finally:
             sys.path.remove(str(TESTS_DIR))
-        results["per_window_building_graphs"] = _summary(
-            _timed(
-                lambda: _per_window_epoch(ours, lambda i: collate([windows[i]]), _ours_loss, order),
-                per_window_epochs,
-            )
+        results["per_window_building_graphs"] = _timed(
+            lambda: _per_window_epoch(ours, lambda i: collate([windows[i]]), _ours_loss, order),
+            per_window_epochs,
         )
         per_graph = _upstream_graph_seconds(windows, graph_sample)
-        base = results["batched"]["median_s"]
+        base, cpu_base = results["batched"]["median_s"], results["batched"]["cpu_median_s"]
         return {
             "benchmark": "social_stgcnn training epoch, ETH train split",
             "windows": len(windows),
@@ -183,6 +187,9 @@ def measure_train_epoch(
             "loops": results,
             "speedup_vs_batched": {
                 k: v["median_s"] / base for k, v in results.items() if k != "batched"
+            },
+            "cpu_speedup_vs_batched": {
+                k: v["cpu_median_s"] / cpu_base for k, v in results.items() if k != "batched"
             },
             "one_off": {
                 "graphs_batched_s": store_s,
@@ -200,6 +207,15 @@ def measure_train_epoch(
 
 
 # ---------------------------------------------------------------- pytest-benchmark
+
+
+@pytest.fixture(autouse=True)
+def _threads():
+    """The script's default thread count (see the module docstring), restored after."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(int(os.environ.get("TRAJBENCH_BENCH_THREADS", "1")))
+    yield
+    torch.set_num_threads(previous)
 
 
 def _bench_data(data_root: Path) -> TrainData:
@@ -227,7 +243,7 @@ def test_train_epoch_per_window(benchmark, data_root):
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data-root", default=None)
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=int, default=1, help="torch threads (see module doc)")
     p.add_argument("--batched-epochs", type=int, default=5)
     p.add_argument("--per-window-epochs", type=int, default=1)
     p.add_argument("--json", type=Path, default=None, help="also write the numbers here")
@@ -243,7 +259,10 @@ def main(argv: list[str] | None = None) -> int:
     for name, r in out["loops"].items():
         ratio = out["speedup_vs_batched"].get(name)
         extra = f"  ({ratio:.1f}x the batched epoch)" if ratio else ""
-        print(f"  {name:28s} median {r['median_s']:8.3f} s  min {r['min_s']:8.3f} s{extra}")
+        print(
+            f"  {name:28s} median {r['median_s']:8.3f} s  min {r['min_s']:8.3f} s  "
+            f"cpu {r['cpu_median_s']:8.3f} s{extra}"
+        )
     oo = out["one_off"]
     print(f"  graphs, batched build        {oo['graphs_batched_s']:8.3f} s")
     if oo["graphs_upstream_style_s"] is not None:

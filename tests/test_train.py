@@ -359,7 +359,8 @@ def _frame(line: str) -> float:
     return float(line.split("\t")[0])
 
 
-def test_cli_trains_from_a_data_root_without_reading_test(tmp_path: Path, capsys):
+def test_cli_trains_from_a_data_root_without_reading_test(tmp_path: Path, capsys, monkeypatch):
+    monkeypatch.setenv("TRAJBENCH_CACHE", str(tmp_path / "cache"))
     root = tmp_path / "data"
     _write_scene(root, "train", 0)
     _write_scene(root, "val", 1)

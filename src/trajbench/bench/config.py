@@ -36,7 +36,8 @@ class TrainConfig:
 
     ``packing`` only decides how the windows of an optimiser step are grouped into
     forward passes ("bucket": by agent count, "pad": one padded forward per step,
-    "window": one window per forward, as upstream); it does not change the result.
+    "window": one window per forward, as upstream); it changes results by float
+    rounding only (about 1e-7 on the weights after an epoch).
     ``kl_weight_per_epoch`` is w_KL / epoch for models with a KL term (w_KL = 0 at
     epoch 0, passed to a model as its ``kl_anneal``). ``strict`` refuses windows that
     span a gap in frame numbers (upstream spans them). ``select_on`` is the validation

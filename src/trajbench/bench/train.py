@@ -47,7 +47,7 @@ from trajbench.datasets.batch import TrajBatch, collate
 from trajbench.datasets.window import Window
 from trajbench.models.checkpoint import save_checkpoint
 from trajbench.models.layers import WindowBatchNorm2d
-from trajbench.models.registry import create_model
+from trajbench.models.registry import create_model, list_models
 
 log = logging.getLogger("trajbench.train")
 
@@ -523,6 +523,8 @@ def train(
     loading the scene from ``config.data_root``. The caller's torch RNG state, thread
     count and determinism setting are restored afterwards.
     """
+    if config.model not in list_models():
+        create_model(config.model)  # raises, naming the registered models
     run_dir = config.run_dir
     state_path = run_dir / "last" / STATE_FILE
     if state_path.is_file() and not resume:

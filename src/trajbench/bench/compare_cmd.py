@@ -1,0 +1,128 @@
+"""``trajbench compare A B``: two models on the same windows, with paired bootstrap CIs.
+
+Both models are evaluated on the very same windows of each scene (loaded once) with the
+same sampling seed; for every metric the difference A - B gets a percentile-bootstrap
+CI that resamples windows (``trajbench.protocols.stats.paired_bootstrap``). A CI that
+excludes 0 is marked ``*``; "better" reads the metric's direction.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from tabulate import tabulate
+from tqdm import tqdm
+
+from trajbench.atomic import atomic_write_json
+from trajbench.bench.run_eval import EvalSpec, parse_scenes, run_eval
+from trajbench.datasets.scenes import load_split, resolve_data_root
+from trajbench.protocols.metric_registry import get_metric, resolve_metrics
+from trajbench.protocols.stats import paired_bootstrap
+
+
+def register(sub) -> None:
+    p = sub.add_parser("compare", help="paired bootstrap CIs of model A minus model B")
+    p.add_argument("model_a", help="registered model name (A)")
+    p.add_argument("model_b", help="registered model name (B)")
+    p.add_argument("--weights-a", default=None, help="A's checkpoint file/dir, or 'official'")
+    p.add_argument("--weights-b", default=None, help="B's checkpoint file/dir, or 'official'")
+    p.add_argument("--scenes", default="all", help="'all' or comma-separated scene names")
+    p.add_argument("--k", type=int, default=20, help="samples per agent")
+    p.add_argument("--seed", type=int, default=0, help="sampling seed (same for both)")
+    p.add_argument("--metrics", default="core", help="'core', 'all', or comma-separated names")
+    p.add_argument("--bootstrap", type=int, default=2000, help="bootstrap resamples")
+    p.add_argument("--level", type=float, default=0.95, help="confidence level")
+    p.add_argument("--data-root", default=None, help="data folder (default $TRAJBENCH_DATA)")
+    p.add_argument("--batch-size", type=int, default=512)
+    p.add_argument("--strict", action="store_true", help="windows may not span frame gaps")
+    p.add_argument("--output", default=None, help="write the comparison as JSON here")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=run)
+
+
+def compare_rows(stats_a: dict, stats_b: dict, scene: str, args) -> list[dict]:
+    """One record per metric of a scene: values, difference and its CI."""
+    rows = []
+    for name, sa in stats_a.items():
+        metric, sb = get_metric(name), stats_b[name]
+        row = {"scene": scene, "metric": name, "a": None, "b": None}
+        if sa is not None:
+            row["a"] = metric.aggregate(sa.rows)
+        if sb is not None:
+            row["b"] = metric.aggregate(sb.rows)
+        if sa is not None and sb is not None:
+            diff, lo, hi = paired_bootstrap(
+                sa, sb, metric.aggregate, n=args.bootstrap, seed=args.seed, level=args.level
+            )
+            significant = not (lo <= 0.0 <= hi)
+            better = (diff > 0) == metric.higher_is_better
+            row.update(diff=diff, lo=lo, hi=hi, significant=significant)
+            row["better"] = ("A" if better else "B") if significant else "-"
+        rows.append(row)
+    return rows
+
+
+def _finite(row: dict) -> dict:
+    """NaN (a metric with no rows on a scene) as None, so the JSON stays standard."""
+    return {k: (None if isinstance(v, float) and v != v else v) for k, v in row.items()}
+
+
+def _fmt(x: float | None) -> str:
+    return "n/a" if x is None else f"{x:.4f}"
+
+
+def run(args: argparse.Namespace) -> int:
+    data_root = resolve_data_root(args.data_root)
+    scenes = parse_scenes(args.scenes)
+    metrics = resolve_metrics(args.metrics)
+    windows = {s: load_split(data_root, s, "test", strict=args.strict) for s in scenes}
+    total = 2 * sum(len(w) for w in windows.values())
+    stats: dict[str, dict] = {"a": {}, "b": {}}
+    with tqdm(total=total, unit="win", disable=args.no_progress, file=sys.stderr) as bar:
+        for side, model, weights in (
+            ("a", args.model_a, args.weights_a),
+            ("b", args.model_b, args.weights_b),
+        ):
+            spec = EvalSpec(
+                model=model,
+                weights=weights,
+                scenes=scenes,
+                k=args.k,
+                seeds=[args.seed],
+                metrics=metrics,
+                batch_size=args.batch_size,
+                strict=args.strict,
+            )
+            run_eval(
+                spec,
+                data_root,
+                windows_by_scene=windows,
+                progress=bar.update,
+                keep_stats=stats[side],
+            )
+    rows = []
+    for scene in scenes:
+        key = (scene, args.seed)
+        rows += compare_rows(stats["a"][key], stats["b"][key], scene, args)
+    pct = f"{100 * args.level:g}%"
+    print(f"A = {args.model_a}, B = {args.model_b}, K={args.k}, seed {args.seed}, {pct} CI")
+    table = [
+        [
+            r["scene"],
+            r["metric"],
+            _fmt(r["a"]),
+            _fmt(r["b"]),
+            _fmt(r.get("diff")),
+            f"[{r['lo']:.4f}, {r['hi']:.4f}]" if "lo" in r else "n/a",
+            ("*" if r.get("significant") else "") + r.get("better", ""),
+        ]
+        for r in rows
+    ]
+    headers = ["scene", "metric", "A", "B", "A - B", f"{pct} CI", "better"]
+    print(tabulate(table, headers=headers, tablefmt="github"))
+    if args.output:
+        config = {k: v for k, v in vars(args).items() if k != "func"}
+        atomic_write_json(args.output, {"config": config, "rows": [_finite(r) for r in rows]})
+        print(f"wrote {args.output}")
+    return 0

@@ -1,0 +1,174 @@
+"""Calibration by coverage: is the truth inside the model's p-probability region as often
+as p says?
+
+For every scored (agent, step) the metric stores the *HDR level* u of the true position:
+the probability mass of the model's distribution that is denser than the truth. The truth
+lies in the p-highest-density region exactly when u <= p, so one number per point gives
+the coverage at every level, and the reliability diagram at any resolution.
+
+- Single Gaussian (Social-STGCNN): over the *position* (N(last_obs + cumsum(mu),
+  cumsum(Sigma)), see ``nll``) the HDR is the Mahalanobis ellipse and u = 1 - exp(-d^2/2),
+  d the truth's Mahalanobis distance (the chi-square(2) CDF). Exact.
+- Mixture (CVAE): the HDR of the mixture, by Monte Carlo: ``hdr_samples`` (default 200)
+  draws from the position mixture, u = fraction of draws denser than the truth.
+- Sample-only models: a Gaussian KDE (as in ``kde``) of ``coverage_kde_samples``
+  (default 100) fresh model samples defines the density; u = fraction of
+  ``coverage_eval_samples`` (default 100) further, independent model samples that are
+  denser than the truth under that KDE. Held-out samples avoid the self-density bias of
+  scoring the KDE's own centres, and measure mass under the model itself.
+
+ECE = mean over p in {0.1, ..., 0.9, 0.95} of |coverage(p) - p|.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from trajbench.protocols.draws import (
+    SALT_HDR,
+    derived_generator,
+    draw_chunks,
+    inv_logdet_2x2,
+    option,
+    position_gaussian,
+    quad_form,
+    sample_major,
+    scored_agents,
+)
+from trajbench.protocols.kde import DEFAULT_MIN_VAR, kde_logpdf
+from trajbench.protocols.metric_registry import (
+    Metric,
+    MetricContext,
+    MetricStats,
+    register_metric,
+)
+
+LEVELS: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95)
+_ELEMENTS_PER_PASS = 1 << 20
+DEFAULT_HDR_SAMPLES = 200
+
+
+def coverage(rows: torch.Tensor, p: float) -> float:
+    """Fraction of (agent, step) points whose HDR level u is within p."""
+    return float((rows <= p).double().mean()) if rows.numel() else float("nan")
+
+
+def calibration_curve(rows: torch.Tensor, levels: tuple[float, ...] = LEVELS) -> dict[float, float]:
+    """Coverage at each level, from the rows of the ``ece`` metric (reliability diagram)."""
+    return {p: coverage(rows, p) for p in levels}
+
+
+def expected_calibration_error(rows: torch.Tensor) -> float:
+    """Mean over LEVELS of |coverage(p) - p|."""
+    if not rows.numel():
+        return float("nan")
+    return sum(abs(coverage(rows, p) - p) for p in LEVELS) / len(LEVELS)
+
+
+def mixture_hdr_level(
+    mean: torch.Tensor, cov: torch.Tensor, truth: torch.Tensor, draws: int, gen: torch.Generator
+) -> torch.Tensor:
+    """u (G,) of truth (2, G) under equal-weight mixtures: means (M, 2, G), covariances
+    (M, 4, G) as (xx, xy, yx, yy). Monte Carlo: ``draws`` points from the mixture, draw h
+    from component h mod M (stratified, as ``sample_displacements``); u = fraction of
+    draws denser than the truth. Computed relative to the truth, in float32.
+    """
+    m, _, g = mean.shape
+    comp = torch.arange(draws, device=mean.device) % m
+    out = torch.empty(g, dtype=torch.float64, device=mean.device)
+    step = max(1, _ELEMENTS_PER_PASS // (draws * m))
+    for s in range(0, g, step):
+        e = slice(s, s + step)
+        mu0 = (mean[:, 0, e] - truth[0, e]).float()  # (M, g), relative to the truth
+        mu1 = (mean[:, 1, e] - truth[1, e]).float()
+        sxx, sxy, syy = cov[:, 0, e], cov[:, 1, e], cov[:, 3, e]
+        l00 = torch.sqrt(sxx)
+        l10 = sxy / l00
+        l11 = torch.sqrt(syy - l10 * l10)
+        c00, c10, c11 = (v.float()[comp] for v in (l00, l10, l11))  # (H, g)
+        eps = torch.randn((2, draws, mu0.shape[1]), generator=gen, device=mean.device)
+        x0 = torch.addcmul(mu0[comp], c00, eps[0])  # (H, g)
+        x1 = torch.addcmul(torch.addcmul(mu1[comp], c10, eps[0]), c11, eps[1])
+        # points: the truth (0, 0) then the draws; log density under every component
+        p0 = torch.cat([torch.zeros_like(x0[:1]), x0])[None] - mu0[:, None]  # (M, 1 + H, g)
+        p1 = torch.cat([torch.zeros_like(x1[:1]), x1])[None] - mu1[:, None]
+        det = sxx * syy - sxy * sxy
+        a, b, c = ((v / det).float()[:, None] for v in (syy, -2 * sxy, sxx))
+        q = torch.addcmul(torch.addcmul(a * p0 * p0, b * p0, p1), c * p1, p1)
+        logp = q.mul_(-0.5).sub_(0.5 * torch.log(det).float()[:, None])
+        dens = _logsumexp0(logp)  # (1 + H, g); constants common to all points dropped
+        out[e] = (dens[1:] > dens[:1]).double().mean(0)
+    return out
+
+
+def _logsumexp0(x: torch.Tensor) -> torch.Tensor:
+    """logsumexp over the leading dim, in place."""
+    m = x.amax(0)
+    return x.sub_(m).exp_().sum(0).log_().add_(m)
+
+
+def _gaussian_levels(ctx: MetricContext) -> tuple[torch.Tensor, torch.Tensor]:
+    batch, g = ctx.batch, ctx.prediction.gaussian
+    mean, cov = position_gaussian(g, batch.last_obs)  # (M, B, T, V, 2[, 2])
+    b_idx, v_idx = scored_agents(batch)
+    a, t = b_idx.numel(), batch.pred_len
+    if mean.shape[0] == 1:
+        truth = batch.fut.double()[b_idx, :, v_idx]  # (A, T, 2)
+        inv, _ = inv_logdet_2x2(cov[0, b_idx, :, v_idx])
+        d2 = quad_form(inv, truth - mean[0, b_idx, :, v_idx])
+        return -torch.expm1(-0.5 * d2), b_idx
+    mu = sample_major(mean, b_idx, v_idx)  # (M, 2, A * T)
+    c = sample_major(cov.flatten(-2), b_idx, v_idx)  # (M, 4, A * T)
+    truth = sample_major(batch.fut.double()[None], b_idx, v_idx)[0]  # (2, A * T)
+    gen = derived_generator(ctx, slice(None), SALT_HDR, device=mean.device)
+    n = option(ctx, "hdr_samples", DEFAULT_HDR_SAMPLES)
+    return mixture_hdr_level(mu, c, truth, n, gen).reshape(a, t), b_idx
+
+
+def _sample_levels(ctx: MetricContext) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+    n_kde = option(ctx, "coverage_kde_samples", 100)
+    n_eval = option(ctx, "coverage_eval_samples", 100)
+    min_var = option(ctx, "kde_min_var", DEFAULT_MIN_VAR)
+    levels, wins = [], []
+    for sl, samples, sub in draw_chunks(ctx, n_kde + n_eval):
+        b_idx, v_idx = scored_agents(sub)
+        pts = sample_major(samples, b_idx, v_idx)  # (n, 2, A * T)
+        a, t, n = b_idx.numel(), sub.pred_len, pts.shape[0]
+        if n < n_kde + 1:
+            raise ValueError(f"ece needs {n_kde + n_eval} samples, the model returned {n}")
+        truth = sample_major(sub.fut[None].to(pts.dtype), b_idx, v_idx)  # (1, 2, A * T)
+        query = torch.cat([truth, pts[n_kde:]], 0)
+        logp, _ = kde_logpdf(pts[:n_kde], query, min_var=min_var)  # (1 + n_eval, A * T)
+        u = (logp[1:] > logp[:1]).double().mean(0)
+        levels.append(u.reshape(a, t).cpu())
+        wins.append(ctx.window_index[sl][b_idx.cpu()])
+    return levels, wins
+
+
+def compute_hdr_levels(ctx: MetricContext) -> MetricStats:
+    """Per scored agent: the HDR level u of the truth at each step (T columns)."""
+    if ctx.prediction.gaussian is not None:
+        u, b_idx = _gaussian_levels(ctx)
+        return MetricStats(u.cpu(), ctx.window_index[b_idx.cpu()])
+    levels, wins = _sample_levels(ctx)
+    return MetricStats(torch.cat(levels), torch.cat(wins))
+
+
+register_metric(
+    Metric(
+        name="ece",
+        description=(
+            "expected calibration error: mean over p in 0.1..0.9, 0.95 of |coverage(p) - p|, "
+            "coverage(p) the fraction of true positions inside the model's p-probability "
+            "region of the position (Mahalanobis ellipse of the Gaussian; mixture HDR by "
+            "Monte Carlo; KDE HDR for sample-only models); per-level coverage from the rows "
+            "via calibration_curve"
+        ),
+        higher_is_better=False,
+        compute=compute_hdr_levels,
+        aggregate=expected_calibration_error,
+        unit="",
+        group="probabilistic",
+        aggregation="over all (scored agent, step) points, then mean over levels",
+    )
+)

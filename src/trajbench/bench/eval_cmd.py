@@ -8,6 +8,7 @@ import sys
 from tabulate import tabulate
 from tqdm import tqdm
 
+from trajbench.bench.config import parse_assignment
 from trajbench.bench.run_eval import EvalSpec, average_row, parse_scenes, run_eval
 from trajbench.datasets.scenes import load_split, resolve_data_root
 from trajbench.protocols.metric_registry import resolve_metrics
@@ -25,6 +26,13 @@ def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data-root", default=None, help="data folder (default $TRAJBENCH_DATA)")
     p.add_argument("--batch-size", type=int, default=512)
     p.add_argument("--strict", action="store_true", help="windows may not span frame gaps")
+    p.add_argument(
+        "--metric-option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="metric option, TOML value (e.g. kde_samples=500); repeatable",
+    )
 
 
 def register(sub) -> None:
@@ -47,6 +55,7 @@ def spec_from_args(args) -> EvalSpec:
         metrics=resolve_metrics(args.metrics),
         batch_size=args.batch_size,
         strict=args.strict,
+        options=dict(parse_assignment(a) for a in args.metric_option),
     )
 
 

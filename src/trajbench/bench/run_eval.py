@@ -28,6 +28,7 @@ class EvalSpec:
     batch_size: int = 512
     strict: bool = False
     overrides: dict = field(default_factory=dict)
+    options: dict = field(default_factory=dict)  # metric options (see protocols.probabilistic)
 
     def config(self) -> dict:
         return {
@@ -40,6 +41,7 @@ class EvalSpec:
             "metrics": list(self.metrics),
             "strict": self.strict,
             "overrides": dict(self.overrides),
+            "options": dict(self.options),
         }
 
 
@@ -120,6 +122,7 @@ def run_eval(
                 k=spec.k,
                 seed=seed,
                 batch_size=spec.batch_size,
+                options=spec.options,
                 on_batch=progress,
             )
             runs.append(ev)

@@ -1,0 +1,650 @@
+"""Render the tables and the README of ``reports/`` from stored results (no evaluation).
+
+Inputs, under the reports folder: ``results/{eth_ucy,robot}/*.json`` (``EvalResult``),
+``results/latent/*.json`` (latent diagnostics), ``timing/timing.json`` and the
+checkpoints in ``runs/`` (only their model configs: parameter counts, Table III).
+Outputs, under the output folder (the reports folder by default): ``tables/<key>.{md,tex,
+csv,json}`` through ``trajbench.reports.tables``, ``README.md``, ``provenance.md``.
+Everything is a function of those inputs: the same inputs give the same bytes.
+
+Rows. Results are grouped into rows by what produced them: the official checkpoints,
+a trained model (every training seed of it together, so cells are mean ± std over
+seeds), a baseline without weights, or anything else (by model and weights). A missing
+input gives a note in the table and in the README, never a crash.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from trajbench.atomic import atomic_write_text
+from trajbench.bench.list_cmd import parameter_count
+from trajbench.bench.paper_jobs import (
+    LATENT_MODELS,
+    TRAINED_MODELS,
+    Run,
+    find_runs,
+    train_seed_of,
+)
+from trajbench.bench.timing import load_timing, render_timing
+from trajbench.bench.weights import OFFICIAL
+from trajbench.datasets.cache import file_sha256
+from trajbench.models.registry import create_model
+from trajbench.protocols.results import EvalResult
+from trajbench.reports import paper_numbers, tables
+from trajbench.reports.provenance import (
+    data_digest,
+    machine_text,
+    results_provenance_markdown,
+)
+from trajbench.reports.tables import Cell, Record, Table
+
+MODEL_LABELS: Mapping[str, str] = {
+    "social_stgcnn": "Social-STGCNN",
+    "cvae_stgcnn.z10": "CVAE z_len=10",
+    "cvae_stgcnn.z20": "CVAE z_len=20",
+    "cvae_stgcnn.z30": "CVAE z_len=30",
+    "spp_cvae": "SPP-CVAE (ablation)",
+    "constant_velocity": "Constant velocity",
+    "constant_velocity_sampled": "Constant velocity, sampled heading (25 deg)",
+}
+BASELINES = ("constant_velocity", "constant_velocity_sampled")
+KINDS = ("official", "trained", "baseline", "other")
+ROBOT_SCENARIOS = ("S2-S4", "S2", "S3", "S4", "S1")
+ROBOT_LABELS = {
+    "S2-S4": "S2-S4 (all robot runs)",
+    "S2": "S2 (wheelchair)",
+    "S3": "S3 (wheelchair)",
+    "S4": "S4 (Pepper robot)",
+    "S1": "S1 (no robot, control)",
+}
+CVAE = "cvae_stgcnn.z20"
+TABLE_ORDER = (
+    "table1_compare",
+    "table2_latent",
+    "table3_encoders",
+    "robot",
+    "probabilistic",
+    "best_of_k",
+    "latent_diagnostics",
+)
+
+
+# ---------------------------------------------------------------------------- inputs
+
+
+@dataclass
+class Row:
+    """One table row: every result of one model and kind of weights."""
+
+    kind: str
+    model: str
+    label: str
+    results: list[EvalResult]
+
+    @property
+    def train_seeds(self) -> list[int]:
+        return sorted({s for r in self.results if (s := train_seed_of(r)) is not None})
+
+
+def model_label(model: str) -> str:
+    return MODEL_LABELS.get(model, model)
+
+
+def result_kind(result: EvalResult) -> str:
+    if result.weights == OFFICIAL:
+        return "official"
+    if result.weights in ("", "None", "none"):
+        return "baseline"
+    return "trained" if train_seed_of(result) is not None else "other"
+
+
+def _row_label(kind: str, model: str, results: Sequence[EvalResult]) -> str:
+    if kind == "official":
+        return f"{model_label(model)}, official checkpoints"
+    if kind == "trained":
+        n = len({train_seed_of(r) for r in results})
+        return f"{model_label(model)}, trained ({n} seed{'s' if n != 1 else ''})"
+    if kind == "baseline":
+        return model_label(model)
+    return tables.default_row_label(results[0])
+
+
+def _row_order(row: Row) -> tuple:
+    kind = KINDS.index(row.kind)
+    if row.kind == "trained" and row.model in TRAINED_MODELS:
+        return (kind, TRAINED_MODELS.index(row.model), row.label)
+    if row.kind == "baseline" and row.model in BASELINES:
+        return (kind, BASELINES.index(row.model), row.label)
+    return (kind, len(TRAINED_MODELS), row.label)
+
+
+def build_rows(results: Sequence[EvalResult]) -> list[Row]:
+    """Results grouped into rows, in table order (official, trained, baselines, other)."""
+    groups: dict[tuple[str, str], list[EvalResult]] = {}
+    for r in results:
+        kind = result_kind(r)
+        ident = r.model if kind != "other" else tables.default_row_label(r)
+        groups.setdefault((kind, ident), []).append(r)
+    rows = [
+        Row(k, rs[0].model, _row_label(k, rs[0].model, rs), rs) for (k, _), rs in groups.items()
+    ]
+    return sorted(rows, key=_row_order)
+
+
+def load_results(folder: Path, notes: list[str]) -> list[EvalResult]:
+    """Every readable ``EvalResult`` in ``folder``, sorted by file name."""
+    out = []
+    for path in sorted(folder.glob("*.json")) if folder.is_dir() else []:
+        try:
+            out.append(EvalResult.load(path))
+        except (ValueError, KeyError, TypeError, json.JSONDecodeError) as e:
+            notes.append(f"skipped unreadable result {path.name}: {e}")
+    return out
+
+
+def load_latent(folder: Path, notes: list[str]) -> list[dict[str, Any]]:
+    """Latent diagnostics documents (``paper_jobs.run_latent_job``), sorted by file name."""
+    out = []
+    for path in sorted(folder.glob("*.json")) if folder.is_dir() else []:
+        try:
+            with open(path) as f:
+                doc = json.load(f)
+            if "model" not in doc["config"] or "kl_per_unit" not in doc["diagnostics"]:
+                raise KeyError("model or kl_per_unit")
+            out.append(doc)
+        except (KeyError, TypeError, json.JSONDecodeError) as e:
+            notes.append(f"skipped unreadable latent diagnostics {path.name}: {e}")
+    return out
+
+
+@dataclass
+class Inputs:
+    """Everything the report is made from."""
+
+    reports: Path
+    eth: list[Row]
+    robot: list[Row]
+    latent: list[dict[str, Any]]
+    timing: dict[str, Any] | None
+    runs: list[Run]
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def all_results(self) -> list[EvalResult]:
+        return [r for row in (*self.eth, *self.robot) for r in row.results]
+
+    def eth_row(self, kind: str, model: str) -> Row | None:
+        return next((r for r in self.eth if r.kind == kind and r.model == model), None)
+
+
+def read_inputs(reports: Path) -> Inputs:
+    notes: list[str] = []
+    eth = build_rows(load_results(reports / "results" / "eth_ucy", notes))
+    robot = build_rows(load_results(reports / "results" / "robot", notes))
+    latent = load_latent(reports / "results" / "latent", notes)
+    timing = load_timing(reports / "timing" / "timing.json")
+    return Inputs(reports, eth, robot, latent, timing, find_runs(reports), notes)
+
+
+# ---------------------------------------------------------------------------- tables
+
+
+def placeholder_table(key: str, title: str, reason: str) -> Table:
+    """A table that says why it is empty, in every format."""
+    return Table(
+        key=key,
+        title=title,
+        header=("Status",),
+        groups=(((f"not generated: {reason}",),),),
+        align=("l",),
+        notes=(reason,),
+    )
+
+
+def _with_notes(table: Table, notes: Sequence[str]) -> Table:
+    return replace(table, notes=(*table.notes, *notes)) if notes else table
+
+
+def _missing_trained_note(rows: Sequence[Row], models: Sequence[str]) -> list[str]:
+    have = {r.model for r in rows if r.kind == "trained"}
+    missing = [model_label(m) for m in models if m not in have]
+    if not missing:
+        return []
+    return [
+        "No trained runs evaluated yet for "
+        + ", ".join(missing)
+        + " (reports/runs, filled by the training campaign; then `trajbench paper --recompute`)."
+    ]
+
+
+def table1(inp: Inputs) -> Table:
+    rows = {r.label: r.results for r in inp.eth}
+    notes = _missing_trained_note(inp.eth, TRAINED_MODELS)
+    if inp.eth_row("official", "social_stgcnn") is None:
+        notes.append("No result of the official Social-STGCNN checkpoints yet.")
+    trained = [r for r in inp.eth if r.kind == "trained"]
+    if trained:
+        notes.append(
+            "Trained rows: mean ± sample std over training seeds (one sampling seed each); "
+            "the official row: ± over its sampling seeds."
+        )
+    return _with_notes(tables.comparison_table(rows), notes)
+
+
+def _params(model: str, overrides: Mapping[str, Any] | None = None) -> int | None:
+    try:
+        return parameter_count(create_model(model, **dict(overrides or {})))
+    except (KeyError, ValueError, TypeError):
+        return None
+
+
+def _run_overrides(inp: Inputs, model: str) -> dict[str, Any]:
+    run = next((r for r in inp.runs if r.model == model), None)
+    return run.overrides() if run is not None else {}
+
+
+def _latency(inp: Inputs, model: str) -> Cell | None:
+    row = (inp.timing or {}).get("models", {}).get(model)
+    if not row or not row.get("latency_s"):
+        return None
+    lat = row["latency_s"]
+    return Cell(lat["mean"], lat["std"], lat["n"])
+
+
+def table2(inp: Inputs) -> Table:
+    spec = [
+        ("official", "social_stgcnn", "social_stgcnn"),
+        ("trained", "social_stgcnn", None),
+        ("trained", "cvae_stgcnn.z10", "z10"),
+        ("trained", CVAE, "z20"),
+        ("trained", "cvae_stgcnn.z30", "z30"),
+    ]
+    rows = []
+    for kind, model, reported in spec:
+        row = inp.eth_row(kind, model)
+        label = (
+            row.label
+            if row
+            else (
+                f"{model_label(model)}, official checkpoints"
+                if kind == "official"
+                else f"{model_label(model)}, trained"
+            )
+        )
+        rows.append(
+            tables.LatentRow(
+                label,
+                row.results if row else [],
+                _params(model, _run_overrides(inp, model) if kind == "trained" else None),
+                _latency(inp, model),
+                reported,
+            )
+        )
+    notes = _missing_trained_note(
+        inp.eth, ("social_stgcnn", "cvae_stgcnn.z10", CVAE, "cvae_stgcnn.z30")
+    )
+    if inp.timing is None:
+        machine = "no machine yet"
+        notes.append(
+            "No reports/timing/timing.json: inference times are not measured yet "
+            "(`trajbench paper --recompute --only timing`)."
+        )
+    else:
+        machine = machine_text(inp.timing.get("machine"))
+    return _with_notes(tables.latent_table(rows, machine=machine), notes)
+
+
+def table3(inp: Inputs) -> Table:
+    model = create_model(CVAE, **_run_overrides(inp, CVAE))
+    summary = getattr(model, "encoder_summary", None)
+    if not callable(summary):
+        return placeholder_table(
+            "table3_encoders",
+            "Table III. Prior and recognition networks of the CVAE.",
+            f"{CVAE} has no encoder_summary() method yet; Table III is generated from it, "
+            "never typed by hand",
+        )
+    return tables.encoder_table(summary(), model=CVAE)
+
+
+def robot(inp: Inputs) -> Table:
+    title = "Robot set: pretrained models on pedestrians around a robot."
+    if not inp.robot:
+        return placeholder_table(
+            "robot", title, "no robot-protocol results in reports/results/robot yet"
+        )
+    reported = {}
+    for row in inp.robot:
+        if row.kind == "official" and row.model == "social_stgcnn":
+            reported[row.label] = "Social-STGCNN"
+        if row.kind == "trained" and row.model == CVAE:
+            reported[row.label] = "CVAE"
+    present = {s.scene for r in inp.all_results if r.protocol == "robot" for s in r.scenes}
+    table = tables.robot_table(
+        {r.label: r.results for r in inp.robot},
+        scenarios=[s for s in ROBOT_SCENARIOS if s in present],
+        scenario_labels=ROBOT_LABELS,
+        reported_columns=reported,
+    )
+    notes = []
+    if any(r.kind == "trained" for r in inp.robot):
+        notes.append(
+            "Trained columns: each seed's value is the mean over its five leave-one-out "
+            "checkpoints; ± is the std over training seeds."
+        )
+    return _with_notes(table, notes)
+
+
+def _has_probabilistic(row: Row) -> bool:
+    names = {c.metric for c in tables.PROBABILISTIC_COLUMNS}
+    return any(names & set(s.metrics) for r in row.results for s in r.scenes)
+
+
+def probabilistic(inp: Inputs) -> Table:
+    rows = {r.label: r.results for r in inp.eth if _has_probabilistic(r)}
+    title = "Probabilistic metrics per model and scene."
+    if not rows:
+        return placeholder_table("probabilistic", title, "no result holds probabilistic metrics")
+    present = {s.scene for rs in rows.values() for r in rs for s in r.scenes}
+    scenes = [s for s in paper_numbers.SCENES if s in present]
+    notes = []
+    seeds = {label: sorted({s for r in rs for s in r.seeds}) for label, rs in rows.items()}
+    if any(len(v) > 1 for v in seeds.values()):
+        notes.append("A row evaluated with several sampling seeds shows mean ± std over them.")
+    return _with_notes(tables.probabilistic_table(rows, scenes=scenes), notes)
+
+
+def best_of_k(inp: Inputs) -> Table:
+    rows = {r.label: r.results for r in inp.eth}
+    if not rows:
+        return placeholder_table(
+            "best_of_k", "Best-of-K: per-agent against joint minimum.", "no ETH/UCY results yet"
+        )
+    return tables.best_of_k_table(rows)
+
+
+# Latent diagnostics summary: (key in LatentDiagnostics, header, digits)
+_LATENT_COLUMNS = (
+    ("kl_total", "KL(q‖p) (nats)", 2),
+    ("active_units", "Active units", 1),
+    ("active_units_conditional", "Active units (cond.)", 1),
+    ("prior_kl_to_standard", "KL(p‖N(0,I)) (nats)", 2),
+    ("gap_ade", "Prior vs N(0,I) gap ADE (m)", 3),
+    ("spread_ade", "Spread ADE (m)", 3),
+    ("relative_gap_ade", "Relative gap", 2),
+)
+
+
+def _cell_of(values: Sequence[float | None]) -> Cell:
+    vals = [float(v) for v in values if v is not None]
+    if not vals:
+        return tables.UNDEFINED
+    if len(vals) == 1:
+        return Cell(vals[0])
+    return Cell(statistics.fmean(vals), statistics.stdev(vals), len(vals))
+
+
+def latent_groups(docs: Sequence[Mapping[str, Any]]) -> dict[str, list[Mapping[str, Any]]]:
+    """Latent documents by model, in table order (seeds sorted)."""
+    by_model: dict[str, list[Mapping[str, Any]]] = {}
+    for d in sorted(docs, key=lambda d: (d["config"]["model"], d["config"].get("train_seed", 0))):
+        by_model.setdefault(d["config"]["model"], []).append(d)
+    order = [m for m in LATENT_MODELS if m in by_model] + sorted(set(by_model) - set(LATENT_MODELS))
+    return {m: by_model[m] for m in order}
+
+
+def latent_table(inp: Inputs) -> Table:
+    title = "Latent diagnostics of the CVAEs and the SPP ablation (ETH checkpoints, ETH val)."
+    groups = latent_groups(inp.latent)
+    if not groups:
+        return placeholder_table(
+            "latent_diagnostics",
+            title,
+            "no latent diagnostics yet: they need trained CVAE / SPP checkpoints on ETH "
+            "(reports/runs) and `trajbench paper --recompute`",
+        )
+    header = ("Model", "Seeds", "Units", *(c[1] for c in _LATENT_COLUMNS))
+    rows, records = [], []
+    for model, docs in groups.items():
+        diags = [d["diagnostics"] for d in docs]
+        label = model_label(model)
+        seeds = ", ".join(str(d["config"].get("train_seed")) for d in docs)
+        cells = []
+        for key, _, digits in _LATENT_COLUMNS:
+            cell = _cell_of([d.get(key) for d in diags])
+            cells.append(tables.fmt_cell(cell, digits))
+            records.append(Record.of(label, "eth val", key, cell))
+        rows.append((label, seeds, str(diags[0]["num_units"]), *cells))
+    cfg = inp.latent[0]["config"]
+    notes = (
+        "From trajbench.protocols.latent.latent_diagnostics on the ETH leave-one-out "
+        f"checkpoint of each run, ETH {cfg.get('split', 'val')} split, "
+        f"{cfg.get('num_samples', 20)} latent samples; ± is the std over training seeds.",
+        "Active units: Cov_x(E_q[z_u]) > 0.01 (Burda et al.); cond.: of E_q[z_u] - E_p[z_u]. "
+        "Gap: ADE between decodes of z from the prior and of the same eps from N(0, I); "
+        "spread: ADE of prior decodes to their mean; a collapsed latent has both near 0.",
+    )
+    return Table(
+        key="latent_diagnostics",
+        title=title,
+        header=header,
+        groups=(tuple(rows),),
+        align=("l", "l", "r", *("r" * len(_LATENT_COLUMNS))),
+        notes=notes,
+        records=tuple(records),
+        wide=True,
+    )
+
+
+BUILDERS: Mapping[str, Callable[[Inputs], Table]] = {
+    "table1_compare": table1,
+    "table2_latent": table2,
+    "table3_encoders": table3,
+    "robot": robot,
+    "probabilistic": probabilistic,
+    "best_of_k": best_of_k,
+    "latent_diagnostics": latent_table,
+}
+
+
+def build_tables(inp: Inputs) -> list[Table]:
+    return [BUILDERS[key](inp) for key in TABLE_ORDER]
+
+
+def write_tables(built: Sequence[Table], out: Path) -> list[Path]:
+    """Every table in its four formats under ``out/tables``, atomically."""
+    paths = []
+    for table in built:
+        for name, text in tables.table_files(table).items():
+            path = out / "tables" / name
+            atomic_write_text(path, text)
+            paths.append(path)
+    return paths
+
+
+def write_timing(inp: Inputs, out: Path) -> list[Path]:
+    """Re-render ``timing/*.md|tex`` from every ``timing/*.json`` measurement there."""
+    paths = []
+    for path in sorted((inp.reports / "timing").glob("timing*.json")):
+        doc = load_timing(path)
+        if doc and "models" in doc:
+            paths += render_timing(doc, out / "timing", path.stem)
+    return paths
+
+
+# ---------------------------------------------------------------------------- README
+
+
+@dataclass(frozen=True)
+class FigureEntry:
+    """A figure for the README: its stem under figures/, caption, or why it is missing."""
+
+    stem: str
+    caption: str
+    note: str = ""
+    written: bool = True
+
+
+def _checkpoint_text(scene: str, path: Path) -> str:
+    """``eth: epoch 217, `sha12```: the selected epoch (meta.json) and the weights' digest."""
+    meta = path / "meta.json"
+    epoch = None
+    if meta.is_file():
+        with open(meta) as f:
+            epoch = json.load(f).get("epoch")
+    where = f"epoch {epoch}, " if epoch is not None else ""
+    return f"{scene}: {where}`{file_sha256(path / 'weights.pt')[:12]}`"
+
+
+def _runs_markdown(runs: Sequence[Run]) -> str:
+    if not runs:
+        return "No finished trained checkpoints under `reports/runs/` yet.\n"
+    lines = [
+        "| Model | Seed | Scenes | best/ per scene: selected epoch, weights.pt sha256 |",
+        "|---|---|---|---|",
+    ]
+    for run in runs:
+        cks = "; ".join(_checkpoint_text(s, p) for s, p in run.checkpoints.items())
+        lines.append(f"| {run.model} | {run.seed} | {len(run.checkpoints)} | {cks} |")
+    return "\n".join(lines) + "\n"
+
+
+def provenance_text(inp: Inputs) -> str:
+    """``provenance.md``: every result's provenance, the latent runs and the checkpoints."""
+    parts = [
+        "# Provenance of reports/",
+        "",
+        "Generated by `trajbench paper` from the files named here. Commit, torch, machine "
+        "and data digests are those recorded by each evaluation when it ran.",
+        "",
+    ]
+    results = inp.all_results
+    if results:
+        parts.append(results_provenance_markdown(results, title="Evaluation results"))
+    else:
+        parts += ["### Evaluation results", "", "None yet.", ""]
+    parts += ["### Latent diagnostics", ""]
+    if inp.latent:
+        lines = [
+            "| Model | Seed | Split | Commit | Data | checkpoint sha256 |",
+            "|---|---|---|---|---|---|",
+        ]
+        for d in inp.latent:
+            c, p = d["config"], d.get("provenance", {})
+            lines.append(
+                f"| {c['model']} | {c.get('train_seed')} | {c.get('scene')}/{c.get('split')} | "
+                f"`{str(p.get('commit', 'unknown'))[:12]}` | "
+                f"`{data_digest(p.get('data_sha256'))[:12]}` | "
+                f"`{c.get('checkpoint_sha256', '')[:12]}` |"
+            )
+        parts += [*lines, ""]
+    else:
+        parts += ["None yet.", ""]
+    parts += ["### Trained checkpoints (reports/runs)", "", _runs_markdown(inp.runs)]
+    if inp.timing:
+        t = inp.timing
+        parts += [
+            "### Timing",
+            "",
+            f"`timing/timing.json`: {machine_text(t.get('machine'))}, torch "
+            f"{t.get('torch_version')}, {t.get('torch_threads')} threads, device "
+            f"{t.get('device')}, commit `{str((t.get('commit') or {}).get('commit'))[:12]}`.",
+            "",
+        ]
+    return "\n".join(parts)
+
+
+def _summary_lines(inp: Inputs) -> list[str]:
+    results = inp.all_results
+    if not results:
+        return ["- No evaluation results yet (`trajbench paper --recompute`)."]
+    commits = sorted({str(r.provenance.get("commit") or "unknown")[:12] for r in results})
+    torch_v = sorted({str(r.provenance.get("torch_version", "unknown")) for r in results})
+    machines = sorted({machine_text(r.provenance.get("machine")) for r in results})
+    data = sorted({data_digest(r.provenance.get("data_sha256"))[:12] for r in results})
+    seeds = sorted({s for r in results for s in r.seeds})
+    return [
+        f"- {len(results)} results ({sum(r.protocol == 'eth_ucy' for r in results)} ETH/UCY, "
+        f"{sum(r.protocol != 'eth_ucy' for r in results)} robot set), "
+        f"{len(inp.latent)} latent diagnostics, {len(inp.runs)} trained runs.",
+        f"- Commits: {', '.join(f'`{c}`' for c in commits)}; torch {', '.join(torch_v)}.",
+        f"- Machines: {'; '.join(machines)}.",
+        f"- Data (sha256 of the sorted file list, per result set): "
+        f"{', '.join(f'`{d}`' for d in data)}; sampling seeds {', '.join(map(str, seeds))}.",
+    ]
+
+
+def readme_text(
+    inp: Inputs,
+    built: Sequence[Table],
+    figures: Sequence[FigureEntry],
+    comparison: str | None,
+    notes: Sequence[str] = (),
+) -> str:
+    """The index of reports/: Table I first, the comparison, then every table and figure."""
+    by_key = {t.key: t for t in built}
+    parts = [
+        "# trajbench reports",
+        "",
+        "Everything here is generated: `trajbench paper` renders it from `results/` and "
+        "`runs/` (add `--recompute` to re-run the evaluations first). Rows marked "
+        "(reported) quote the seed paper; every other number was measured by trajbench.",
+        "",
+        "## Table I: comparison with the paper",
+        "",
+    ]
+    if "table1_compare" in by_key:
+        parts += [tables.to_markdown(by_key["table1_compare"]).rstrip(), ""]
+    parts += ["## Comparison with the paper", ""]
+    if comparison is not None:
+        parts += [comparison.rstrip(), ""]
+    else:
+        parts += ["_Not written yet: `reports/comparison.md` is included here verbatim._", ""]
+    parts += ["## Tables", ""]
+    for t in built:
+        status = " — _not generated, see the file_" if t.header == ("Status",) else ""
+        links = " · ".join(f"[{ext}](tables/{t.key}.{ext})" for ext in ("md", "tex", "csv", "json"))
+        parts.append(f"- **{t.title}**{status} {links}")
+    timing = sorted((inp.reports / "timing").glob("timing*.json"))
+    for path in timing:
+        links = " · ".join(f"[{ext}](timing/{path.stem}.{ext})" for ext in ("md", "tex", "json"))
+        parts.append(f"- **Timing per model** (`{path.stem}`) {links}")
+    if not timing:
+        parts.append(
+            "- **Timing per model**: not measured yet (`trajbench paper --recompute --only "
+            "timing`, or `python -m trajbench.bench.timing`)"
+        )
+    if (inp.reports / "timing" / "benchmarks.json").is_file():
+        parts.append(
+            "- **pytest-benchmark run** (`tox -e bench`): [benchmarks.json](timing/benchmarks.json)"
+        )
+    parts += ["", "## Figures", ""]
+    for f in figures:
+        if f.written:
+            parts += [
+                f"**{f.caption}** ([png](figures/{f.stem}.png) · [pdf](figures/{f.stem}.pdf))"
+                + (f" {f.note}" if f.note else ""),
+                "",
+                f"![{f.caption}](figures/{f.stem}.png)",
+                "",
+            ]
+        else:
+            parts += [f"**{f.caption}**: not drawn: {f.note}", ""]
+    parts += [
+        "## Provenance",
+        "",
+        *_summary_lines(inp),
+        "",
+        "Per result, per checkpoint and per config: [provenance.md](provenance.md).",
+        "",
+    ]
+    all_notes = [*inp.notes, *notes]
+    if all_notes:
+        parts += ["## Notes on missing inputs", "", *(f"- {n}" for n in all_notes), ""]
+    return "\n".join(parts)

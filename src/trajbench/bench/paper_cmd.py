@@ -1,0 +1,151 @@
+"""``trajbench paper``: regenerate every table and figure of ``reports/``.
+
+By default it renders from what is stored (results JSONs, latent diagnostics, timing,
+checkpoint configs): a fresh clone gets byte-identical tables. ``--recompute`` first
+re-runs the evaluations whose stored result is missing or was made with other settings
+or other checkpoint bytes (see ``paper_jobs``). Steps, for ``--only``:
+
+- ``results``: the evaluations (ETH/UCY and the robot set) -> ``results/*/``
+- ``latent``: CVAE latent diagnostics -> ``results/latent/``
+- ``timing``: ``bench.timing.run_timing`` -> ``timing/``
+- ``tables``, ``figures``, ``readme``: the renderings (``README.md``, ``provenance.md``)
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from trajbench.atomic import atomic_write_text
+from trajbench.bench import paper, paper_figures, paper_jobs
+from trajbench.datasets.scenes import resolve_data_root
+
+STEPS = ("results", "latent", "timing", "tables", "figures", "readme")
+RENDER = ("tables", "figures", "readme")
+COMPARISON = "comparison.md"
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "paper",
+        help="regenerate every table and figure in reports/",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--data-root", default=None, help="data folder (default $TRAJBENCH_DATA)")
+    p.add_argument("--reports", default="reports", help="reports folder to read (default reports)")
+    p.add_argument("--out", default=None, help="write renderings here (default: --reports)")
+    p.add_argument("--recompute", action="store_true", help="re-run stale evaluations first")
+    p.add_argument("--force", action="store_true", help="with --recompute: re-run every job")
+    p.add_argument("--only", default=None, help=f"comma-separated steps: {', '.join(STEPS)}")
+    p.add_argument("--rows", action="append", default=[], help="only jobs matching this glob")
+    p.add_argument("--protocols", default=",".join(paper_jobs.PROTOCOLS))
+    p.add_argument("--metrics", default=None, help="'core', 'all' or names, for every job")
+    p.add_argument(
+        "--unfinished", action="store_true", help="also evaluate runs still training (preview)"
+    )
+    p.add_argument("--dry-run", action="store_true", help="list the jobs and their state")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=run)
+
+
+def parse_steps(only: str | None, recompute: bool, reports: Path, force: bool) -> list[str]:
+    if only:
+        steps = [s.strip() for s in only.split(",") if s.strip()]
+        bad = [s for s in steps if s not in STEPS]
+        if bad:
+            raise ValueError(f"unknown step(s) {', '.join(bad)}; expected {', '.join(STEPS)}")
+        return [s for s in STEPS if s in steps]
+    steps = list(RENDER)
+    if recompute:
+        steps = ["results", "latent"] + steps
+        if force or not (reports / "timing" / "timing.json").is_file():
+            steps.insert(2, "timing")
+    return steps
+
+
+def dry_run(plan: paper_jobs.Plan, reports: Path, data_root: Path) -> None:
+    for job in plan.jobs:
+        try:
+            key = paper_jobs.job_key(job, paper_jobs.checkpoint_digests(job, data_root))
+            state = "current" if paper_jobs.is_current(job.path(reports), key) else "to run"
+        except FileNotFoundError as e:
+            state = f"cannot run: {e}"
+        cfg = job.spec
+        print(
+            f"{job.protocol}/{job.name}: {state}  ({len(cfg.scenes)} scenes, "
+            f"seeds {list(cfg.seeds)}, {len(cfg.metrics)} metrics)"
+        )
+    for job in plan.latent:
+        state = "current" if paper_jobs.latent_is_current(job, reports) else "to run"
+        print(f"latent/{job.name}: {state}")
+    for note in plan.notes:
+        print(f"note: {note}")
+
+
+def run(args) -> int:
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    reports = Path(args.reports)
+    out = Path(args.out) if args.out else reports
+    steps = parse_steps(args.only, args.recompute, reports, args.force)
+    needs_data = {"results", "latent", "timing"} & set(steps) or args.dry_run
+    data_root = resolve_data_root(args.data_root, must_exist=bool(needs_data))
+    data = data_root if data_root.is_dir() else None
+    status = 0
+    if {"results", "latent"} & set(steps) or args.dry_run:
+        plan = paper_jobs.plan_jobs(
+            reports,
+            data_root,
+            protocols=[p.strip() for p in args.protocols.split(",") if p.strip()],
+            metrics=args.metrics,
+            rows=args.rows,
+            latent="latent" in steps or args.dry_run,
+            unfinished=args.unfinished,
+        )
+        if "results" not in steps and not args.dry_run:
+            plan.jobs = []
+        if args.dry_run:
+            dry_run(plan, reports, data_root)
+            return 0
+        for note in plan.notes:
+            print(f"note: {note}", file=sys.stderr)
+        summary = paper_jobs.recompute(
+            plan, reports, data_root, force=args.force, progress=not args.no_progress
+        )
+        print(
+            f"evaluations: {len(summary.ran)} run, {len(summary.skipped)} already current, "
+            f"{len(summary.failed)} failed"
+        )
+        for name, err in summary.failed:
+            print(f"  failed {name}: {err}", file=sys.stderr)
+        status = 1 if summary.failed else 0
+    if "timing" in steps:
+        from trajbench.bench.timing import run_timing
+
+        run_timing(reports / "timing", data_root=data_root)
+    inp = paper.read_inputs(reports)
+    built = paper.build_tables(inp)
+    if "tables" in steps:
+        paths = paper.write_tables(built, out) + paper.write_timing(inp, out)
+        print(f"tables: {len(paths)} files in {out / 'tables'}")
+    if "figures" in steps:
+        entries = paper_figures.draw_figures(inp, data, out)
+        drawn = [e.stem for e in entries if e.written]
+        print(f"figures: {len(drawn)} drawn in {out / 'figures'}")
+        for e in entries:
+            if not e.written:
+                print(f"  not drawn: {e.stem}: {e.note}", file=sys.stderr)
+    if "readme" in steps:
+        comparison = reports / COMPARISON
+        text = comparison.read_text(encoding="utf-8") if comparison.is_file() else None
+        entries = paper_figures.figure_entries(out)
+        readme = paper.readme_text(inp, built, entries, text)
+        atomic_write_text(out / "README.md", readme)
+        atomic_write_text(out / "provenance.md", paper.provenance_text(inp))
+        print(f"wrote {out / 'README.md'} and {out / 'provenance.md'}")
+    return status

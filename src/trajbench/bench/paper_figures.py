@@ -1,0 +1,368 @@
+"""The figures of ``reports/``: inputs gathered here, drawn by ``trajbench.reports``.
+
+- ``qualitative``: Social-STGCNN (official ETH checkpoint) against the CVAE (the lowest
+  training seed's ETH checkpoint) on one ETH test window; the sampled constant-velocity
+  model stands in while no CVAE checkpoint exists. The window is chosen by a fixed rule,
+  not by looking at predictions: among windows with 2-4 walking agents whose tracks fit
+  a roughly square box, the one with the median constant-velocity FDE (a typical, not a
+  favourable, case).
+- ``robot_windows``: one PAMELA window per robot scenario (S2, S3, S4), like the paper's
+  Fig. 2: the window in which the robot travels farthest (every pedestrian drawn).
+- ``reliability``: coverage curves stored by ``paper_jobs`` in each result (per scene),
+  one diagram per model and an overview with each model's mean over scenes.
+- ``latent_kl``: KL per latent unit from ``results/latent`` (mean over training seeds).
+
+Each figure is written as PNG and PDF with a JSON of what it shows beside it, so it can
+be re-drawn without the models or the data.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import statistics
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from trajbench.atomic import atomic_write_json
+from trajbench.bench.paper import CVAE, FigureEntry, Inputs, Row, latent_groups, model_label
+from trajbench.bench.paper_jobs import Run
+from trajbench.bench.weights import OFFICIAL, resolve_weights
+from trajbench.datasets.batch import collate
+from trajbench.datasets.scenes import load_split
+from trajbench.datasets.window import DT, Window
+from trajbench.models.registry import create_model
+from trajbench.reports import figures
+from trajbench.reports.paper_numbers import SCENES
+from trajbench.reports.reliability import reliability_figure
+from trajbench.reports.tables import scene_label
+
+QUALITATIVE_SAMPLES = 300
+QUALITATIVE_SEED = 0
+ROBOT_SCENARIOS = ("S2", "S3", "S4")
+ROBOT_KIND = {"S2": "wheelchair", "S3": "wheelchair", "S4": "Pepper robot"}
+
+
+def slug(text: str) -> str:
+    return re.sub(r"[^a-z0-9]+", "_", text.lower()).strip("_")
+
+
+def _relative(path: str | Path, base: Path) -> str:
+    try:
+        return Path(path).resolve().relative_to(base.resolve().parent).as_posix()
+    except ValueError:
+        return Path(path).name
+
+
+# ---------------------------------------------------------------------------- qualitative
+
+
+def cv_fde(window: Window) -> float:
+    """Mean final error of constant velocity on the window's scored agents."""
+    pos = window.positions
+    obs = window.obs_len
+    vel = pos[obs - 1] - pos[obs - 2]
+    pred = pos[obs - 1] + vel * (pos.shape[0] - obs)
+    err = torch.linalg.vector_norm(pred - pos[-1], dim=-1)[window.scored]
+    return float(err.mean())
+
+
+def _aspect(window: Window) -> float:
+    """Width over height of the box around every position (>= 1), for a square panel."""
+    ext = window.positions.reshape(-1, 2).amax(0) - window.positions.reshape(-1, 2).amin(0)
+    w, h = float(ext[0]) + 1.0, float(ext[1]) + 1.0  # +1 m: the figure's margins
+    return max(w / h, h / w)
+
+
+def _walking(window: Window, metres: float = 2.0) -> bool:
+    """Every scored agent ends at least ``metres`` from where it started."""
+    travel = torch.linalg.vector_norm(window.positions[-1] - window.positions[0], dim=-1)
+    return bool((travel[window.scored] >= metres).all())
+
+
+def pick_window(windows: Sequence[Window]) -> tuple[int, Window]:
+    """The median-CV-FDE window among those with 2 to 4 scored agents that all walk
+    (>= 2 m in the 8 s) and whose tracks fit a box of aspect <= 2.5 (panels that are
+    not thin strips); the conditions are dropped, last first, when nothing meets them."""
+    tests = [
+        lambda w: 2 <= int(w.scored.sum()) <= 4,
+        _walking,
+        lambda w: _aspect(w) <= 2.5,
+    ]
+    for n in range(len(tests), -1, -1):
+        cands = [(cv_fde(w), i) for i, w in enumerate(windows) if all(t(w) for t in tests[:n])]
+        if cands:
+            break
+    cands.sort()
+    _, idx = cands[len(cands) // 2]
+    return idx, windows[idx]
+
+
+def _cvae_run(runs: Sequence[Run]) -> Run | None:
+    found = [r for r in runs if r.model == CVAE and "eth" in r.checkpoints]
+    return min(found, key=lambda r: r.seed) if found else None
+
+
+def _samples(model: Any, window: Window) -> np.ndarray:
+    batch = collate([window], graph_frames=window.obs_len)
+    gen = torch.Generator().manual_seed(QUALITATIVE_SEED)
+    with torch.inference_mode():
+        pred = model.predict(batch, num_samples=QUALITATIVE_SAMPLES, generator=gen)
+    return pred.samples[:, 0].numpy()
+
+
+def qualitative(inp: Inputs, data_root: Path | None, out: Path) -> FigureEntry:
+    stem, caption = "qualitative", "Predicted distributions on one ETH test window"
+    if data_root is None:
+        return FigureEntry(stem, caption, "the data root is missing", written=False)
+    try:
+        windows = load_split(data_root, "eth", "test")
+        official = resolve_weights(OFFICIAL, "eth", data_root)
+    except FileNotFoundError as e:
+        return FigureEntry(stem, caption, str(e), written=False)
+    index, window = pick_window(windows)
+    models: dict[str, tuple[Any, str]] = {
+        "Social-STGCNN (official ETH checkpoint)": (
+            create_model("social_stgcnn", weights=official),
+            f"official/{Path(official).name}",
+        )
+    }
+    run = _cvae_run(inp.runs)
+    note = ""
+    if run is not None:
+        path = run.checkpoints["eth"]
+        label = f"{model_label(CVAE)} (ETH checkpoint, seed {run.seed})"
+        models[label] = (
+            create_model(CVAE, weights=str(path), **run.overrides()),
+            _relative(path, inp.reports),
+        )
+    else:
+        note = "(no CVAE checkpoint yet: the sampled constant-velocity model stands in)"
+        models["Constant velocity, sampled heading"] = (
+            create_model("constant_velocity_sampled"),
+            "none",
+        )
+    samples = {label: _samples(m, window) for label, (m, _) in models.items()}
+    obs, fut = window.obs.numpy(), window.fut.numpy()
+    fig = figures.qualitative_figure(obs, fut, samples, scored=window.scored.numpy(), dt=DT)
+    figures.save_figure(fig, out / "figures" / stem)
+    atomic_write_json(
+        out / "figures" / f"{stem}.json",
+        {
+            "window": {
+                "scene": "eth",
+                "split": "test",
+                "index": index,
+                "source": window.source,
+                "start_frame": window.start_frame,
+                "agents": window.num_agents,
+                "rule": "median constant-velocity FDE among windows with 2-4 scored agents, "
+                "each moving >= 2 m, and a bounding-box aspect <= 2.5",
+            },
+            "models": {label: weights for label, (_, weights) in models.items()},
+            "samples": QUALITATIVE_SAMPLES,
+            "seed": QUALITATIVE_SEED,
+            "observed": obs.tolist(),
+            "future": fut.tolist(),
+        },
+    )
+    where = f"{window.source}, frame {window.start_frame:g}, {window.num_agents} agents"
+    return FigureEntry(stem, caption, f"({where}) {note}".strip())
+
+
+# ---------------------------------------------------------------------------- robot set
+
+
+def _robot_travel(window: Window) -> float:
+    robot = ~window.scored
+    if not robot.any():
+        return -1.0
+    path = window.positions[:, robot]
+    return float(torch.linalg.vector_norm(path[1:] - path[:-1], dim=-1).sum())
+
+
+def robot_windows(data_root: Path | None, out: Path) -> FigureEntry:
+    stem, caption = "robot_windows", "Robot-set windows (PAMELA), like the paper's Fig. 2"
+    if data_root is None or not (data_root / "pamela").is_dir():
+        return FigureEntry(stem, caption, "no pamela/ folder in the data root", written=False)
+    from trajbench.datasets.pamela import load_pamela
+
+    pamela = load_pamela(data_root / "pamela", scenarios=ROBOT_SCENARIOS)
+    panels, chosen = [], []
+    for scenario in ROBOT_SCENARIOS:
+        best = None
+        for name, ws in pamela.windows.items():
+            if not name.startswith(f"{scenario}/"):
+                continue
+            for w in ws:
+                key = (_robot_travel(w), -w.start_frame)
+                if key[0] >= 0 and (best is None or key > best[0]):
+                    best = (key, name, w)
+        if best is None:
+            continue
+        _, name, w = best
+        title = f"{name} ({ROBOT_KIND.get(scenario, 'robot')}), frame {w.start_frame:g}"
+        panels.append(figures.RobotPanel(w.positions.numpy(), (~w.scored).numpy(), title))
+        chosen.append(
+            {
+                "run": name,
+                "start_frame": w.start_frame,
+                "agents": w.num_agents,
+                "robot_travel_m": _robot_travel(w),
+            }
+        )
+    if not panels:
+        return FigureEntry(stem, caption, "no robot-set window with the robot", written=False)
+    fig = figures.robot_windows_figure(panels, ncols=3)
+    figures.save_figure(fig, out / "figures" / stem)
+    atomic_write_json(
+        out / "figures" / f"{stem}.json",
+        {
+            "rule": "per scenario, the window in which the robot travels farthest",
+            "windows": chosen,
+        },
+    )
+    return FigureEntry(stem, caption)
+
+
+# ---------------------------------------------------------------------------- reliability
+
+
+def _mean_curve(curves: Sequence[Mapping[str, float]]) -> dict[float, float]:
+    levels = sorted({float(p) for c in curves for p in c})
+    return {p: statistics.fmean(c[k] for c in curves for k in c if float(k) == p) for p in levels}
+
+
+def row_curves(results: Sequence[Any]) -> dict[str, dict[float, float]]:
+    """Scene -> coverage curve, the mean over the row's results that stored one."""
+    by_scene: dict[str, list[Mapping[str, float]]] = {}
+    for r in results:
+        for s in r.scenes:
+            curve = s.extra.get("calibration_curve")
+            if curve:
+                by_scene.setdefault(s.scene, []).append(curve)
+    order = [s for s in SCENES if s in by_scene] + sorted(set(by_scene) - set(SCENES))
+    return {s: _mean_curve(by_scene[s]) for s in order}
+
+
+SHORT_LABELS = {
+    "social_stgcnn": "Social-STGCNN",
+    "cvae_stgcnn.z10": "CVAE z10",
+    "cvae_stgcnn.z20": "CVAE z20",
+    "cvae_stgcnn.z30": "CVAE z30",
+    "spp_cvae": "SPP-CVAE",
+    "constant_velocity": "CV",
+    "constant_velocity_sampled": "CV sampled",
+}
+
+
+def short_label(row: Row) -> str:
+    """A legend-sized row label: the model and the kind of weights."""
+    name = SHORT_LABELS.get(row.model, row.model)
+    return {"official": f"{name} (official)", "trained": f"{name} (trained)"}.get(
+        row.kind, name if row.kind == "baseline" else row.label
+    )
+
+
+def _row_stem(row: Row) -> str:
+    """A file stem that stays put when a row gains training seeds."""
+    name = row.model if row.kind != "other" else row.label
+    return f"reliability_{row.kind}_{slug(name)}"
+
+
+def reliability(inp: Inputs, out: Path) -> list[FigureEntry]:
+    caption = "Reliability diagrams: coverage of the p-probability region"
+    stems = {row.label: _row_stem(row) for row in inp.eth}
+    short = {row.label: short_label(row) for row in inp.eth}
+    per_row = {row.label: row_curves(row.results) for row in inp.eth}
+    per_row = {k: v for k, v in per_row.items() if v}
+    if not per_row:
+        return [
+            FigureEntry(
+                "reliability",
+                caption,
+                "no result stores coverage curves (ece evaluated by `trajbench paper --recompute`)",
+                written=False,
+            )
+        ]
+    entries = []
+    overview = {}
+    for label, curves in per_row.items():
+        overview[short[label]] = _mean_curve(
+            [{str(p): v for p, v in c.items()} for c in curves.values()]
+        )
+        stem = stems[label]
+        fig = reliability_figure({scene_label(s): c for s, c in curves.items()}, title=label)
+        figures.save_figure(fig, out / "figures" / stem)
+        entries.append(FigureEntry(stem, f"Reliability per scene: {label}"))
+    fig = reliability_figure(overview, title="Mean over the scenes")
+    figures.save_figure(fig, out / "figures" / "reliability")
+    doc = {
+        label: {s: {f"{p:g}": v for p, v in c.items()} for s, c in curves.items()}
+        for label, curves in per_row.items()
+    }
+    atomic_write_json(out / "figures" / "reliability.json", doc)
+    return [FigureEntry("reliability", caption + ", every model (mean over scenes)"), *entries]
+
+
+# ---------------------------------------------------------------------------- latent
+
+
+def latent_kl(inp: Inputs, out: Path) -> FigureEntry:
+    stem, caption = "latent_kl", "Latent KL per unit, CVAEs and the SPP ablation"
+    groups = latent_groups(inp.latent)
+    if not groups:
+        return FigureEntry(
+            stem,
+            caption,
+            "no latent diagnostics yet (they need trained CVAE "
+            "checkpoints and `trajbench paper --recompute`)",
+            written=False,
+        )
+    kl, subtitles, doc = {}, {}, {}
+    for model, docs in groups.items():
+        diags = [d["diagnostics"] for d in docs]
+        units = np.mean([d["kl_per_unit"] for d in diags], axis=0)
+        seeds = [d["config"].get("train_seed") for d in docs]
+        label = f"{model_label(model)}, {len(docs)} seed{'s' if len(docs) != 1 else ''}"
+        kl[label] = units
+        active = statistics.fmean(d["active_units"] for d in diags)
+        gap = statistics.fmean(d["gap_ade"] for d in diags)
+        subtitles[label] = f"active units {active:g}/{diags[0]['num_units']}, gap {gap:.3f} m"
+        doc[label] = {
+            "model": model,
+            "seeds": seeds,
+            "kl_per_unit": units.tolist(),
+            "active_units": active,
+            "gap_ade": gap,
+        }
+    fig = figures.latent_kl_figure(kl, subtitles=subtitles, ncols=2, sharey=False)
+    figures.save_figure(fig, out / "figures" / stem)
+    atomic_write_json(out / "figures" / f"{stem}.json", doc)
+    return FigureEntry(stem, caption, "(each panel has its own y scale)")
+
+
+def draw_figures(inp: Inputs, data_root: Path | None, out: Path) -> list[FigureEntry]:
+    """Every figure, and ``figures/index.json`` listing them (with why one is missing)."""
+    entries = [
+        qualitative(inp, data_root, out),
+        robot_windows(data_root, out),
+        *reliability(inp, out),
+        latent_kl(inp, out),
+    ]
+    atomic_write_json(out / "figures" / "index.json", [asdict(e) for e in entries])
+    return entries
+
+
+def figure_entries(out: Path) -> list[FigureEntry]:
+    """The entries of the last drawing (``figures/index.json``); [] before the first."""
+    path = out / "figures" / "index.json"
+    if not path.is_file():
+        return []
+    with open(path) as f:
+        return [FigureEntry(**e) for e in json.load(f)]

@@ -1,0 +1,504 @@
+"""What ``trajbench paper --recompute`` evaluates, and running it resumably.
+
+Layout (the contract with the training campaign), under the reports folder:
+
+- ``runs/<model>/<scene>/seed<k>/best/``: a trained checkpoint (weights.pt, meta.json,
+  config.toml); not every (model, scene, seed) needs to exist.
+- ``results/eth_ucy/<job>.json``, ``results/robot/<job>.json``: one ``EvalResult`` per
+  job; ``results/latent/<model>.seed<k>.json``: CVAE latent diagnostics.
+
+Jobs: the official Social-STGCNN checkpoints (5 sampling seeds), the constant-velocity
+baselines, and every training run found (one sampling seed, the scenes that exist). The
+robot protocol needs a run's five leave-one-out checkpoints. A job is skipped when its
+stored result was made with the same evaluation settings and the same checkpoint bytes
+(sha256), so a stopped recompute resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import json
+import re
+import statistics
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from trajbench.atomic import atomic_write_json
+from trajbench.bench.provenance import provenance
+from trajbench.bench.run_eval import EvalSpec, run_eval
+from trajbench.bench.weights import OFFICIAL, official_dir, resolve_weights
+from trajbench.datasets.cache import file_sha256
+from trajbench.datasets.scenes import SCENES, data_checksums, load_split, split_files
+from trajbench.protocols.metric_registry import list_metrics, resolve_metrics
+from trajbench.protocols.results import EvalResult
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+PROTOCOLS = ("eth_ucy", "robot")
+# The campaign's models (issue 7), in table order; any other model folder under runs/
+# is evaluated too and listed after these.
+TRAINED_MODELS = (
+    "social_stgcnn",
+    "cvae_stgcnn.z20",
+    "spp_cvae",
+    "cvae_stgcnn.z10",
+    "cvae_stgcnn.z30",
+)
+LATENT_MODELS = ("cvae_stgcnn.z20", "spp_cvae", "cvae_stgcnn.z10", "cvae_stgcnn.z30")
+SAMPLING_SEEDS = (0, 1, 2, 3, 4)
+CORE = "core"
+ALL = "all"
+PROB_SUFFIX = ".prob"
+_SEED_DIR = re.compile(r"seed(\d+)$")
+_SEED_IN_SPEC = re.compile(r"/seed(\d+)/")
+# What decides a result; a stored result with the same values is not recomputed.
+MATCH_KEYS = ("model", "scenes", "split", "k", "seeds", "metrics", "strict", "overrides")
+
+
+# ---------------------------------------------------------------------------- runs
+
+
+@dataclass(frozen=True)
+class Run:
+    """One training run (model, seed) of the campaign: its ``best/`` folder per scene."""
+
+    model: str
+    seed: int
+    checkpoints: dict[str, Path]
+
+    @property
+    def name(self) -> str:
+        return f"{self.model}.seed{self.seed}"
+
+    def weights_spec(self, reports: Path) -> str:
+        """``<reports>/runs/<model>/{scene}/seed<k>/best``, as ``weights.py`` reads it."""
+        return (reports / "runs" / self.model / "{scene}" / f"seed{self.seed}" / "best").as_posix()
+
+    def overrides(self) -> dict[str, Any]:
+        """The ``model_kwargs`` the run was trained with (equal across its scenes)."""
+        found = {scene: checkpoint_model_kwargs(path) for scene, path in self.checkpoints.items()}
+        distinct = {json.dumps(v, sort_keys=True) for v in found.values()}
+        if len(distinct) > 1:
+            raise ValueError(f"{self.name}: the scenes' checkpoints disagree on model_kwargs")
+        return next(iter(found.values()), {})
+
+
+def checkpoint_model_kwargs(path: Path) -> dict[str, Any]:
+    """The model's constructor arguments for a checkpoint folder: the full
+    ``model_config`` of its meta.json when recorded, else config.toml's ``model_kwargs``."""
+    meta = path / "meta.json"
+    if meta.is_file():
+        with open(meta) as f:
+            doc = json.load(f)
+        if isinstance(doc.get("model_config"), dict):
+            return dict(doc["model_config"])
+    toml = path / "config.toml"
+    if toml.is_file():
+        with open(toml, "rb") as f:
+            return dict(tomllib.load(f).get("model_kwargs", {}))
+    return {}
+
+
+def run_finished(run_dir: Path) -> bool:
+    """Whether a campaign run is done (``campaign.status``): not running, all epochs."""
+    from trajbench.bench.campaign import Run as CampaignRun
+    from trajbench.bench.campaign import status
+
+    model, scene, seed = run_dir.parents[1].name, run_dir.parent.name, run_dir.name
+    m = _SEED_DIR.match(seed)
+    if m is None:
+        return False
+    return status(CampaignRun(model, scene, int(m.group(1))), run_dir.parents[2].parent) == "done"
+
+
+def _model_order(model: str) -> tuple[int, str]:
+    return (TRAINED_MODELS.index(model) if model in TRAINED_MODELS else len(TRAINED_MODELS), model)
+
+
+def find_runs(reports: Path, *, unfinished: bool = False) -> list[Run]:
+    """Every finished ``runs/<model>/<scene>/seed<k>/best/``, grouped by (model, seed).
+
+    A run still training (or stopped before its last epoch) is left out unless
+    ``unfinished``: its ``best/`` is a moving target.
+    """
+    root = reports / "runs"
+    found: dict[tuple[str, int], dict[str, Path]] = {}
+    if root.is_dir():
+        for best in sorted(root.glob("*/*/seed*/best")):
+            seed_dir, scene_dir, model_dir = best.parent, best.parent.parent, best.parents[2]
+            m = _SEED_DIR.match(seed_dir.name)
+            ok = m and scene_dir.name in SCENES and (best / "weights.pt").is_file()
+            if ok and (unfinished or run_finished(seed_dir)):
+                key = (model_dir.name, int(m.group(1)))
+                found.setdefault(key, {})[scene_dir.name] = best
+    keys = sorted(found, key=lambda k: (_model_order(k[0]), k[1]))
+    return [
+        Run(m, s, {sc: found[(m, s)][sc] for sc in SCENES if sc in found[(m, s)]}) for m, s in keys
+    ]
+
+
+def train_seed_of(result: EvalResult) -> int | None:
+    """The training seed behind a result (from its job record or its weights spec)."""
+    job = result.config.get("paper_job") or {}
+    if job.get("train_seed") is not None:
+        return int(job["train_seed"])
+    m = _SEED_IN_SPEC.search(result.weights or "")
+    return int(m.group(1)) if m else None
+
+
+# ---------------------------------------------------------------------------- jobs
+
+
+@dataclass(frozen=True)
+class Job:
+    """One evaluation: ``results/<protocol>/<name>.json`` made from ``spec``."""
+
+    name: str
+    protocol: str
+    spec: EvalSpec
+    train_seed: int | None = None
+
+    def path(self, reports: Path) -> Path:
+        return reports / "results" / self.protocol / f"{self.name}.json"
+
+
+@dataclass(frozen=True)
+class LatentJob:
+    """Latent diagnostics of one CVAE run's checkpoint on ``scene``'s ``split``."""
+
+    run: Run
+    scene: str = "eth"
+    split: str = "val"
+    num_samples: int = 20
+    seed: int = 0
+    batch_size: int = 128
+
+    @property
+    def name(self) -> str:
+        return self.run.name
+
+    def path(self, reports: Path) -> Path:
+        return reports / "results" / "latent" / f"{self.name}.json"
+
+    def config(self) -> dict[str, Any]:
+        path = self.run.checkpoints[self.scene]
+        return {
+            "model": self.run.model,
+            "train_seed": self.run.seed,
+            "scene": self.scene,
+            "split": self.split,
+            "num_samples": self.num_samples,
+            "seed": self.seed,
+            "overrides": self.run.overrides(),
+            "checkpoint_sha256": file_sha256(path / "weights.pt"),
+        }
+
+
+@dataclass
+class Plan:
+    jobs: list[Job] = field(default_factory=list)
+    latent: list[LatentJob] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+
+def _metrics(spec: str | Sequence[str]) -> list[str]:
+    return resolve_metrics(spec) if isinstance(spec, str) else list(spec)
+
+
+def _official_available(data_root: Path) -> Path | None:
+    folder = official_dir(data_root)
+    return folder if all((folder / f"{s}.pth").is_file() for s in SCENES) else None
+
+
+def plan_jobs(
+    reports: Path,
+    data_root: Path,
+    *,
+    protocols: Sequence[str] = PROTOCOLS,
+    metrics: str | None = None,
+    rows: Sequence[str] = (),
+    latent: bool = True,
+    unfinished: bool = False,
+) -> Plan:
+    """The jobs for the reports folder. ``metrics`` ("core", "all", or a comma list)
+    replaces every job's default; ``rows`` keeps only job names matching a glob;
+    ``unfinished`` also evaluates runs that are still training (a preview)."""
+    plan = Plan()
+    eth_all = _metrics(metrics or ALL)
+    robot_metrics = _metrics(metrics or CORE)
+    core = _metrics(CORE)
+    prob = list_metrics("probabilistic")
+    official = _official_available(data_root)
+    runs = find_runs(reports, unfinished=unfinished)
+
+    def add(name: str, protocol: str, spec: EvalSpec, train_seed: int | None = None) -> None:
+        if rows and not any(fnmatch.fnmatchcase(name, pat) for pat in rows):
+            return
+        plan.jobs.append(Job(name, protocol, spec, train_seed))
+
+    for protocol in protocols:
+        metric_set = eth_all if protocol == "eth_ucy" else robot_metrics
+        robot = protocol == "robot"
+        if official is None:
+            if protocol == protocols[0]:
+                plan.notes.append(
+                    f"official Social-STGCNN checkpoints not found in {official_dir(data_root)} "
+                    "(set TRAJBENCH_REFERENCE): their rows are not recomputed"
+                )
+        else:
+            seeds = (0,) if robot else SAMPLING_SEEDS
+            add(
+                "social_stgcnn.official",
+                protocol,
+                EvalSpec("social_stgcnn", OFFICIAL, seeds=seeds, metrics=metric_set),
+            )
+        add("constant_velocity", protocol, EvalSpec("constant_velocity", metrics=metric_set))
+        if robot or metrics is not None:
+            add(
+                "constant_velocity_sampled",
+                protocol,
+                EvalSpec("constant_velocity_sampled", metrics=metric_set),
+            )
+        else:  # sampling seeds for ADE/FDE; the costly probabilistic metrics on seed 0
+            add(
+                "constant_velocity_sampled",
+                protocol,
+                EvalSpec("constant_velocity_sampled", seeds=SAMPLING_SEEDS, metrics=core),
+            )
+            add(
+                "constant_velocity_sampled" + PROB_SUFFIX,
+                protocol,
+                EvalSpec("constant_velocity_sampled", metrics=prob),
+            )
+        for run in runs:
+            scenes = list(run.checkpoints)
+            if robot and scenes != list(SCENES):
+                if not rows or any(fnmatch.fnmatchcase(run.name, p) for p in rows):
+                    plan.notes.append(
+                        f"{run.name}: robot protocol skipped, it needs all five leave-one-out "
+                        f"checkpoints (found {', '.join(scenes)})"
+                    )
+                continue
+            spec = EvalSpec(
+                run.model,
+                run.weights_spec(reports),
+                scenes=SCENES if robot else scenes,
+                metrics=metric_set,
+                overrides=run.overrides(),
+            )
+            add(run.name, protocol, spec, run.seed)
+    if latent:
+        for run in runs:
+            if run.model in LATENT_MODELS and "eth" in run.checkpoints:
+                if not rows or any(fnmatch.fnmatchcase(run.name, p) for p in rows):
+                    plan.latent.append(LatentJob(run))
+    return plan
+
+
+# ---------------------------------------------------------------------------- matching
+
+
+def checkpoint_digests(job: Job, data_root: Path) -> dict[str, str]:
+    """sha256 of each scene's checkpoint file (weights.pt of a checkpoint folder)."""
+    if job.spec.weights is None:
+        return {}
+    scenes = SCENES if job.protocol == "robot" else job.spec.scenes
+    out = {}
+    for scene in scenes:
+        path = Path(resolve_weights(job.spec.weights, scene, data_root) or "")
+        out[scene] = file_sha256(path / "weights.pt" if path.is_dir() else path)
+    return out
+
+
+def _canonical(obj: Any) -> str:
+    return json.dumps(obj, sort_keys=True, default=str)
+
+
+def _key(cfg: dict[str, Any], protocol: str, digests: dict[str, str]) -> str:
+    key = {k: cfg.get(k) for k in MATCH_KEYS}
+    key["metrics"] = sorted(key["metrics"] or [])  # registration order is import order
+    return _canonical({**key, "protocol": protocol, "checkpoint_sha256": digests})
+
+
+def job_key(job: Job, digests: dict[str, str]) -> str:
+    return _key(job.spec.config(), job.protocol, digests)
+
+
+def stored_key(result: EvalResult) -> str:
+    return _key(result.config, result.protocol, result.config.get("checkpoint_sha256", {}))
+
+
+def is_current(path: Path, key: str) -> bool:
+    """Whether ``path`` holds a result made with exactly these settings."""
+    if not path.is_file():
+        return False
+    try:
+        return stored_key(EvalResult.load(path)) == key
+    except (ValueError, KeyError, TypeError, json.JSONDecodeError):
+        return False
+
+
+# ---------------------------------------------------------------------------- running
+
+
+@dataclass
+class Summary:
+    ran: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    failed: list[tuple[str, str]] = field(default_factory=list)
+
+
+def _calibration_curves(result: EvalResult, stats: dict) -> None:
+    """Per scene, the coverage at each level (mean over sampling seeds) in ``extra``."""
+    from trajbench.protocols.calibration import calibration_curve
+
+    for scene in result.scenes:
+        curves = [
+            calibration_curve(st["ece"].rows)
+            for (sc, _), st in sorted(stats.items())
+            if sc == scene.scene and st.get("ece") is not None
+        ]
+        if curves:
+            scene.extra["calibration_curve"] = {
+                f"{p:g}": statistics.fmean(c[p] for c in curves) for p in curves[0]
+            }
+
+
+def _window_count(job: Job, data_root: Path, cache: dict) -> int:
+    """Window evaluations a job performs, for the progress bar."""
+    if job.protocol == "eth_ucy":
+        n = 0
+        for s in job.spec.scenes:
+            if s not in cache:
+                cache[s] = len(load_split(data_root, s, job.spec.split))
+            n += cache[s]
+        return n * len(job.spec.seeds)
+    if "robot" not in cache:
+        from trajbench.bench.robot_eval import robot_rows
+        from trajbench.datasets.pamela import load_pamela
+
+        rows = robot_rows(load_pamela(data_root / "pamela"))
+        cache["robot"] = sum(len(w) for w in rows.values())
+    ckpts = len(SCENES) if job.spec.weights is not None else 1
+    return cache["robot"] * ckpts * len(job.spec.seeds)
+
+
+def run_job(job: Job, data_root: Path, digests: dict[str, str], progress: Callable) -> EvalResult:
+    """Evaluate one job and return its result with the job record and calibration."""
+    if job.protocol == "robot":
+        from trajbench.bench.robot_eval import run_robot
+
+        result = run_robot(job.spec, data_root, include_robot=True, progress=progress)
+    else:
+        stats: dict = {}
+        keep = stats if "ece" in job.spec.metrics else None
+        result = run_eval(job.spec, data_root, progress=progress, keep_stats=keep)
+        _calibration_curves(result, stats)
+    result.config["checkpoint_sha256"] = digests
+    result.config["paper_job"] = {"name": job.name, "train_seed": job.train_seed}
+    return result
+
+
+def run_latent_job(job: LatentJob, data_root: Path, reports: Path) -> None:
+    """Latent diagnostics of the run's checkpoint; written to ``results/latent``."""
+    import torch
+
+    from trajbench.datasets.batch import iter_batches
+    from trajbench.models.registry import create_model
+    from trajbench.protocols.evaluate import padding_order
+    from trajbench.protocols.latent import latent_diagnostics
+
+    cfg = job.config()
+    path = job.run.checkpoints[job.scene]
+    model = create_model(job.run.model, weights=str(path), **cfg["overrides"])
+    windows = load_split(data_root, job.scene, job.split)
+    ordered = [windows[i] for i in padding_order(windows)]
+    diag = latent_diagnostics(
+        model,
+        iter_batches(ordered, job.batch_size),
+        generator=torch.Generator().manual_seed(job.seed),
+        num_samples=job.num_samples,
+    )
+    files = split_files(data_root, job.scene, job.split)
+    doc = {
+        "config": cfg,
+        "diagnostics": diag.to_dict(),
+        "provenance": provenance(
+            config=cfg, data_sha256=data_checksums(files, root=data_root), seeds=[job.seed]
+        ),
+    }
+    atomic_write_json(job.path(reports), doc)
+
+
+def latent_is_current(job: LatentJob, reports: Path) -> bool:
+    path = job.path(reports)
+    if not path.is_file():
+        return False
+    try:
+        with open(path) as f:
+            return _canonical(json.load(f).get("config")) == _canonical(job.config())
+    except (OSError, json.JSONDecodeError):
+        return False
+
+
+def recompute(
+    plan: Plan,
+    reports: Path,
+    data_root: Path,
+    *,
+    force: bool = False,
+    progress: bool = True,
+    log: Callable[[str], None] = print,
+) -> Summary:
+    """Run every job of ``plan`` whose stored result is missing or stale (all if force).
+
+    Each result is written atomically as soon as it is done; a failing job is reported
+    and the others still run.
+    """
+    summary = Summary()
+    todo: list[tuple[Job, dict[str, str]]] = []
+    for job in plan.jobs:
+        try:
+            digests = checkpoint_digests(job, data_root)
+        except FileNotFoundError as e:
+            summary.failed.append((job.name, str(e)))
+            continue
+        if not force and is_current(job.path(reports), job_key(job, digests)):
+            summary.skipped.append(f"{job.protocol}/{job.name}")
+        else:
+            todo.append((job, digests))
+    counts: dict = {}
+    total = sum(_window_count(j, data_root, counts) for j, _ in todo)
+    with tqdm(total=total, unit="win", disable=not progress, file=sys.stderr) as bar:
+        for job, digests in todo:
+            bar.set_description(f"{job.protocol}/{job.name}")
+            try:
+                result = run_job(job, data_root, digests, bar.update)
+            except (FileNotFoundError, ValueError, KeyError, RuntimeError) as e:
+                summary.failed.append((f"{job.protocol}/{job.name}", f"{type(e).__name__}: {e}"))
+                continue
+            result.save(job.path(reports))
+            summary.ran.append(f"{job.protocol}/{job.name}")
+            bar.write(f"wrote {job.path(reports)}")
+        for job in plan.latent:
+            name = f"latent/{job.name}"
+            if not force and latent_is_current(job, reports):
+                summary.skipped.append(name)
+                continue
+            bar.set_description(name)
+            try:
+                run_latent_job(job, data_root, reports)
+            except (FileNotFoundError, ValueError, KeyError, RuntimeError) as e:
+                summary.failed.append((name, f"{type(e).__name__}: {e}"))
+                continue
+            summary.ran.append(name)
+            bar.write(f"wrote {job.path(reports)}")
+    return summary

@@ -1,0 +1,382 @@
+"""Timing per registered model: size, batch-1 latency, batched throughput, training epoch.
+
+- **Latency per step**: one ``predict`` call on one prepared ETH test window (batch 1,
+  graph already built), the forward that produces the 12-step prediction, as the paper's
+  Table II "inference time per step". ``num_samples=1`` by default (one forward); the
+  K = 20 latency an evaluation pays is recorded beside it. Warm-up first, then
+  ``rounds`` rounds of ``calls`` calls timed with ``time.perf_counter`` (synchronised on
+  GPU); mean ± std over the rounds' per-call times.
+- **Throughput**: windows/s of ``predict(K=20)`` over the ETH val split in batches of
+  128 windows sorted by agent count (as the evaluation packs them), graphs prebuilt.
+- **Training epoch**: ``trajbench.bench.train.Trainer.train_epoch`` on the ETH train
+  split with the paper's config (batches of 128, SGD), after one warm-up epoch; the
+  per-epoch validation pass is not included. CPU only.
+
+``run_timing(out_dir)`` writes ``timing.json`` (every number, the machine, torch version
+and thread count) and renders ``timing.md`` / ``timing.tex`` with
+``reports.tables.timing_table``. ``python -m trajbench.bench.timing --out reports/timing``
+runs it; ``benchmarks/bench_models.py`` is the pytest-benchmark view of the same
+measurements.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import os
+import statistics
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from trajbench.atomic import atomic_write_json, atomic_write_text
+from trajbench.bench.list_cmd import parameter_count
+from trajbench.bench.provenance import git_commit, machine
+from trajbench.bench.weights import resolve_weights
+from trajbench.datasets.batch import TrajBatch, collate
+from trajbench.datasets.scenes import load_split, resolve_data_root
+from trajbench.datasets.window import Window
+from trajbench.models.registry import create_model, list_models
+from trajbench.protocols.evaluate import padding_order
+from trajbench.reports import paper_numbers
+from trajbench.reports.tables import Cell, TimingRow, timing_table, to_latex, to_markdown
+
+CVAE = "cvae_stgcnn.z20"
+BASELINE = "social_stgcnn"
+RATIOS = ((CVAE, BASELINE), ("cvae_stgcnn.z10", BASELINE), ("cvae_stgcnn.z30", BASELINE))
+BATCH = 128
+K = 20
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def summary(values: Sequence[float]) -> dict[str, float | int]:
+    """mean, std (sample; 0 for one value), median and n of a list of timings."""
+    vals = list(values)
+    std = statistics.stdev(vals) if len(vals) > 1 else 0.0
+    return {
+        "mean": statistics.fmean(vals),
+        "std": std,
+        "median": statistics.median(vals),
+        "n": len(vals),
+    }
+
+
+def make_model(name: str, device: torch.device | str = "cpu") -> Any:
+    """A registered model with its default weights where it ships them (else random)."""
+    model = create_model(name)
+    default = getattr(model.meta, "default_weights", None)
+    if default is not None:
+        try:
+            path = resolve_weights(default, "eth", resolve_data_root(None, must_exist=False))
+            model = create_model(name, weights=path)
+        except FileNotFoundError:
+            pass  # timing does not depend on the weights' values
+    if hasattr(model, "to"):
+        model = model.to(device)
+    if hasattr(model, "eval"):
+        model.eval()
+    return model
+
+
+def latency_window(windows: Sequence[Window]) -> Window:
+    """The first window with the median agent count: a typical, fixed window."""
+    counts = sorted(w.num_agents for w in windows)
+    median = counts[len(counts) // 2]
+    return next(w for w in windows if w.num_agents == median)
+
+
+def eval_batch(windows: Sequence[Window], device: torch.device | str = "cpu") -> TrajBatch:
+    """An inference batch as the evaluation builds it (graph on the observed frames)."""
+    return collate(list(windows), graph_frames=windows[0].obs_len).to(device)
+
+
+def eval_batches(windows: Sequence[Window], device: torch.device | str = "cpu") -> list[TrajBatch]:
+    order = [windows[i] for i in padding_order(windows)]
+    return [eval_batch(order[s : s + BATCH], device) for s in range(0, len(order), BATCH)]
+
+
+@torch.inference_mode()
+def predict_once(model: Any, batch: TrajBatch, num_samples: int = 1, seed: int = 0) -> None:
+    gen = torch.Generator(batch.positions.device).manual_seed(seed)
+    model.predict(batch, num_samples=num_samples, generator=gen)
+
+
+def measure_latency(
+    model: Any,
+    batch: TrajBatch,
+    *,
+    num_samples: int = 1,
+    warmup: int = 10,
+    rounds: int = 10,
+    calls: int = 20,
+) -> dict[str, float | int]:
+    """Seconds per ``predict`` call: mean ± std over ``rounds`` of ``calls`` calls."""
+    device = batch.positions.device
+    for _ in range(warmup):
+        predict_once(model, batch, num_samples)
+    _sync(device)
+    per_call = []
+    for _ in range(rounds):
+        start = time.perf_counter()
+        for _ in range(calls):
+            predict_once(model, batch, num_samples)
+        _sync(device)
+        per_call.append((time.perf_counter() - start) / calls)
+    return summary(per_call)
+
+
+def predict_all(model: Any, batches: Sequence[TrajBatch], num_samples: int = K) -> int:
+    """Predict every batch; returns the number of windows."""
+    for b in batches:
+        predict_once(model, b, num_samples)
+    _sync(batches[0].positions.device)
+    return sum(b.batch_size for b in batches)
+
+
+def measure_throughput(
+    model: Any, batches: Sequence[TrajBatch], *, rounds: int = 3
+) -> dict[str, float | int]:
+    """Windows per second of ``predict(K=20)`` over ``batches`` (one warm-up pass)."""
+    predict_all(model, batches[:1])
+    rates = []
+    for _ in range(rounds):
+        start = time.perf_counter()
+        n = predict_all(model, batches)
+        rates.append(n / (time.perf_counter() - start))
+    return summary(rates)
+
+
+def make_trainer(name: str, train: Sequence[Window], val: Sequence[Window]) -> Any | None:
+    """The project's ``Trainer`` for a trainable model with the paper's config (CPU);
+    None for a model that does not train. Nothing is written until ``Trainer.run``."""
+    if not getattr(create_model(name).meta, "trainable", False):
+        return None
+    from trajbench.bench.config import TrainConfig
+    from trajbench.bench.train import TrainData, Trainer
+
+    out = Path(tempfile.gettempdir()) / "trajbench-timing" / name
+    config = TrainConfig(model=name, scene="eth", out_dir=str(out))
+    return Trainer(config, TrainData.from_windows(list(train), list(val)), progress=False)
+
+
+def measure_train_epoch(trainer: Any, *, rounds: int = 2) -> dict[str, float | int]:
+    """Seconds per ``Trainer.train_epoch`` (one warm-up epoch first, then ``rounds``)."""
+    trainer.train_epoch(0)
+    times = []
+    for epoch in range(1, rounds + 1):
+        start = time.perf_counter()
+        trainer.train_epoch(epoch)
+        times.append(time.perf_counter() - start)
+    return summary(times)
+
+
+def measure_model(
+    name: str,
+    window: Window,
+    throughput_batches: Sequence[TrajBatch],
+    train_val: tuple[Sequence[Window], Sequence[Window]] | None,
+    *,
+    device: torch.device,
+    log: Callable[[str], None] = lambda s: None,
+) -> dict[str, Any]:
+    """Every timing of one model; ``train_val`` None skips training (e.g. on a GPU)."""
+    model = make_model(name, device)
+    one = eval_batch([window], device)
+    row: dict[str, Any] = {"params": parameter_count(model)}
+    row["latency_s"] = measure_latency(model, one, num_samples=1)
+    row["latency_k20_s"] = measure_latency(model, one, num_samples=K, rounds=5)
+    row["throughput_windows_per_s"] = measure_throughput(model, throughput_batches)
+    trainer = make_trainer(name, *train_val) if train_val is not None else None
+    row["train_epoch_s"] = measure_train_epoch(trainer) if trainer is not None else None
+    log(
+        f"{name}: {row['params']:,} params, {row['latency_s']['mean'] * 1e3:.3f} ms/step, "
+        f"{row['throughput_windows_per_s']['mean']:.0f} windows/s"
+        + (
+            f", {row['train_epoch_s']['mean']:.1f} s/epoch"
+            if row["train_epoch_s"] is not None
+            else ""
+        )
+    )
+    return row
+
+
+def _cell(d: dict[str, Any] | None) -> Cell | None:
+    return None if d is None else Cell(d["mean"], d["std"], d["n"])
+
+
+def timing_rows(doc: dict[str, Any]) -> list[TimingRow]:
+    """The rows of ``timing_table`` from a ``timing.json`` document."""
+    return [
+        TimingRow(
+            name,
+            row.get("params"),
+            _cell(row.get("latency_s")),
+            _cell(row.get("throughput_windows_per_s")),
+            _cell(row.get("train_epoch_s")),
+        )
+        for name, row in doc["models"].items()
+    ]
+
+
+def latency_ratios(doc: dict[str, Any]) -> dict[str, float]:
+    """Mean-latency ratios (batch 1, one forward) of ``RATIOS`` present in ``doc``."""
+    models = doc["models"]
+    out = {}
+    for num, den in RATIOS:
+        if num in models and den in models:
+            out[f"{num} / {den}"] = (
+                models[num]["latency_s"]["mean"] / models[den]["latency_s"]["mean"]
+            )
+    return out
+
+
+def paper_ratios() -> dict[str, float]:
+    """The seed paper's Table II latency ratios (A100), keyed like ``latency_ratios``."""
+    rep = paper_numbers.TABLE2
+    base = rep["social_stgcnn"].inference_s
+    return {
+        f"cvae_stgcnn.{z} / {BASELINE}": rep[z].inference_s / base for z in ("z10", "z20", "z30")
+    }
+
+
+def render_timing(doc: dict[str, Any], out_dir: Path, name: str = "timing") -> list[Path]:
+    """``<name>.md`` and ``<name>.tex`` from a timing document (deterministic)."""
+    mach = {**doc["machine"], "torch_version": doc["torch_version"]}
+    table = timing_table(
+        timing_rows(doc),
+        machine=mach,
+        ratios=[r for r in RATIOS if r[0] in doc["models"] and r[1] in doc["models"]],
+    )
+    settings = doc["settings"]
+    load = doc["machine"].get("load_average")
+    busy = (
+        f" Load average {load[0]:g} on {doc['machine'].get('cpu_count')} cores when measured."
+        if load
+        else ""
+    )
+    extra_notes = (
+        f"Device {doc['device']}.{busy} Latency window: {settings['latency_window']}; throughput: "
+        f"{settings['throughput_split']}, batches of {BATCH}, K = {K}; training: "
+        f"{settings['train_split']}, batches of {BATCH}. {settings['train_note']}",
+        "Latency at K = 20 (what an evaluation pays per window): "
+        + ", ".join(
+            f"{m} {r['latency_k20_s']['mean'] * 1e3:.2f} ms" for m, r in doc["models"].items()
+        )
+        + ".",
+    )
+    table = replace(table, notes=table.notes + extra_notes)
+    paths = [out_dir / f"{name}.md", out_dir / f"{name}.tex"]
+    atomic_write_text(paths[0], to_markdown(table))
+    atomic_write_text(paths[1], to_latex(table))
+    return paths
+
+
+def run_timing(
+    out_dir: str | Path = "reports/timing",
+    *,
+    data_root: str | Path | None = None,
+    models: Sequence[str] | None = None,
+    device: str = "cpu",
+    threads: int | None = None,
+    name: str | None = None,
+    log: Callable[[str], None] = print,
+) -> Path:
+    """Measure every registered model (or ``models``) and write ``<name>.json/.md/.tex``.
+
+    ``threads`` sets ``torch.set_num_threads`` first (None: torch's default). On a busy
+    machine use 1: spinning OpenMP threads that wait for a core inflate small-op latency
+    many times over; the load average at the start is recorded with the machine.
+    ``name`` defaults to ``timing`` on the CPU and ``timing_<device type>`` elsewhere.
+    Returns the JSON's path.
+    """
+    if threads:
+        torch.set_num_threads(threads)
+    load = os.getloadavg() if hasattr(os, "getloadavg") else None
+    out_dir = Path(out_dir)
+    root = resolve_data_root(data_root)
+    dev = torch.device(device)
+    name = name or ("timing" if dev.type == "cpu" else f"timing_{dev.type}")
+    test = load_split(root, "eth", "test")
+    window = latency_window(test)
+    val = load_split(root, "eth", "val")
+    thr = eval_batches(val, dev)
+    train = load_split(root, "eth", "train")
+    train_val = (train, val) if dev.type == "cpu" else None
+    rows = {}
+    for m in models or list_models():
+        rows[m] = measure_model(m, window, thr, train_val, device=dev, log=log)
+    mach = machine()
+    if load is not None:
+        mach["load_average"] = [round(x, 2) for x in load]
+    if dev.type == "cuda":
+        mach["device"] = torch.cuda.get_device_name(dev)
+    doc: dict[str, Any] = {
+        "device": str(dev),
+        "machine": mach,
+        "torch_version": torch.__version__,
+        "torch_threads": torch.get_num_threads(),
+        "commit": git_commit(),
+        "settings": {
+            "latency_window": f"ETH test, {window.source} frame {window.start_frame:g}, "
+            f"{window.num_agents} agents",
+            "latency": "predict(num_samples=1), batch 1, 10 warm-up calls, 10 rounds of 20",
+            "throughput_split": f"ETH val ({len(val)} windows)",
+            "train_split": f"ETH train ({len(train)} windows)",
+            "train_note": "Training: trajbench.bench.train.Trainer.train_epoch with the "
+            "paper's config (shuffle, bucket packing, SGD), validation not included."
+            if train_val is not None
+            else "Training not timed on this device (the trainer runs on the CPU).",
+        },
+        "models": rows,
+        "created": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+    }
+    doc["latency_ratios"] = latency_ratios(doc)
+    doc["paper_latency_ratio"] = paper_ratios()
+    path = out_dir / f"{name}.json"
+    atomic_write_json(path, doc)
+    render_timing(doc, out_dir, name)
+    for k, v in doc["latency_ratios"].items():
+        rep = doc["paper_latency_ratio"].get(k)
+        log(
+            f"latency ratio {k}: {v:.2f}x"
+            + (f" (the paper, on an A100: {rep:.2f}x)" if rep else "")
+        )
+    return path
+
+
+def load_timing(path: str | Path) -> dict[str, Any] | None:
+    """A ``timing.json`` document, or None when there is none."""
+    path = Path(path)
+    if not path.is_file():
+        return None
+    with open(path) as f:
+        return json.load(f)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", default="reports/timing", help="output folder")
+    p.add_argument("--data-root", default=None)
+    p.add_argument("--models", default=None, help="comma-separated (default: every model)")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
+    args = p.parse_args(argv)
+    models = args.models.split(",") if args.models else None
+    run_timing(
+        args.out, data_root=args.data_root, models=models, device=args.device, threads=args.threads
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

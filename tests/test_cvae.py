@@ -306,3 +306,13 @@ def test_diagnostics_toy_case(name):
     assert dead.relative_gap_ade != dead.relative_gap_ade  # NaN: nothing to compare
     assert dead.to_dict()["relative_gap_ade"] is None
     assert not model.training
+
+
+def test_encoder_summary_matches_the_paper_table_iii():
+    from trajbench.models.registry import create_model
+
+    s = create_model("cvae_stgcnn.z20").encoder_summary()
+    assert (s["prior"]["gcn_layers"], s["prior"]["tcn_layers"]) == (3, 3)
+    assert (s["recognition"]["gcn_layers"], s["recognition"]["tcn_layers"]) == (2, 2)
+    assert s["prior"]["dropout"] == 0 and s["prior"]["noise"] == 0
+    assert s["recognition"]["dropout"] > 0 and s["recognition"]["noise"] > 0

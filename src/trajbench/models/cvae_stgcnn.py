@@ -514,6 +514,30 @@ class LatentSTGCNBase(nn.Module):
         return Prediction(samples=to_absolute(disp, batch.last_obs), gaussian=g)
 
     # -- metadata
+    def encoder_summary(self) -> dict[str, dict[str, Any]]:
+        """Table III read off the built modules (not typed by hand): layer counts, inputs,
+        dropout rate and noise scale of the prior and recognition networks."""
+
+        def describe(enc: STGCNEncoder, frames: str, noise: float, role: str) -> dict:
+            return {
+                "input": frames,
+                "gcn_layers": sum(isinstance(b.gcn, nn.Module) for b in enc.blocks),
+                "tcn_layers": sum(isinstance(b.tcn, nn.Module) for b in enc.blocks),
+                "dropout": float(enc.dropout),
+                "noise": float(noise),
+                "role": role,
+            }
+
+        return {
+            "prior": describe(self.prior_encoder, "Past trajectories", 0.0, "Conditional prior"),
+            "recognition": describe(
+                self.recog_encoder,
+                "Past + future trajectories",
+                self.recog_noise_std,
+                "Approximate posterior",
+            ),
+        }
+
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
 

@@ -26,7 +26,7 @@ URL = "https://example.invalid/"
 @pytest.fixture(autouse=True)
 def only_data_command(monkeypatch):
     """Keep these tests independent of the other sub-command modules."""
-    monkeypatch.setattr(cli, "COMMAND_MODULES", ("trajbench.bench.data_cmd",))
+    monkeypatch.setattr(cli, "COMMANDS", {"data": "trajbench.bench.data_cmd"})
 
 
 @pytest.fixture

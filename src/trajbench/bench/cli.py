@@ -6,36 +6,35 @@ import argparse
 import importlib
 import sys
 
-COMMAND_MODULES = (
-    "trajbench.bench.list_cmd",
-    "trajbench.bench.eval_cmd",
-    "trajbench.bench.data_cmd",
-    "trajbench.bench.train_cmd",
-    "trajbench.bench.campaign_cmd",
-    "trajbench.bench.compare_cmd",
-    "trajbench.bench.paper_cmd",
-    "trajbench.bench.check_cmd",
-)
+# command -> module with ``register(subparsers)``; only the invoked one is imported, so
+# ``trajbench eval`` does not pay for matplotlib or scipy.stats that ``paper`` needs
+COMMANDS = {
+    "list": "trajbench.bench.list_cmd",
+    "eval": "trajbench.bench.eval_cmd",
+    "data": "trajbench.bench.data_cmd",
+    "train": "trajbench.bench.train_cmd",
+    "campaign": "trajbench.bench.campaign_cmd",
+    "compare": "trajbench.bench.compare_cmd",
+    "paper": "trajbench.bench.paper_cmd",
+    "check": "trajbench.bench.check_cmd",
+}
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="trajbench", description="Benchmark harness for pedestrian trajectory predictors."
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as e:
-            if e.name == name:
-                continue
-            raise
-        module.register(sub)
+    for name, module in COMMANDS.items():
+        if only is None or name == only:
+            importlib.import_module(module).register(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    only = argv[0] if argv and argv[0] in COMMANDS else None
+    args = build_parser(only).parse_args(argv)
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:

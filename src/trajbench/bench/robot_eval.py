@@ -32,9 +32,13 @@ def robot_rows(pamela) -> dict[str, list]:
 
 
 def checkpoint_scenes(spec: EvalSpec, data_root: Path) -> list[str | None]:
-    """The leave-one-out scenes whose checkpoints get evaluated (None: no weights)."""
-    _, path = build_model(spec, SCENES[0], data_root)
-    return [None] if path is None else list(SCENES)
+    """The leave-one-out scenes whose checkpoints get evaluated, one per distinct file
+    (None: no weights). A single checkpoint given for every scene is evaluated once."""
+    seen: dict[str | None, str] = {}
+    for scene in SCENES:
+        _, path = build_model(spec, scene, data_root)
+        seen.setdefault(path, scene)
+    return [None] if None in seen else list(seen.values())
 
 
 def run_robot(

@@ -71,8 +71,9 @@ class Metric:
 
 
 _METRICS: dict[str, Metric] = {}
-_BUILTIN_MODULES = ("trajbench.protocols.best_of_k", "trajbench.protocols.probabilistic")
-_loaded = False
+_CORE_MODULE = "trajbench.protocols.best_of_k"
+_FULL_MODULE = "trajbench.protocols.probabilistic"  # scipy/sklearn: imported on demand
+_loaded: set[str] = set()
 
 
 def register_metric(metric: Metric) -> Metric:
@@ -82,28 +83,24 @@ def register_metric(metric: Metric) -> Metric:
     return metric
 
 
-def _load() -> None:
-    global _loaded
-    if _loaded:
-        return
-    _loaded = True
+def _load(full: bool) -> None:
     import importlib
 
-    for mod in _BUILTIN_MODULES:
-        try:
+    for mod in (_CORE_MODULE, _FULL_MODULE) if full else (_CORE_MODULE,):
+        if mod not in _loaded:
+            _loaded.add(mod)
             importlib.import_module(mod)
-        except ModuleNotFoundError as e:
-            if e.name != mod:
-                raise
 
 
 def list_metrics(group: str | None = None) -> list[str]:
-    _load()
+    _load(full=group != "core")
     return [n for n, m in _METRICS.items() if group is None or m.group == group]
 
 
 def get_metric(name: str) -> Metric:
-    _load()
+    _load(full=False)
+    if name not in _METRICS:
+        _load(full=True)
     if name not in _METRICS:
         close = difflib.get_close_matches(name, _METRICS, n=3, cutoff=0.5)
         hint = f" Did you mean {', '.join(repr(c) for c in close)}?" if close else ""

@@ -105,7 +105,21 @@ def _latency(model, batch, repeats: int) -> float:
 
 
 def timing_ratios(data_root: Path, repeats: int = 30) -> dict[str, float]:
-    """CVAE/Social-STGCNN latency (one window) and batched/per-window throughput."""
+    """CVAE/Social-STGCNN latency (one window) and batched/per-window throughput.
+
+    Measured on one torch thread: tiny kernels on several threads mostly measure
+    OpenMP spin-waits when anything else runs on the machine, and the ratios then
+    say nothing about the code.
+    """
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _timing_ratios(data_root, repeats)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _timing_ratios(data_root: Path, repeats: int) -> dict[str, float]:
     windows = load_split(data_root, "zara1", "test")
     one = collate(windows[:1], graph_frames=8)
     stgcnn = create_model("social_stgcnn")

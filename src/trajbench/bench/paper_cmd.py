@@ -46,7 +46,13 @@ def register(sub) -> None:
         "--unfinished", action="store_true", help="also evaluate runs still training (preview)"
     )
     p.add_argument("--dry-run", action="store_true", help="list the jobs and their state")
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch threads (default 1: results and figures then do not depend on the "
+        "thread count's summation order, and small kernels run fastest on a shared machine)",
+    )
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
 

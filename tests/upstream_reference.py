@@ -21,8 +21,11 @@ class RefSTGCN(nn.Module):
         self.gcn = nn.Module()
         self.gcn.conv = nn.Conv2d(2, 5, 1)
         self.tcn = nn.Sequential(
-            nn.BatchNorm2d(5), nn.PReLU(), nn.Conv2d(5, 5, (3, 1), (1, 1), (1, 0)),
-            nn.BatchNorm2d(5), nn.Dropout(0.0),
+            nn.BatchNorm2d(5),
+            nn.PReLU(),
+            nn.Conv2d(5, 5, (3, 1), (1, 1), (1, 0)),
+            nn.BatchNorm2d(5),
+            nn.Dropout(0.0),
         )
         self.residual = nn.Sequential(nn.Conv2d(2, 5, 1), nn.BatchNorm2d(5))
         self.prelu = nn.PReLU()
@@ -37,8 +40,9 @@ class RefSocialSTGCNN(nn.Module):
     def __init__(self):
         super().__init__()
         self.st_gcns = nn.ModuleList([RefSTGCN()])
-        self.tpcnns = nn.ModuleList([nn.Conv2d(8, 12, 3, padding=1)] +
-                                    [nn.Conv2d(12, 12, 3, padding=1) for _ in range(4)])
+        self.tpcnns = nn.ModuleList(
+            [nn.Conv2d(8, 12, 3, padding=1)] + [nn.Conv2d(12, 12, 3, padding=1) for _ in range(4)]
+        )
         self.tpcnn_ouput = nn.Conv2d(12, 12, 3, padding=1)
         self.prelus = nn.ModuleList([nn.PReLU() for _ in range(5)])
 

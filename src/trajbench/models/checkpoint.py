@@ -41,8 +41,10 @@ def load_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
     path = Path(path)
     file = path / WEIGHTS_FILE if path.is_dir() else path
     if not file.is_file():
-        raise FileNotFoundError(f"no checkpoint at {file} (expected a state_dict file or a "
-                                f"directory holding {WEIGHTS_FILE})")
+        raise FileNotFoundError(
+            f"no checkpoint at {file} (expected a state_dict file or a "
+            f"directory holding {WEIGHTS_FILE})"
+        )
     return torch.load(file, map_location="cpu", weights_only=True)
 
 

@@ -44,9 +44,7 @@ class MetricStats:
 
     @staticmethod
     def cat(parts: list[MetricStats]) -> MetricStats:
-        return MetricStats(
-            torch.cat([p.rows for p in parts]), torch.cat([p.window for p in parts])
-        )
+        return MetricStats(torch.cat([p.rows for p in parts]), torch.cat([p.window for p in parts]))
 
 
 def mean_of_first(rows: torch.Tensor) -> float:

@@ -62,7 +62,7 @@ def test_port_equals_independent_reference_one_by_one_and_padded(sd):
             one = ref(rel.permute(2, 0, 1).unsqueeze(0), lap)[0]
             n = w.num_agents
             # float32 round-off scales with the output size (random weights give ~100)
-            tol = 1e-5 * max(1.0, float(one.abs().max()))
+            tol = 1e-5 * max(1.0, float(one.detach().abs().max()))
             np.testing.assert_allclose(padded[i, :, :, :n], one, atol=tol)
             assert torch.all(padded[i, :, :, n:] == 0)
 
@@ -103,7 +103,7 @@ def test_training_batchnorm_uses_per_window_statistics():
         lap = torch.tensor(ref_graph(rel.double().numpy()), dtype=torch.float32)
         one = ref(rel.permute(2, 0, 1).unsqueeze(0), lap)[0]
         n = w.num_agents
-        tol = 1e-5 * max(1.0, float(one.abs().max()))
+        tol = 1e-5 * max(1.0, float(one.detach().abs().max()))
         np.testing.assert_allclose(padded[i, :, :, :n].detach(), one.detach(), atol=tol)
     # running statistics after three sequential windows equal the closed-form update
     for key in ("st_gcns.0.tcn.0.running_mean", "st_gcns.0.residual.1.running_var"):

@@ -383,3 +383,28 @@ def test_cli_trains_from_a_data_root_without_reading_test(tmp_path: Path, capsys
     flags = ["train", "--resume", "--out", str(out), "--epochs", "3", "--no-progress"]
     assert cli_main([*flags, "--data-root", str(root)]) == 0
     assert torch.load(out / "last" / STATE_FILE, weights_only=True)["epoch"] == 3
+
+
+def test_eval_scores_the_val_split_with_model_options(tmp_path: Path, capsys, monkeypatch):
+    monkeypatch.setenv("TRAJBENCH_CACHE", str(tmp_path / "cache"))
+    root = tmp_path / "data"
+    _write_scene(root, "val", 1)
+    test_dir = root / "eth_ucy" / "eth" / "test"
+    test_dir.mkdir(parents=True)
+    (test_dir / "secret.txt").write_text("not a trajectory file\n")  # would fail to parse
+    args = ["eval", "--model", "constant_velocity_sampled", "--scenes", "eth", "--split", "val"]
+    args += ["--data-root", str(root), "--no-progress"]
+    outs = []
+    for std in ("0.0", "40.0"):
+        out = tmp_path / f"cv{std}.json"
+        opt = f"heading_std_deg={std}"
+        assert cli_main([*args, "--model-option", opt, "--output", str(out)]) == 0
+        outs.append(json.loads(out.read_text()))
+    assert "split=val" in capsys.readouterr().out
+    assert outs[0]["config"]["split"] == "val"
+    assert outs[1]["config"]["overrides"] == {"heading_std_deg": 40.0}
+    # with no heading noise every sample is the same straight line: best-of-K gains nothing
+    ade = [o["scenes"][0]["metrics"]["ade"] for o in outs]
+    assert ade[1] < ade[0]
+    assert cli_main([*args, "--model-option", "heading_stdd=1.0"]) == 2
+    assert "takes no option heading_stdd; it takes: heading_std_deg" in capsys.readouterr().err

@@ -19,6 +19,12 @@ def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", required=True, help="registered model name (see trajbench list)")
     p.add_argument("--weights", default=None, help="checkpoint file/dir, or 'official'")
     p.add_argument("--scenes", default="all", help="'all' or comma-separated scene names")
+    p.add_argument(
+        "--split",
+        choices=("test", "val"),
+        default="test",
+        help="split to score; use val to choose between models or options",
+    )
     p.add_argument("--k", type=int, default=20, help="samples per agent for best-of-K")
     p.add_argument("--seed", type=int, default=0, help="first sampling seed")
     p.add_argument("--seeds", type=int, default=1, help="number of sampling seeds")
@@ -32,6 +38,13 @@ def add_common(p: argparse.ArgumentParser) -> None:
         default=[],
         metavar="KEY=VALUE",
         help="metric option, TOML value (e.g. kde_samples=500); repeatable",
+    )
+    p.add_argument(
+        "--model-option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help='model constructor argument, TOML value (e.g. decode="mean"); repeatable',
     )
 
 
@@ -50,12 +63,14 @@ def spec_from_args(args) -> EvalSpec:
         model=args.model,
         weights=args.weights,
         scenes=parse_scenes(args.scenes),
+        split=args.split,
         k=args.k,
         seeds=list(range(args.seed, args.seed + args.seeds)),
         metrics=resolve_metrics(args.metrics),
         batch_size=args.batch_size,
         strict=args.strict,
         options=dict(parse_assignment(a) for a in args.metric_option),
+        overrides=dict(parse_assignment(a) for a in args.model_option),
     )
 
 
@@ -80,6 +95,8 @@ def result_table(result: EvalResult, average: bool = True) -> str:
 
 def run(args) -> int:
     if args.protocol == "robot":
+        if args.split != "test":
+            raise SystemExit("--split applies to ETH/UCY; the robot protocol scores every window")
         from trajbench.bench.robot_eval import run_robot_cmd
 
         return run_robot_cmd(args)
@@ -89,7 +106,8 @@ def run(args) -> int:
     total = sum(len(w) for w in windows.values()) * len(spec.seeds)
     with tqdm(total=total, unit="win", disable=args.no_progress, file=sys.stderr) as bar:
         result = run_eval(spec, data_root, progress=bar.update)
-    print(f"{spec.model}  K={spec.k}  seeds={spec.seeds}")
+    extra = f"  {spec.overrides}" if spec.overrides else ""
+    print(f"{spec.model}  split={spec.split}  K={spec.k}  seeds={spec.seeds}{extra}")
     print(result_table(result))
     if args.output:
         result.save(args.output)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import difflib
 import importlib
+import inspect
 from collections.abc import Callable
 from importlib.metadata import entry_points
 
@@ -91,4 +92,19 @@ def create_model(name: str, weights: str | None = None, **overrides) -> Predicto
         )
     if weights is not None:
         overrides["weights"] = weights
+    _check_options(name, _REGISTRY[name], overrides)
     return _REGISTRY[name](**overrides)
+
+
+def _check_options(name: str, factory: Callable, overrides: dict) -> None:
+    """A misspelt option is named, with the ones the model takes, instead of a TypeError."""
+    try:
+        params = inspect.signature(factory).parameters
+    except (TypeError, ValueError):
+        return
+    if any(p.kind is p.VAR_KEYWORD for p in params.values()):
+        return
+    unknown = sorted(set(overrides) - set(params))
+    if unknown:
+        known = ", ".join(sorted(set(params) - {"weights"})) or "none"
+        raise ValueError(f"model {name!r} takes no option {', '.join(unknown)}; it takes: {known}")

@@ -14,11 +14,12 @@ from pathlib import Path
 from tqdm import tqdm
 
 from trajbench.bench.provenance import provenance
-from trajbench.bench.run_eval import EvalSpec, build_model, mean_std
+from trajbench.bench.run_eval import EvalSpec, build_model
 from trajbench.datasets.pamela import SCENARIOS, load_pamela
 from trajbench.datasets.scenes import SCENES, data_checksums
 from trajbench.protocols.evaluate import evaluate_windows
 from trajbench.protocols.results import EvalResult, SceneResult
+from trajbench.protocols.stats import mean_and_std
 
 ROBOT_SCENARIOS = ("S2", "S3", "S4")
 ALL_ROBOT = "S2-S4"
@@ -70,12 +71,14 @@ def run_robot(
                 ).values
                 for s in spec.seeds
             ]
-            per_ckpt[row][ck or "-"] = {m: mean_std([r[m] for r in runs])[0] for m in spec.metrics}
+            per_ckpt[row][ck or "-"] = {
+                m: mean_and_std([r[m] for r in runs])[0] for m in spec.metrics
+            }
     scenes = []
     for row, windows in rows.items():
         metrics, stds = {}, {}
         for m in spec.metrics:
-            metrics[m], stds[m] = mean_std([v[m] for v in per_ckpt[row].values()])
+            metrics[m], stds[m] = mean_and_std([v[m] for v in per_ckpt[row].values()])
         counts = (
             pamela.scenario_counts(row).__dict__ if row != ALL_ROBOT else {"windows": len(windows)}
         )

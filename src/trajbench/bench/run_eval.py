@@ -14,6 +14,7 @@ from trajbench.datasets.window import Window
 from trajbench.models.registry import create_model
 from trajbench.protocols.evaluate import SceneEvaluation, evaluate_windows
 from trajbench.protocols.results import EvalResult, SceneResult
+from trajbench.protocols.stats import mean_and_std
 
 
 @dataclass
@@ -71,19 +72,11 @@ def build_model(spec: EvalSpec, scene: str, data_root: Path):
     return model, path
 
 
-def mean_std(values: list[float | None]) -> tuple[float | None, float | None]:
-    if any(v is None for v in values):
-        return None, None
-    mean = statistics.fmean(values)
-    std = statistics.stdev(values) if len(values) > 1 else 0.0
-    return mean, std
-
-
 def summarise(scene: str, runs: list[SceneEvaluation], extra: dict) -> SceneResult:
     names = list(runs[0].values)
     metrics, stds = {}, {}
     for n in names:
-        metrics[n], stds[n] = mean_std([r.values[n] for r in runs])
+        metrics[n], stds[n] = mean_and_std([r.values[n] for r in runs])
     return SceneResult(
         scene=scene,
         metrics=metrics,

@@ -35,6 +35,16 @@ class SeedSummary:
     runs: list[SceneEvaluation]
 
 
+def mean_and_std(xs: Sequence[float | None]) -> tuple[float | None, float | None]:
+    """(mean, sample std); std is None for one value, both are None if any value is n/a."""
+    if not xs:
+        raise ValueError("no values to summarise")
+    if any(x is None for x in xs):
+        return None, None
+    arr = np.asarray(xs, dtype=np.float64)
+    return float(arr.mean()), (float(arr.std(ddof=1)) if len(arr) > 1 else None)
+
+
 def seed_summary(values: Sequence[Mapping[str, float | None]]) -> tuple[dict, dict]:
     """Per metric: (mean, sample std) over seeds; None where any seed had n/a."""
     if not values:
@@ -42,13 +52,7 @@ def seed_summary(values: Sequence[Mapping[str, float | None]]) -> tuple[dict, di
     mean: dict[str, float | None] = {}
     std: dict[str, float | None] = {}
     for name in values[0]:
-        xs = [v[name] for v in values]
-        if any(x is None for x in xs):
-            mean[name], std[name] = None, None
-            continue
-        arr = np.asarray(xs, dtype=np.float64)
-        mean[name] = float(arr.mean())
-        std[name] = float(arr.std(ddof=1)) if len(arr) > 1 else None
+        mean[name], std[name] = mean_and_std([v[name] for v in values])
     return mean, std
 
 

@@ -20,13 +20,13 @@ import pytest
 from matplotlib.figure import Figure
 
 from trajbench.protocols.results import EvalResult, SceneResult
-from trajbench.reports import figures, paper_numbers, tables
+from trajbench.reports import cells, figures, paper_numbers, render, tables
+from trajbench.reports.cells import Cell, combine, fmt_cell
 from trajbench.reports.provenance import (
     data_digest,
     provenance_markdown,
     results_provenance_markdown,
 )
-from trajbench.reports.tables import Cell, combine
 
 GOLDEN = Path(__file__).parent / "golden"
 SEED_PAPER = Path(__file__).resolve().parents[2] / "shared" / "seed"
@@ -139,7 +139,7 @@ MACHINE = {
 }
 
 
-def all_tables() -> dict[str, tables.Table]:
+def all_tables() -> dict[str, render.Table]:
     r = rows()
     eth = {k: v for k, v in r.items() if k != "cv"}
     latent = [
@@ -188,7 +188,7 @@ def _check_golden(name: str, text: str) -> None:
 @pytest.mark.parametrize("fmt", ["md", "tex"])
 def test_golden_tables(key: str, fmt: str) -> None:
     table = all_tables()[key]
-    text = tables.to_markdown(table) if fmt == "md" else tables.to_latex(table)
+    text = render.to_markdown(table) if fmt == "md" else render.to_latex(table)
     _check_golden(f"{key}.{fmt}", text)
 
 
@@ -200,8 +200,8 @@ def test_golden_provenance() -> None:
 
 
 def test_regeneration_is_byte_identical() -> None:
-    first = {k: tables.table_files(t) for k, t in all_tables().items()}
-    second = {k: tables.table_files(t) for k, t in all_tables().items()}
+    first = {k: render.table_files(t) for k, t in all_tables().items()}
+    second = {k: render.table_files(t) for k, t in all_tables().items()}
     assert first == second
 
 
@@ -210,7 +210,7 @@ def test_regeneration_is_byte_identical() -> None:
 
 def test_json_and_csv_carry_the_numbers() -> None:
     t = all_tables()["table1_compare"]
-    doc = json.loads(tables.to_json(t))
+    doc = json.loads(render.to_json(t))
     rec = {(r["row"], r["column"], r["metric"]): r for r in doc["records"]}
     # two CVAE seeds: mean and sample std of their values
     a = [0.3975, 0.4175]
@@ -226,7 +226,7 @@ def test_json_and_csv_carry_the_numbers() -> None:
         "row": "S-LSTM", "column": "eth", "metric": "fde", "value": 2.35,
         "std": None, "n": 1, "source": "reported",
     }  # fmt: skip
-    parsed = list(csv.DictReader(io.StringIO(tables.to_csv(t))))
+    parsed = list(csv.DictReader(io.StringIO(render.to_csv(t))))
     assert len(parsed) == len(doc["records"])
     for row, r in zip(parsed, doc["records"], strict=True):
         if r["value"] is None:
@@ -239,16 +239,16 @@ def test_cell_semantics() -> None:
     r = rows()
     cv = r["cv"]
     assert combine(cv, "eth", "nll").status == "n/a"
-    assert tables.fmt_cell(combine(cv, "eth", "nll")) == "n/a"
-    assert tables.fmt_cell(combine(cv, "eth", "not_a_metric")) == "—"
-    assert tables.fmt_cell(combine(cv, "nowhere", "ade")) == "—"
-    assert tables.fmt_cell(Cell(0.4471, 0.0123)) == "0.45 ± 0.01"
-    assert tables.fmt_number(-0.001) == "0.00"
+    assert fmt_cell(combine(cv, "eth", "nll")) == "n/a"
+    assert fmt_cell(combine(cv, "eth", "not_a_metric")) == "—"
+    assert fmt_cell(combine(cv, "nowhere", "ade")) == "—"
+    assert fmt_cell(Cell(0.4471, 0.0123)) == "0.45 ± 0.01"
+    assert cells.fmt_number(-0.001) == "0.00"
     mixed = [cv[0], _result("constant_velocity", "", 0.5, extra={"nll": 1.0})]
     with pytest.raises(ValueError, match="defined for some"):
         combine(mixed, "eth", "nll")
     # several results covering every scene: AVG gets the std of per-result averages
-    avg = tables.average(r["cvae_stgcnn.z20"], SCENES, "ade")
+    avg = cells.average(r["cvae_stgcnn.z20"], SCENES, "ade")
     assert avg.n == 2 and avg.std == pytest.approx(statistics.stdev([0.5225, 0.5425]))
 
 
@@ -263,7 +263,7 @@ def test_robot_table_counts_and_checks() -> None:
     t = all_tables()["robot"]
     first = t.rows[0]
     assert first[:3] == ("S1 (no robot)", "100", "300")
-    assert first[3] == tables.fmt_pair(
+    assert first[3] == cells.fmt_pair(
         combine(robot_rows()["Social-STGCNN"], "S1", "ade"),
         combine(robot_rows()["Social-STGCNN"], "S1", "fde"),
     )
@@ -284,19 +284,19 @@ def test_encoder_table_reports_differences() -> None:
 
 
 def test_latex_escape() -> None:
-    assert tables.latex_escape("a_b & 50% #1 {x} ~^\\") == (
+    assert render.latex_escape("a_b & 50% #1 {x} ~^\\") == (
         r"a\_b \& 50\% \#1 \{x\} \textasciitilde{}\textasciicircum{}\textbackslash{}"
     )
-    assert tables.latex_escape("0.45 ± 0.01 — σ") == r"0.45 $\pm$ 0.01 --- $\sigma$"
+    assert render.latex_escape("0.45 ± 0.01 — σ") == r"0.45 $\pm$ 0.01 --- $\sigma$"
     for key, table in all_tables().items():
-        tex = tables.to_latex(table)
+        tex = render.to_latex(table)
         body = tex.split("\\begin{tabular}", 1)[1]
         assert "±" not in tex and "_" not in body.replace("\\_", ""), key
 
 
 def test_group_results_never_merges_weights() -> None:
     r = rows()
-    groups = tables.group_results([x for v in r.values() for x in v])
+    groups = cells.group_results([x for v in r.values() for x in v])
     assert list(groups) == sorted(groups)
     assert "social_stgcnn (official)" in groups and len(groups) == 4
 

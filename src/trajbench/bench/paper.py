@@ -37,12 +37,13 @@ from trajbench.datasets.cache import file_sha256
 from trajbench.models.registry import create_model
 from trajbench.protocols.results import EvalResult
 from trajbench.reports import paper_numbers, tables
+from trajbench.reports.cells import UNDEFINED, Cell, default_row_label, fmt_cell
 from trajbench.reports.provenance import (
     data_digest,
     machine_text,
     results_provenance_markdown,
 )
-from trajbench.reports.tables import Cell, Record, Table
+from trajbench.reports.render import Record, Table, table_files, to_markdown
 
 MODEL_LABELS: Mapping[str, str] = {
     "social_stgcnn": "Social-STGCNN",
@@ -112,7 +113,7 @@ def _row_label(kind: str, model: str, results: Sequence[EvalResult]) -> str:
         return f"{model_label(model)}, trained ({n} seed{'s' if n != 1 else ''})"
     if kind == "baseline":
         return model_label(model)
-    return tables.default_row_label(results[0])
+    return default_row_label(results[0])
 
 
 def _row_order(row: Row) -> tuple:
@@ -129,7 +130,7 @@ def build_rows(results: Sequence[EvalResult]) -> list[Row]:
     groups: dict[tuple[str, str], list[EvalResult]] = {}
     for r in results:
         kind = result_kind(r)
-        ident = r.model if kind != "other" else tables.default_row_label(r)
+        ident = r.model if kind != "other" else default_row_label(r)
         groups.setdefault((kind, ident), []).append(r)
     rows = [
         Row(k, rs[0].model, _row_label(k, rs[0].model, rs), rs) for (k, _), rs in groups.items()
@@ -384,7 +385,7 @@ _LATENT_COLUMNS = (
 def _cell_of(values: Sequence[float | None]) -> Cell:
     vals = [float(v) for v in values if v is not None]
     if not vals:
-        return tables.UNDEFINED
+        return UNDEFINED
     if len(vals) == 1:
         return Cell(vals[0])
     return Cell(statistics.fmean(vals), statistics.stdev(vals), len(vals))
@@ -418,7 +419,7 @@ def latent_table(inp: Inputs) -> Table:
         cells = []
         for key, _, digits in _LATENT_COLUMNS:
             cell = _cell_of([d.get(key) for d in diags])
-            cells.append(tables.fmt_cell(cell, digits))
+            cells.append(fmt_cell(cell, digits))
             records.append(Record.of(label, "eth val", key, cell))
         rows.append((label, seeds, str(diags[0]["num_units"]), *cells))
     cfg = inp.latent[0]["config"]
@@ -461,7 +462,7 @@ def write_tables(built: Sequence[Table], out: Path) -> list[Path]:
     """Every table in its four formats under ``out/tables``, atomically."""
     paths = []
     for table in built:
-        for name, text in tables.table_files(table).items():
+        for name, text in table_files(table).items():
             path = out / "tables" / name
             atomic_write_text(path, text)
             paths.append(path)
@@ -600,7 +601,7 @@ def readme_text(
         "",
     ]
     if "table1_compare" in by_key:
-        parts += [tables.to_markdown(by_key["table1_compare"]).rstrip(), ""]
+        parts += [to_markdown(by_key["table1_compare"]).rstrip(), ""]
     parts += ["## Comparison with the paper", ""]
     if comparison is not None:
         parts += [comparison.rstrip(), ""]

@@ -38,9 +38,9 @@ from trajbench.datasets.scenes import load_split
 from trajbench.datasets.window import DT, Window
 from trajbench.models.registry import create_model
 from trajbench.reports import figures
+from trajbench.reports.cells import scene_label
 from trajbench.reports.paper_numbers import SCENES
 from trajbench.reports.reliability import reliability_figure
-from trajbench.reports.tables import scene_label
 
 QUALITATIVE_SAMPLES = 300
 QUALITATIVE_SEED = 0

@@ -45,7 +45,9 @@ from trajbench.datasets.window import Window
 from trajbench.models.registry import create_model, list_models
 from trajbench.protocols.evaluate import padding_order
 from trajbench.reports import paper_numbers
-from trajbench.reports.tables import Cell, TimingRow, timing_table, to_latex, to_markdown
+from trajbench.reports.cells import Cell
+from trajbench.reports.render import to_latex, to_markdown
+from trajbench.reports.tables import TimingRow, timing_table
 
 CVAE = "cvae_stgcnn.z20"
 BASELINE = "social_stgcnn"

@@ -292,15 +292,18 @@ def reliability(inp: Inputs, out: Path) -> list[FigureEntry]:
         ]
     entries = []
     overview = {}
+    most = max(len(c) for c in per_row.values())
     for label, curves in per_row.items():
-        overview[short[label]] = _mean_curve(
-            [{str(p): v for p, v in c.items()} for c in curves.values()]
-        )
+        # a model missing scenes is averaged over fewer of them: say so in its legend
+        name = short[label] if len(curves) == most else f"{short[label]} ({len(curves)} of {most})"
+        overview[name] = _mean_curve([{str(p): v for p, v in c.items()} for c in curves.values()])
         stem = stems[label]
         fig = reliability_figure({scene_label(s): c for s, c in curves.items()}, title=label)
         figures.save_figure(fig, out / "figures" / stem)
         entries.append(FigureEntry(stem, f"Reliability per scene: {label}"))
-    fig = reliability_figure(overview, title="Mean over the scenes")
+    mixed = any(len(c) < most for c in per_row.values())
+    title = "Mean over each model's scenes" if mixed else "Mean over the scenes"
+    fig = reliability_figure(overview, title=title)
     figures.save_figure(fig, out / "figures" / "reliability")
     doc = {
         label: {s: {f"{p:g}": v for p, v in c.items()} for s, c in curves.items()}

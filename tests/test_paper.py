@@ -337,3 +337,32 @@ def test_recompute_writes_then_skips_current_results(
     table1 = (reports / "tables" / "table1_compare.md").read_text("utf-8")
     assert "| Constant velocity " in table1
     torch.manual_seed(0)  # leave global RNG state tidy for other tests
+
+
+def test_paired_jobs_pair_seeds_on_common_scenes_and_render(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("TRAJBENCH_CACHE", str(tmp_path / "cache"))
+    data, reports = tmp_path / "data", tmp_path / "reports"
+    _synthetic_data(data)
+    torch.manual_seed(0)
+    for scene in ("eth", "hotel"):
+        _checkpoint(reports, "cvae_stgcnn.z20", scene, 0)
+    for scene in ("eth", "zara1"):
+        _checkpoint(reports, "social_stgcnn", scene, 0)
+    _checkpoint(reports, "social_stgcnn", "eth", 1)  # no CVAE of seed 1: no pair
+    (job,) = paper_jobs.plan_jobs(reports, data, latent=False).paired
+    assert job.name == "cvae_stgcnn.z20_vs_social_stgcnn.seed0" and job.scenes == ("eth",)
+    assert not paper_jobs.paired_is_current(job, reports)
+    paper_jobs.run_paired_job(job, data, reports)
+    assert paper_jobs.paired_is_current(job, reports)
+    doc = json.loads(job.path(reports).read_text())
+    assert [(r["scene"], r["metric"]) for r in doc["rows"]] == [("eth", "ade"), ("eth", "fde")]
+    row = doc["rows"][0]
+    assert row["diff"] == pytest.approx(row["a"] - row["b"]) and row["lo"] <= row["hi"]
+    table = paper.paired(paper.read_inputs(reports))
+    assert table.groups[0][0][:3] == ("CVAE z_len=20 - Social-STGCNN", "ETH", "0")
+    _checkpoint(reports, "social_stgcnn", "eth", 0)  # new weights: the result is stale
+    (job,) = paper_jobs.plan_jobs(reports, data, latent=False).paired
+    assert not paper_jobs.paired_is_current(job, reports)
+    torch.manual_seed(0)

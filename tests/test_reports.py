@@ -139,6 +139,37 @@ MACHINE = {
 }
 
 
+def _paired_row(scene: str, metric: str, a: float, b: float, lo: float, hi: float) -> dict:
+    sig = not lo <= 0 <= hi
+    better = ("A" if a < b else "B") if sig else "-"
+    d = {"diff": a - b, "lo": lo, "hi": hi, "significant": sig, "better": better}
+    return {"scene": scene, "metric": metric, "a": a, "b": b, **d}
+
+
+PAIRED_DOCS = [
+    {
+        "config": {
+            "model_a": "cvae",
+            "model_b": "stgcnn",
+            "train_seed": seed,
+            "scenes": ["eth", "hotel"],
+            "k": 20,
+            "seed": 0,
+            "metrics": ["ade", "fde"],
+            "bootstrap": 2000,
+            "level": 0.95,
+        },
+        "rows": [
+            _paired_row("eth", "ade", 0.647, 0.734, -0.17, -0.01 + seed),
+            _paired_row("eth", "fde", 1.300, 1.230, -0.11, 0.27),
+            _paired_row("hotel", "ade", 0.616, 0.431, 0.16, 0.21),
+            _paired_row("hotel", "fde", 1.104, 0.682, 0.37, 0.48),
+        ],
+    }
+    for seed in (0, 1)
+]
+
+
 def all_tables() -> dict[str, render.Table]:
     r = rows()
     eth = {k: v for k, v in r.items() if k != "cv"}
@@ -167,6 +198,7 @@ def all_tables() -> dict[str, render.Table]:
         ),
         tables.probabilistic_table(r, scenes=("eth", "hotel")),
         tables.best_of_k_table(r),
+        tables.paired_table(PAIRED_DOCS, label={"cvae": "CVAE", "stgcnn": "STGCNN"}.get),
         tables.timing_table(timing, machine=MACHINE, ratios=[("cvae_stgcnn.z20", "social_stgcnn")]),
     ]
     return {t.key: t for t in built}
@@ -440,3 +472,17 @@ def test_data_digest_is_sha256sum_of_sorted_lines() -> None:
     d = {"b.txt": "2" * 64, "a.txt": "1" * 64}
     lines = f"{'1' * 64}  a.txt\n{'2' * 64}  b.txt\n"
     assert data_digest(d) == hashlib.sha256(lines.encode()).hexdigest()
+
+
+def test_paired_table_reads_the_signs_and_cis() -> None:
+    t = tables.paired_table(PAIRED_DOCS)
+    first = t.groups[0][0]
+    assert first[:3] == ("cvae - stgcnn", "ETH", "0")
+    assert first[5] == "-0.09 [-0.17, -0.01]*"  # CI excludes 0
+    assert t.groups[1][0][5] == "-0.09 [-0.17, +0.99]"  # seed 1: CI includes 0
+    lo = [r.value for r in t.records if r.metric == "fde_lo" and r.column == "hotel"]
+    assert lo == [0.37, 0.37]
+    bad = [dict(PAIRED_DOCS[0]), {**PAIRED_DOCS[1], "config": {**PAIRED_DOCS[1]["config"]}}]
+    bad[1]["config"]["level"] = 0.9
+    with pytest.raises(ValueError, match="disagree"):
+        tables.paired_table(bad)

@@ -103,13 +103,11 @@ def test_evaluate_seeds_varies_only_with_the_seed():
 
 
 def test_compare_rows_mark_the_better_model():
-    from argparse import Namespace
-
     from trajbench.bench.compare_cmd import compare_rows
 
     a, b = paired_rows(200, 0.3, seed=6)  # A has larger errors
-    args = Namespace(bootstrap=300, seed=0, level=0.95)
-    (row,) = compare_rows({"ade": a}, {"ade": b}, "synthetic", args)
+    args = {"bootstrap": 300, "seed": 0, "level": 0.95}
+    (row,) = compare_rows({"ade": a}, {"ade": b}, "synthetic", **args)
     assert row["significant"] and row["better"] == "B" and row["lo"] > 0
-    (na,) = compare_rows({"nll": None}, {"nll": b}, "synthetic", args)
+    (na,) = compare_rows({"nll": None}, {"nll": b}, "synthetic", **args)
     assert na["a"] is None and "diff" not in na

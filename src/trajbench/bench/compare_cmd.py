@@ -10,6 +10,9 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
 
 from tabulate import tabulate
 from tqdm import tqdm
@@ -41,7 +44,9 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def compare_rows(stats_a: dict, stats_b: dict, scene: str, args) -> list[dict]:
+def compare_rows(
+    stats_a: dict, stats_b: dict, scene: str, *, bootstrap: int, seed: int, level: float
+) -> list[dict]:
     """One record per metric of a scene: values, difference and its CI."""
     rows = []
     for name, sa in stats_a.items():
@@ -53,13 +58,64 @@ def compare_rows(stats_a: dict, stats_b: dict, scene: str, args) -> list[dict]:
             row["b"] = metric.aggregate(sb.rows)
         if sa is not None and sb is not None:
             diff, lo, hi = paired_bootstrap(
-                sa, sb, metric.aggregate, n=args.bootstrap, seed=args.seed, level=args.level
+                sa, sb, metric.aggregate, n=bootstrap, seed=seed, level=level
             )
             significant = not (lo <= 0.0 <= hi)
             better = (diff > 0) == metric.higher_is_better
             row.update(diff=diff, lo=lo, hi=hi, significant=significant)
             row["better"] = ("A" if better else "B") if significant else "-"
-        rows.append(row)
+        rows.append(_finite(row))
+    return rows
+
+
+@dataclass(frozen=True)
+class Side:
+    """One model of a comparison: name, weights spec and constructor overrides."""
+
+    model: str
+    weights: str | None = None
+    overrides: dict = field(default_factory=dict)
+
+
+def compare_models(
+    a: Side,
+    b: Side,
+    scenes: Sequence[str],
+    data_root: Path,
+    *,
+    k: int = 20,
+    seed: int = 0,
+    metrics: Sequence[str] = ("ade", "fde"),
+    bootstrap: int = 2000,
+    level: float = 0.95,
+    batch_size: int = 512,
+    strict: bool = False,
+    progress: Callable[[int], None] | None = None,
+) -> list[dict]:
+    """A and B on the same test windows of every scene: the records of ``compare_rows``."""
+    windows = {s: load_split(data_root, s, "test", strict=strict) for s in scenes}
+    stats: dict[str, dict] = {"a": {}, "b": {}}
+    for key, side in (("a", a), ("b", b)):
+        spec = EvalSpec(
+            model=side.model,
+            weights=side.weights,
+            scenes=list(scenes),
+            k=k,
+            seeds=[seed],
+            metrics=list(metrics),
+            batch_size=batch_size,
+            strict=strict,
+            overrides=dict(side.overrides),
+        )
+        run_eval(
+            spec, data_root, windows_by_scene=windows, progress=progress, keep_stats=stats[key]
+        )
+    rows = []
+    for scene in scenes:
+        key = (scene, seed)
+        rows += compare_rows(
+            stats["a"][key], stats["b"][key], scene, bootstrap=bootstrap, seed=seed, level=level
+        )
     return rows
 
 
@@ -75,36 +131,22 @@ def _fmt(x: float | None) -> str:
 def run(args: argparse.Namespace) -> int:
     data_root = resolve_data_root(args.data_root)
     scenes = parse_scenes(args.scenes)
-    metrics = resolve_metrics(args.metrics)
-    windows = {s: load_split(data_root, s, "test", strict=args.strict) for s in scenes}
-    total = 2 * sum(len(w) for w in windows.values())
-    stats: dict[str, dict] = {"a": {}, "b": {}}
+    total = 2 * sum(len(load_split(data_root, s, "test", strict=args.strict)) for s in scenes)
     with tqdm(total=total, unit="win", disable=args.no_progress, file=sys.stderr) as bar:
-        for side, model, weights in (
-            ("a", args.model_a, args.weights_a),
-            ("b", args.model_b, args.weights_b),
-        ):
-            spec = EvalSpec(
-                model=model,
-                weights=weights,
-                scenes=scenes,
-                k=args.k,
-                seeds=[args.seed],
-                metrics=metrics,
-                batch_size=args.batch_size,
-                strict=args.strict,
-            )
-            run_eval(
-                spec,
-                data_root,
-                windows_by_scene=windows,
-                progress=bar.update,
-                keep_stats=stats[side],
-            )
-    rows = []
-    for scene in scenes:
-        key = (scene, args.seed)
-        rows += compare_rows(stats["a"][key], stats["b"][key], scene, args)
+        rows = compare_models(
+            Side(args.model_a, args.weights_a),
+            Side(args.model_b, args.weights_b),
+            scenes,
+            data_root,
+            k=args.k,
+            seed=args.seed,
+            metrics=resolve_metrics(args.metrics),
+            bootstrap=args.bootstrap,
+            level=args.level,
+            batch_size=args.batch_size,
+            strict=args.strict,
+            progress=bar.update,
+        )
     pct = f"{100 * args.level:g}%"
     print(f"A = {args.model_a}, B = {args.model_b}, K={args.k}, seed {args.seed}, {pct} CI")
     table = [
@@ -123,6 +165,6 @@ def run(args: argparse.Namespace) -> int:
     print(tabulate(table, headers=headers, tablefmt="github"))
     if args.output:
         config = {k: v for k, v in vars(args).items() if k != "func"}
-        atomic_write_json(args.output, {"config": config, "rows": [_finite(r) for r in rows]})
+        atomic_write_json(args.output, {"config": config, "rows": rows})
         print(f"wrote {args.output}")
     return 0

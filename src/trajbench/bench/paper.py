@@ -71,6 +71,7 @@ TABLE_ORDER = (
     "table3_encoders",
     "robot",
     "probabilistic",
+    "paired_bootstrap",
     "best_of_k",
     "latent_diagnostics",
 )
@@ -164,6 +165,24 @@ def load_latent(folder: Path, notes: list[str]) -> list[dict[str, Any]]:
     return out
 
 
+def load_paired(folder: Path, notes: list[str]) -> list[dict[str, Any]]:
+    """Paired-bootstrap documents (``paper_jobs.run_paired_job``), sorted by file name."""
+    out = []
+    for path in sorted(folder.glob("*.json")) if folder.is_dir() else []:
+        try:
+            with open(path) as f:
+                doc = json.load(f)
+            cfg = doc["config"]
+            if not {"model_a", "model_b", "train_seed", "scenes", "metrics"} <= set(cfg):
+                raise KeyError("model_a, model_b, train_seed, scenes or metrics")
+            if not isinstance(doc["rows"], list):
+                raise TypeError("rows is not a list")
+            out.append(doc)
+        except (KeyError, TypeError, json.JSONDecodeError) as e:
+            notes.append(f"skipped unreadable paired result {path.name}: {e}")
+    return out
+
+
 @dataclass
 class Inputs:
     """Everything the report is made from."""
@@ -174,6 +193,7 @@ class Inputs:
     latent: list[dict[str, Any]]
     timing: dict[str, Any] | None
     runs: list[Run]
+    paired: list[dict[str, Any]] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
 
     @property
@@ -190,7 +210,8 @@ def read_inputs(reports: Path) -> Inputs:
     robot = build_rows(load_results(reports / "results" / "robot", notes))
     latent = load_latent(reports / "results" / "latent", notes)
     timing = load_timing(reports / "timing" / "timing.json")
-    return Inputs(reports, eth, robot, latent, timing, find_runs(reports), notes)
+    paired = load_paired(reports / "results" / "paired", notes)
+    return Inputs(reports, eth, robot, latent, timing, find_runs(reports), paired, notes)
 
 
 # ---------------------------------------------------------------------------- tables
@@ -443,12 +464,24 @@ def latent_table(inp: Inputs) -> Table:
     )
 
 
+def paired(inp: Inputs) -> Table:
+    if not inp.paired:
+        return placeholder_table(
+            "paired_bootstrap",
+            "Paired bootstrap: the CVAE against Social-STGCNN, window by window.",
+            "no paired results yet: they need trained CVAE z20 and Social-STGCNN runs of "
+            "the same seed (reports/runs) and `trajbench paper --recompute`",
+        )
+    return tables.paired_table(inp.paired, label=model_label)
+
+
 BUILDERS: Mapping[str, Callable[[Inputs], Table]] = {
     "table1_compare": table1,
     "table2_latent": table2,
     "table3_encoders": table3,
     "robot": robot,
     "probabilistic": probabilistic,
+    "paired_bootstrap": paired,
     "best_of_k": best_of_k,
     "latent_diagnostics": latent_table,
 }

@@ -5,7 +5,8 @@ checkpoint configs): a fresh clone gets byte-identical tables. ``--recompute`` f
 re-runs the evaluations whose stored result is missing or was made with other settings
 or other checkpoint bytes (see ``paper_jobs``). Steps, for ``--only``:
 
-- ``results``: the evaluations (ETH/UCY and the robot set) -> ``results/*/``
+- ``results``: the evaluations (ETH/UCY and the robot set) -> ``results/*/``, and the
+  paired bootstrap of CVAE z20 against Social-STGCNN per training seed -> ``results/paired/``
 - ``latent``: CVAE latent diagnostics -> ``results/latent/``
 - ``timing``: ``bench.timing.run_timing`` -> ``timing/``
 - ``tables``, ``figures``, ``readme``: the renderings (``README.md``, ``provenance.md``)
@@ -87,6 +88,9 @@ def dry_run(plan: paper_jobs.Plan, reports: Path, data_root: Path) -> None:
     for job in plan.latent:
         state = "current" if paper_jobs.latent_is_current(job, reports) else "to run"
         print(f"latent/{job.name}: {state}")
+    for job in plan.paired:
+        state = "current" if paper_jobs.paired_is_current(job, reports) else "to run"
+        print(f"paired/{job.name}: {state}  ({', '.join(job.scenes)})")
     for note in plan.notes:
         print(f"note: {note}")
 
@@ -114,7 +118,7 @@ def run(args) -> int:
             unfinished=args.unfinished,
         )
         if "results" not in steps and not args.dry_run:
-            plan.jobs = []
+            plan.jobs, plan.paired = [], []
         if args.dry_run:
             dry_run(plan, reports, data_root)
             return 0

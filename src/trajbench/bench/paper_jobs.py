@@ -5,7 +5,8 @@ Layout (the contract with the training campaign), under the reports folder:
 - ``runs/<model>/<scene>/seed<k>/best/``: a trained checkpoint (weights.pt, meta.json,
   config.toml); not every (model, scene, seed) needs to exist.
 - ``results/eth_ucy/<job>.json``, ``results/robot/<job>.json``: one ``EvalResult`` per
-  job; ``results/latent/<model>.seed<k>.json``: CVAE latent diagnostics.
+  job; ``results/latent/<model>.seed<k>.json``: CVAE latent diagnostics;
+  ``results/paired/<A>_vs_<B>.seed<k>.json``: paired bootstrap CIs of A - B (``PAIRED``).
 
 Jobs: the official Social-STGCNN checkpoints (5 sampling seeds), the constant-velocity
 baselines, and every training run found (one sampling seed, the scenes that exist). The
@@ -53,6 +54,9 @@ TRAINED_MODELS = (
     "cvae_stgcnn.z30",
 )
 LATENT_MODELS = ("cvae_stgcnn.z20", "spp_cvae", "cvae_stgcnn.z10", "cvae_stgcnn.z30")
+# (A, B) pairs compared window by window (paired bootstrap) for every training seed both
+# have: the paper's central claim is that the CVAE lowers FDE against Social-STGCNN.
+PAIRED = (("cvae_stgcnn.z20", "social_stgcnn"),)
 SAMPLING_SEEDS = (0, 1, 2, 3, 4)
 CORE = "core"
 ALL = "all"
@@ -202,10 +206,52 @@ class LatentJob:
         }
 
 
+@dataclass(frozen=True)
+class PairedJob:
+    """Paired bootstrap of run ``a`` minus run ``b`` (same training seed) on the test
+    windows of the scenes both have, one sampling seed shared by both models."""
+
+    a: Run
+    b: Run
+    scenes: tuple[str, ...]
+    k: int = 20
+    seed: int = 0
+    metrics: tuple[str, ...] = ("ade", "fde")
+    bootstrap: int = 2000
+    level: float = 0.95
+
+    @property
+    def name(self) -> str:
+        return f"{self.a.model}_vs_{self.b.model}.seed{self.a.seed}"
+
+    def path(self, reports: Path) -> Path:
+        return reports / "results" / "paired" / f"{self.name}.json"
+
+    def config(self) -> dict[str, Any]:
+        def digests(run: Run) -> dict[str, str]:
+            return {s: file_sha256(run.checkpoints[s] / "weights.pt") for s in self.scenes}
+
+        return {
+            "model_a": self.a.model,
+            "model_b": self.b.model,
+            "train_seed": self.a.seed,
+            "scenes": list(self.scenes),
+            "k": self.k,
+            "seed": self.seed,
+            "metrics": list(self.metrics),
+            "bootstrap": self.bootstrap,
+            "level": self.level,
+            "overrides_a": self.a.overrides(),
+            "overrides_b": self.b.overrides(),
+            "checkpoint_sha256": {"a": digests(self.a), "b": digests(self.b)},
+        }
+
+
 @dataclass
 class Plan:
     jobs: list[Job] = field(default_factory=list)
     latent: list[LatentJob] = field(default_factory=list)
+    paired: list[PairedJob] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
 
 
@@ -300,7 +346,25 @@ def plan_jobs(
             if run.model in LATENT_MODELS and "eth" in run.checkpoints:
                 if not rows or any(fnmatch.fnmatchcase(run.name, p) for p in rows):
                     plan.latent.append(LatentJob(run))
+    plan.paired = paired_jobs(runs, rows)
     return plan
+
+
+def paired_jobs(runs: Sequence[Run], rows: Sequence[str] = ()) -> list[PairedJob]:
+    """A ``PairedJob`` per ``PAIRED`` pair and training seed with a scene in common."""
+    by_key = {(r.model, r.seed): r for r in runs}
+    jobs = []
+    for model_a, model_b in PAIRED:
+        for (model, seed), a in sorted(by_key.items()):
+            b = by_key.get((model_b, seed))
+            if model != model_a or b is None:
+                continue
+            scenes = tuple(s for s in SCENES if s in a.checkpoints and s in b.checkpoints)
+            job = PairedJob(a, b, scenes)
+            names = (job.name, a.name, b.name)
+            if scenes and (not rows or any(fnmatch.fnmatchcase(n, p) for n in names for p in rows)):
+                jobs.append(job)
+    return jobs
 
 
 # ---------------------------------------------------------------------------- matching
@@ -438,15 +502,52 @@ def run_latent_job(job: LatentJob, data_root: Path, reports: Path) -> None:
     atomic_write_json(job.path(reports), doc)
 
 
-def latent_is_current(job: LatentJob, reports: Path) -> bool:
-    path = job.path(reports)
+def run_paired_job(
+    job: PairedJob, data_root: Path, reports: Path, progress: Callable | None = None
+) -> None:
+    """The paired bootstrap of ``job``; written to ``results/paired``."""
+    from trajbench.bench.compare_cmd import Side, compare_models
+
+    cfg = job.config()
+    rows = compare_models(
+        Side(job.a.model, job.a.weights_spec(reports), cfg["overrides_a"]),
+        Side(job.b.model, job.b.weights_spec(reports), cfg["overrides_b"]),
+        job.scenes,
+        data_root,
+        k=job.k,
+        seed=job.seed,
+        metrics=job.metrics,
+        bootstrap=job.bootstrap,
+        level=job.level,
+        progress=progress,
+    )
+    files = [f for s in job.scenes for f in split_files(data_root, s, "test")]
+    doc = {
+        "config": cfg,
+        "rows": rows,
+        "provenance": provenance(
+            config=cfg, data_sha256=data_checksums(files, root=data_root), seeds=[job.seed]
+        ),
+    }
+    atomic_write_json(job.path(reports), doc)
+
+
+def paired_is_current(job: PairedJob, reports: Path) -> bool:
+    return _config_matches(job.path(reports), job.config())
+
+
+def _config_matches(path: Path, config: dict[str, Any]) -> bool:
     if not path.is_file():
         return False
     try:
         with open(path) as f:
-            return _canonical(json.load(f).get("config")) == _canonical(job.config())
+            return _canonical(json.load(f).get("config")) == _canonical(config)
     except (OSError, json.JSONDecodeError):
         return False
+
+
+def latent_is_current(job: LatentJob, reports: Path) -> bool:
+    return _config_matches(job.path(reports), job.config())
 
 
 def recompute(
@@ -496,6 +597,19 @@ def recompute(
             bar.set_description(name)
             try:
                 run_latent_job(job, data_root, reports)
+            except (FileNotFoundError, ValueError, KeyError, RuntimeError) as e:
+                summary.failed.append((name, f"{type(e).__name__}: {e}"))
+                continue
+            summary.ran.append(name)
+            bar.write(f"wrote {job.path(reports)}")
+        for job in plan.paired:
+            name = f"paired/{job.name}"
+            if not force and paired_is_current(job, reports):
+                summary.skipped.append(name)
+                continue
+            bar.set_description(name)
+            try:
+                run_paired_job(job, data_root, reports)
             except (FileNotFoundError, ValueError, KeyError, RuntimeError) as e:
                 summary.failed.append((name, f"{type(e).__name__}: {e}"))
                 continue

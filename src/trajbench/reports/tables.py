@@ -7,7 +7,7 @@ clocks or the registry, so regenerating from the same results is byte-identical.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -608,4 +608,66 @@ def timing_table(
         preamble=(machine_line(machine),),
         notes=tuple(notes),
         records=tuple(records),
+    )
+
+
+# ---------------------------------------------------------------------------- paired bootstrap
+
+
+def _signed(x: float | None) -> str:
+    return "n/a" if x is None else f"{x:+.2f}"
+
+
+def _diff_text(row: Mapping[str, Any]) -> str:
+    if row.get("diff") is None:
+        return "n/a"
+    star = "*" if row.get("significant") else ""
+    return f"{_signed(row['diff'])} [{_signed(row['lo'])}, {_signed(row['hi'])}]{star}"
+
+
+def paired_table(docs: Sequence[Mapping[str, Any]], label: Callable[[str], str] = str) -> Table:
+    """Per pair, training seed and scene: A, B and A - B with its paired-bootstrap CI.
+
+    ``docs`` are ``paper_jobs.run_paired_job`` documents (config + rows); ``label`` maps
+    a model name to its display name."""
+    metrics = list(docs[0]["config"]["metrics"])
+    level = docs[0]["config"]["level"]
+    header = ["A - B", "Scene", "Seed"]
+    for m in metrics:
+        header += [f"{m.upper()} A", f"{m.upper()} B", f"{m.upper()} A - B [{level:.0%} CI]"]
+    groups, records = [], []
+    for doc in docs:
+        cfg = doc["config"]
+        if list(cfg["metrics"]) != metrics or cfg["level"] != level:
+            raise ValueError("paired results disagree on metrics or CI level; recompute them")
+        pair = f"{label(cfg['model_a'])} - {label(cfg['model_b'])}"
+        by = {(r["scene"], r["metric"]): r for r in doc["rows"]}
+        rows = []
+        for scene in cfg["scenes"]:
+            cells = [pair, scene_label(scene), str(cfg["train_seed"])]
+            for m in metrics:
+                r = by[(scene, m)]
+                cells += [fmt_number(r["a"]), fmt_number(r["b"]), _diff_text(r)]
+                row_id = f"{pair}, seed {cfg['train_seed']}"
+                for part in ("a", "b", "diff", "lo", "hi"):
+                    records.append(Record(row_id, scene, f"{m}_{part}", r.get(part)))
+            rows.append(tuple(cells))
+        groups.append(tuple(rows))
+    cfg = docs[0]["config"]
+    notes = (
+        f"Both models on the same test windows, best-of-{cfg['k']}, sampling seed "
+        f"{cfg['seed']}; the CI resamples windows ({cfg['bootstrap']} paired bootstrap "
+        "resamples, trajbench.protocols.stats.paired_bootstrap).",
+        "Negative A - B: A has the lower error. * marks a CI that excludes 0.",
+        "The paper's claim: the CVAE lowers FDE against Social-STGCNN at similar ADE.",
+    )
+    return Table(
+        key="paired_bootstrap",
+        title="Paired bootstrap: the CVAE against Social-STGCNN, window by window.",
+        header=tuple(header),
+        groups=tuple(groups),
+        align=("l", "l", "r", *("r" * (3 * len(metrics)))),
+        notes=notes,
+        records=tuple(records),
+        wide=True,
     )

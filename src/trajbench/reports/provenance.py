@@ -59,7 +59,8 @@ def machine_text(machine: Mapping[str, Any] | str | None) -> str:
     if machine.get("cpu_count") is not None:
         parts.append(f"{machine['cpu_count']} cores")
     if machine.get("torch_threads") is not None:
-        parts.append(f"{machine['torch_threads']} torch threads")
+        n = machine["torch_threads"]
+        parts.append(f"{n} torch thread{'' if n == 1 else 's'}")
     if machine.get("platform"):
         parts.append(str(machine["platform"]))
     if machine.get("python"):

@@ -536,7 +536,8 @@ def machine_line(machine: Mapping[str, Any]) -> str:
     if machine.get("cpu_count") is not None:
         parts.append(f"{machine['cpu_count']} cores")
     if machine.get("torch_threads") is not None:
-        parts.append(f"{machine['torch_threads']} torch threads")
+        n = machine["torch_threads"]
+        parts.append(f"{n} torch thread{'' if n == 1 else 's'}")
     text = f"Machine: {cpu}" + (f" ({', '.join(parts)})" if parts else "")
     if machine.get("platform"):
         text += f", {machine['platform']}"

@@ -68,6 +68,17 @@ def status(run: Run, reports: Path) -> str:
     return "done" if m["epochs_done"] >= m["config"]["epochs"] else "partial"
 
 
+def epochs(run: Run, reports: Path) -> tuple[int, int] | None:
+    """(epochs done, epochs planned) from the run's ``last/`` state, if it has one."""
+    meta = run.dir(reports) / "last" / "meta.json"
+    try:
+        with open(meta) as f:
+            m = json.load(f)
+        return int(m["epochs_done"]), int(m["config"]["epochs"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
 def command(run: Run, reports: Path, data_root: str | None, resume: bool) -> list[str]:
     cmd = [
         sys.executable,

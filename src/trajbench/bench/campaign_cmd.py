@@ -6,7 +6,7 @@ from pathlib import Path
 
 from tabulate import tabulate
 
-from trajbench.bench.campaign import paper_grid, run_campaign, status
+from trajbench.bench.campaign import epochs, paper_grid, run_campaign, status
 
 
 def register(sub) -> None:
@@ -27,8 +27,15 @@ def run(args) -> int:
         keep = set(args.models.split(","))
         runs = [r for r in runs if r.model in keep]
     if args.action == "status":
-        rows = [[r.model, r.scene, r.seed, status(r, reports)] for r in runs]
-        print(tabulate(rows, headers=["model", "scene", "seed", "status"], tablefmt="github"))
+        rows, counts = [], {}
+        for r in runs:
+            state, done = status(r, reports), epochs(r, reports)
+            counts[state] = counts.get(state, 0) + 1
+            progress = f"{done[0]}/{done[1]}" if done else ""
+            rows.append([r.model, r.scene, r.seed, state, progress])
+        headers = ["model", "scene", "seed", "status", "epochs"]
+        print(tabulate(rows, headers=headers, tablefmt="github"))
+        print(", ".join(f"{n} {state}" for state, n in sorted(counts.items())))
         return 0
     failed = [
         r

@@ -1,0 +1,52 @@
+"""The campaign's grid, run states and status report, on fake run folders."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from trajbench.bench import campaign
+from trajbench.bench.campaign import Run, epochs, paper_grid, status
+from trajbench.bench.cli import main
+
+
+def _state(reports: Path, run: Run, done: int, planned: int = 250) -> None:
+    last = run.dir(reports) / "last"
+    last.mkdir(parents=True)
+    meta = {"epochs_done": done, "config": {"epochs": planned}}
+    (last / "meta.json").write_text(json.dumps(meta))
+
+
+def test_grid_is_the_papers_and_seed_major() -> None:
+    grid = paper_grid(3)
+    assert len(grid) == 3 * (3 * 5 + 2) == 51 and len(set(grid)) == 51
+    assert grid[:3] == [Run(m, "eth", 0) for m in campaign.FULL]  # the ETH comparison first
+    assert {r.seed for r in grid[:17]} == {0}
+    assert {(r.model, r.scene) for r in grid if r.model.endswith(("z10", "z30"))} == {
+        ("cvae_stgcnn.z10", "eth"),
+        ("cvae_stgcnn.z30", "eth"),
+    }
+
+
+def test_states_follow_the_run_folder(tmp_path: Path, capsys) -> None:
+    scenes = ("eth", "hotel", "univ", "zara1")
+    new, partial, done, live = (Run("social_stgcnn", s, 0) for s in scenes)
+    _state(tmp_path, partial, 3)
+    _state(tmp_path, done, 250)
+    _state(tmp_path, live, 7)
+    (live.dir(tmp_path) / "campaign.pid").write_text(str(os.getpid()))  # a live process
+    assert [status(r, tmp_path) for r in (new, partial, done, live)] == [
+        "new",
+        "partial",
+        "done",
+        "running",
+    ]
+    assert epochs(new, tmp_path) is None and epochs(partial, tmp_path) == (3, 250)
+    (partial.dir(tmp_path) / "campaign.pid").write_text("not a pid")
+    assert status(partial, tmp_path) == "partial"
+    args = ["campaign", "status", "--reports", str(tmp_path), "--seeds", "1"]
+    assert main([*args, "--models", "social_stgcnn"]) == 0
+    out = capsys.readouterr().out
+    assert "| social_stgcnn | hotel   |      0 | partial  | 3/250    |" in out
+    assert out.rstrip().endswith("1 done, 2 new, 1 partial, 1 running")

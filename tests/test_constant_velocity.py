@@ -50,3 +50,38 @@ def test_sampled_variant_is_seeded_and_best_of_k_improves():
 def test_weights_rejected():
     with pytest.raises(ValueError, match="no weights"):
         create_model("constant_velocity", weights="x.pt")
+
+
+class _Diverging:
+    """Constant velocity, except that one agent of windows with ``n`` agents goes to inf
+    (or padded agents become NaN, which must not matter)."""
+
+    def __init__(self, n: int, padded_only: bool = False):
+        self.inner, self.n, self.padded_only = create_model("constant_velocity"), n, padded_only
+        self.meta = self.inner.meta
+
+    def predict(self, batch, *, num_samples, generator):
+        pred = self.inner.predict(batch, num_samples=num_samples, generator=generator)
+        counts = batch.mask.sum(1)
+        for b in range(batch.batch_size):
+            if self.padded_only:
+                pred.samples[:, b, :, int(counts[b]) :] = float("nan")
+            elif int(counts[b]) == self.n:
+                pred.samples[:, b, 3, 0, 1] = float("inf")
+        return pred
+
+
+def test_non_finite_predictions_are_an_error_naming_the_window():
+    from dataclasses import replace
+
+    from trajbench.protocols.evaluate import NonFinitePredictionError
+
+    windows = [
+        replace(linear_window(n), source=f"scene{n}.txt", start_frame=10.0 * n) for n in (2, 5)
+    ]
+    with pytest.raises(
+        NonFinitePredictionError, match=r"1 window\(s\).*scene5.txt frame 50 \(1 agents\)"
+    ):
+        evaluate_windows(_Diverging(5), windows, metrics=["ade"])
+    ev = evaluate_windows(_Diverging(0, padded_only=True), windows, metrics=["ade"], batch_size=2)
+    assert ev.values["ade"] == pytest.approx(0.0, abs=1e-5)

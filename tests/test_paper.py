@@ -366,3 +366,34 @@ def test_paired_jobs_pair_seeds_on_common_scenes_and_render(
     (job,) = paper_jobs.plan_jobs(reports, data, latent=False).paired
     assert not paper_jobs.paired_is_current(job, reports)
     torch.manual_seed(0)
+
+
+def test_a_failed_evaluation_is_recorded_for_the_report_and_cleared(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
+    from trajbench.protocols.evaluate import NonFinitePredictionError
+
+    monkeypatch.setenv("TRAJBENCH_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("TRAJBENCH_REFERENCE", str(tmp_path / "no-reference"))
+    data, reports = tmp_path / "data", tmp_path / "reports"
+    _synthetic_data(data)
+    args = ["paper", "--reports", str(reports), "--data-root", str(data), "--recompute",
+            "--only", "results,readme", "--protocols", "eth_ucy", "--rows",
+            "constant_velocity", "--metrics", "ade,fde", "--no-progress"]  # fmt: skip
+    real = paper_jobs.run_job
+
+    def diverge(*a, **kw):
+        raise NonFinitePredictionError("constant_velocity predicted non-finite positions")
+
+    monkeypatch.setattr(paper_jobs, "run_job", diverge)
+    assert main(args) == 1
+    record = reports / "results" / "failed" / "eth_ucy.constant_velocity.json"
+    assert json.loads(record.read_text())["error"].startswith("NonFinitePredictionError")
+    assert not (reports / "results" / "eth_ucy" / "constant_velocity.json").exists()
+    readme = (reports / "README.md").read_text("utf-8")
+    assert "evaluation eth_ucy/constant_velocity failed: NonFinitePredictionError" in readme
+    monkeypatch.setattr(paper_jobs, "run_job", real)
+    assert main(args) == 0
+    assert not record.exists()
+    assert "failed" not in (reports / "README.md").read_text("utf-8")
+    capsys.readouterr()

@@ -211,6 +211,13 @@ def read_inputs(reports: Path) -> Inputs:
     latent = load_latent(reports / "results" / "latent", notes)
     timing = load_timing(reports / "timing" / "timing.json")
     paired = load_paired(reports / "results" / "paired", notes)
+    for path in sorted((reports / "results" / "failed").glob("*.json")):
+        try:
+            with open(path) as f:
+                doc = json.load(f)
+            notes.append(f"evaluation {doc['protocol']}/{doc['job']} failed: {doc['error']}")
+        except (OSError, KeyError, TypeError, json.JSONDecodeError) as e:
+            notes.append(f"skipped unreadable failure record {path.name}: {e}")
     return Inputs(reports, eth, robot, latent, timing, find_runs(reports), paired, notes)
 
 

@@ -550,6 +550,11 @@ def latent_is_current(job: LatentJob, reports: Path) -> bool:
     return _config_matches(job.path(reports), job.config())
 
 
+def failure_path(reports: Path, protocol: str, name: str) -> Path:
+    """Where the last failed evaluation of a job is recorded (see ``recompute``)."""
+    return reports / "results" / "failed" / f"{protocol}.{name}.json"
+
+
 def recompute(
     plan: Plan,
     reports: Path,
@@ -581,12 +586,18 @@ def recompute(
     with tqdm(total=total, unit="win", disable=not progress, file=sys.stderr) as bar:
         for job, digests in todo:
             bar.set_description(f"{job.protocol}/{job.name}")
+            failure = failure_path(reports, job.protocol, job.name)
             try:
                 result = run_job(job, data_root, digests, bar.update)
+                result.save(job.path(reports))
             except (FileNotFoundError, ValueError, KeyError, RuntimeError) as e:
-                summary.failed.append((f"{job.protocol}/{job.name}", f"{type(e).__name__}: {e}"))
+                error = f"{type(e).__name__}: {e}"
+                summary.failed.append((f"{job.protocol}/{job.name}", error))
+                # kept for the report, so a missing row says why; cleared on success
+                record = {"job": job.name, "protocol": job.protocol, "error": error}
+                atomic_write_json(failure, record)
                 continue
-            result.save(job.path(reports))
+            failure.unlink(missing_ok=True)
             summary.ran.append(f"{job.protocol}/{job.name}")
             bar.write(f"wrote {job.path(reports)}")
         for job in plan.latent:

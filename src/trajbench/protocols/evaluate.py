@@ -27,6 +27,29 @@ def padding_order(windows: Sequence[Window]) -> list[int]:
     return sorted(range(len(windows)), key=lambda i: windows[i].num_agents)
 
 
+class NonFinitePredictionError(ValueError):
+    """A model predicted inf/NaN positions for real agents: no metric can score that."""
+
+
+def _check_finite(samples: torch.Tensor, mask: torch.Tensor, chunk, model) -> None:
+    """samples (S, B, T, V, 2); mask (B, V). Names the first windows that diverged."""
+    bad = (~torch.isfinite(samples)).any(-1).any(2).any(0) & mask.bool()  # (B, V)
+    if not bad.any():
+        return
+    rows = bad.any(1).nonzero().flatten().tolist()
+    where = "; ".join(
+        f"{chunk[i].source} frame {chunk[i].start_frame:g} ({int(bad[i].sum())} agents)"
+        for i in rows[:5]
+    )
+    more = f" and {len(rows) - 5} more in this batch" if len(rows) > 5 else ""
+    name = getattr(getattr(model, "meta", None), "name", type(model).__name__)
+    raise NonFinitePredictionError(
+        f"{name} predicted non-finite positions for {len(rows)} window(s) in a batch of "
+        f"{len(chunk)}: {where}{more}. The model diverges on these inputs (e.g. an "
+        "unbounded variance far outside the training data); no metric can score them."
+    )
+
+
 def evaluate_windows(
     model: Predictor,
     windows: Sequence[Window],
@@ -52,6 +75,7 @@ def evaluate_windows(
             chunk = [windows[i] for i in idx]
             batch = collate(chunk, kernel, graph_frames=chunk[0].obs_len)
             pred = model.predict(batch, num_samples=k, generator=generator)
+            _check_finite(pred.samples, batch.mask, chunk, model)
             ctx = MetricContext(
                 prediction=pred,
                 batch=batch,

@@ -17,7 +17,7 @@ from trajbench.bench.provenance import provenance
 from trajbench.bench.run_eval import EvalSpec, build_model
 from trajbench.datasets.pamela import SCENARIOS, load_pamela
 from trajbench.datasets.scenes import SCENES, data_checksums
-from trajbench.protocols.evaluate import evaluate_windows
+from trajbench.protocols.evaluate import NonFinitePredictionError, evaluate_windows
 from trajbench.protocols.results import EvalResult, SceneResult
 from trajbench.protocols.stats import mean_and_std
 
@@ -59,18 +59,21 @@ def run_robot(
         model, path = build_model(spec, ck or SCENES[0], data_root)
         weights_used[ck or "-"] = path
         for row, windows in rows.items():
-            runs = [
-                evaluate_windows(
-                    model,
-                    windows,
-                    metrics=spec.metrics,
-                    k=spec.k,
-                    seed=s,
-                    batch_size=spec.batch_size,
-                    on_batch=progress,
-                ).values
-                for s in spec.seeds
-            ]
+            try:
+                runs = [
+                    evaluate_windows(
+                        model,
+                        windows,
+                        metrics=spec.metrics,
+                        k=spec.k,
+                        seed=s,
+                        batch_size=spec.batch_size,
+                        on_batch=progress,
+                    ).values
+                    for s in spec.seeds
+                ]
+            except NonFinitePredictionError as e:
+                raise NonFinitePredictionError(f"{row}, checkpoint {path}: {e}") from e
             per_ckpt[row][ck or "-"] = {
                 m: mean_and_std([r[m] for r in runs])[0] for m in spec.metrics
             }

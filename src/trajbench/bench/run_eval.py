@@ -12,7 +12,11 @@ from trajbench.bench.weights import resolve_weights
 from trajbench.datasets.scenes import SCENES, data_checksums, load_split, split_files
 from trajbench.datasets.window import Window
 from trajbench.models.registry import create_model
-from trajbench.protocols.evaluate import SceneEvaluation, evaluate_windows
+from trajbench.protocols.evaluate import (
+    NonFinitePredictionError,
+    SceneEvaluation,
+    evaluate_windows,
+)
 from trajbench.protocols.results import EvalResult, SceneResult
 from trajbench.protocols.stats import mean_and_std
 
@@ -87,6 +91,14 @@ def summarise(scene: str, runs: list[SceneEvaluation], extra: dict) -> SceneResu
     )
 
 
+def _evaluate(path: str | None, model, windows, **kwargs) -> SceneEvaluation:
+    """``evaluate_windows``, naming the checkpoint if the model diverges."""
+    try:
+        return evaluate_windows(model, windows, **kwargs)
+    except NonFinitePredictionError as e:
+        raise NonFinitePredictionError(f"checkpoint {path}: {e}") from e
+
+
 def run_eval(
     spec: EvalSpec,
     data_root: Path,
@@ -108,7 +120,8 @@ def run_eval(
         weights_used[scene] = path
         runs = []
         for seed in spec.seeds:
-            ev = evaluate_windows(
+            ev = _evaluate(
+                path,
                 model,
                 windows,
                 metrics=spec.metrics,

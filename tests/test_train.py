@@ -408,3 +408,38 @@ def test_eval_scores_the_val_split_with_model_options(tmp_path: Path, capsys, mo
     assert ade[1] < ade[0]
     assert cli_main([*args, "--model-option", "heading_stdd=1.0"]) == 2
     assert "takes no option heading_stdd; it takes: heading_std_deg" in capsys.readouterr().err
+
+
+DIVERGING = "test_train.diverging_standin"
+
+
+class DivergingStandIn(NoisyStandIn):
+    """The stand-in, whose loss turns NaN from epoch 2 on (as an exploding SGD run)."""
+
+    def training_loss(self, batch, *, epoch: int, generator: torch.Generator):
+        loss, logs = super().training_loss(batch, epoch=epoch, generator=generator)
+        return (loss * float("nan"), logs) if epoch >= 2 else (loss, logs)
+
+
+if DIVERGING not in list_models():
+    register_model(DIVERGING)(lambda **kw: DivergingStandIn(**kw))
+
+
+def test_a_diverging_run_stops_is_marked_and_is_not_resumed(tmp_path: Path):
+    from trajbench.bench.campaign import Run, status
+    from trajbench.bench.train import DIVERGED_FILE, TrainingDiverged
+
+    run_dir = tmp_path / "runs" / DIVERGING / "eth" / "seed0"
+    cfg = small_config(run_dir, model=DIVERGING, epochs=6)
+    with pytest.raises(TrainingDiverged, match="training loss is nan at epoch 2"):
+        train(cfg, data=synthetic_data(), progress=False)
+    marker = json.loads((run_dir / DIVERGED_FILE).read_text())
+    assert marker["epoch"] == 2 and marker["train_loss"] is None
+    history = [json.loads(line) for line in (run_dir / "history.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in history] == [0, 1, 2]  # it stopped at once
+    assert load_meta(run_dir / "best")["epoch"] in (0, 1)
+    assert status(Run(DIVERGING, "eth", 0), tmp_path) == "diverged"
+    (run_dir / DIVERGED_FILE).unlink()  # even without the marker, resuming stops at once
+    with pytest.raises(TrainingDiverged, match="epoch 2"):
+        train(cfg, resume=True, data=synthetic_data(), progress=False)
+    assert torch.load(run_dir / "last" / STATE_FILE, weights_only=True)["epoch"] == 3

@@ -57,9 +57,12 @@ def running(run: Run, reports: Path) -> bool:
 
 
 def status(run: Run, reports: Path) -> str:
-    """'done', 'running', 'partial' (resumable) or 'new'."""
+    """'done', 'running', 'partial' (resumable), 'diverged' (stopped on a non-finite
+    loss, not resumed) or 'new'."""
     if running(run, reports):
         return "running"
+    if (run.dir(reports) / "diverged.json").is_file():
+        return "diverged"
     meta = run.dir(reports) / "last" / "meta.json"
     if not meta.is_file():
         return "done" if (run.dir(reports) / "best" / "weights.pt").is_file() else "new"

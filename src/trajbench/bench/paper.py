@@ -211,6 +211,17 @@ def read_inputs(reports: Path) -> Inputs:
     latent = load_latent(reports / "results" / "latent", notes)
     timing = load_timing(reports / "timing" / "timing.json")
     paired = load_paired(reports / "results" / "paired", notes)
+    for path in sorted((reports / "runs").glob("*/*/seed*/diverged.json")):
+        run = "/".join(path.parent.parts[-3:])
+        try:
+            with open(path) as f:
+                epoch = json.load(f)["epoch"]
+            notes.append(
+                f"run {run} diverged at epoch {epoch} (non-finite training loss with the "
+                "paper's config) and is not evaluated"
+            )
+        except (OSError, KeyError, TypeError, json.JSONDecodeError) as e:
+            notes.append(f"skipped unreadable divergence record of {run}: {e}")
     for path in sorted((reports / "results" / "failed").glob("*.json")):
         try:
             with open(path) as f:

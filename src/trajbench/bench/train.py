@@ -54,6 +54,13 @@ log = logging.getLogger("trajbench.train")
 STATE_FILE = "state.pt"
 HISTORY_FILE = "history.jsonl"
 LOG_FILE = "train.log"
+DIVERGED_FILE = "diverged.json"
+
+
+class TrainingDiverged(RuntimeError):
+    """The training loss became non-finite; the run is stopped and marked (``DIVERGED_FILE``)."""
+
+
 STATE_FORMAT = 1
 # config keys that may change between a run and its resumption
 RESUMABLE_CHANGES = frozenset({"epochs", "out_dir", "data_root", "num_threads"})
@@ -438,8 +445,6 @@ class Trainer:
             epoch, record["lr"], record["train_loss"], record["val_loss"],
             " best" if improved else "", record["time_s"],
         )  # fmt: skip
-        if not math.isfinite(record["train_loss"]):
-            log.warning("epoch %d: training loss is %s", epoch, record["train_loss"])
         # order matters: state.pt is the commit point; a kill before it redoes this epoch
         toml = self.config.to_toml()
         if improved:
@@ -449,6 +454,27 @@ class Trainer:
         save_checkpoint(self.run_dir / "last", self.model.state_dict(),
                         self._meta(record, "last"), toml)  # fmt: skip
         _atomic_torch_save(self.run_dir / "last" / STATE_FILE, self.state_dict())
+        if not _is_finite(record["train_loss"]):
+            self._diverged(epoch, record["train_loss"])
+
+    def check_not_diverged(self) -> None:
+        """A resumed run whose history already has a non-finite loss stops at once."""
+        for record in self.history:
+            if not _is_finite(record.get("train_loss")):
+                self._diverged(record["epoch"], record.get("train_loss"))
+
+    def _diverged(self, epoch: int, loss: Any) -> None:
+        # SGD cannot recover from non-finite gradients: the weights are NaN from here on
+        msg = (
+            f"{self.run_dir}: training loss is {loss} at epoch {epoch}; the run is stopped "
+            f"(best/ holds epoch {self.best['epoch']}, chosen before the divergence). "
+            "This config diverges with this seed; a retry needs another --out "
+            "(e.g. with grad_clip or a lower lr, which is no longer the paper's config)"
+        )
+        doc = {"epoch": epoch, "train_loss": _finite(loss), "message": msg}
+        atomic_write_text(self.run_dir / DIVERGED_FILE, json.dumps(doc, indent=2) + "\n")
+        log.error(msg)
+        raise TrainingDiverged(msg)
 
     def _meta(self, record: dict[str, Any], kind: str) -> dict[str, Any]:
         return _finite(
@@ -551,10 +577,13 @@ def train(
             if state_path.is_file():
                 trainer.load_state_dict(torch.load(state_path, weights_only=True))
                 log.info("resumed after epoch %d", trainer.epoch - 1)
+                trainer.check_not_diverged()
             elif resume:
                 log.info("nothing to resume in %s; starting", run_dir)
             atomic_write_text(run_dir / "config.toml", config.to_toml())
             return trainer.run()
+    except TrainingDiverged:
+        raise
     except BaseException:
         log.exception("training failed")
         raise
@@ -566,6 +595,10 @@ def train(
 
 
 # -------------------------------------------------------------------------- helpers
+
+
+def _is_finite(x: Any) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(x)
 
 
 def _accumulate(totals: dict[str, float], loss: float, logs: dict[str, float], n: int) -> None:

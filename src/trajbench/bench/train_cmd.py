@@ -65,7 +65,7 @@ def resolve_config(args: argparse.Namespace) -> TrainConfig:
 
 
 def run(args: argparse.Namespace) -> int:
-    from trajbench.bench.train import train
+    from trajbench.bench.train import TrainingDiverged, train
 
     config = resolve_config(args)
     try:
@@ -73,6 +73,9 @@ def run(args: argparse.Namespace) -> int:
     except FileExistsError as e:
         print(f"trajbench train: error: {e}", file=sys.stderr)
         return 2
+    except TrainingDiverged as e:
+        print(f"trajbench train: diverged: {e}", file=sys.stderr)
+        return 3
     meta = load_meta(run_dir / "best")
     print(f"run: {run_dir}")
     if meta:

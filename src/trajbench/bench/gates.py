@@ -13,7 +13,6 @@ Social-STGCNN latency; batched throughput over a per-window loop), never absolut
 from __future__ import annotations
 
 import json
-import statistics
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -91,20 +90,27 @@ def metric_gate(
     return out
 
 
-def _latency(model, batch, repeats: int) -> float:
-    gen = torch.Generator().manual_seed(0)
+def _latencies(models: dict, batch, repeats: int) -> dict[str, float]:
+    """Per model, the fastest of ``repeats`` predict calls, the models taking turns.
+
+    Taking turns exposes every model to the same background load, and the minimum is
+    the call's own cost: load from other processes only ever adds time to a call.
+    """
+    gens = {name: torch.Generator().manual_seed(0) for name in models}
+    best = dict.fromkeys(models, float("inf"))
     with torch.inference_mode():
-        for _ in range(3):
-            model.predict(batch, num_samples=20, generator=gen)
-        times = []
+        for name, model in models.items():
+            for _ in range(3):
+                model.predict(batch, num_samples=20, generator=gens[name])
         for _ in range(repeats):
-            t = time.perf_counter()
-            model.predict(batch, num_samples=20, generator=gen)
-            times.append(time.perf_counter() - t)
-    return statistics.median(times)
+            for name, model in models.items():
+                t = time.perf_counter()
+                model.predict(batch, num_samples=20, generator=gens[name])
+                best[name] = min(best[name], time.perf_counter() - t)
+    return best
 
 
-def timing_ratios(data_root: Path, repeats: int = 30) -> dict[str, float]:
+def timing_ratios(data_root: Path, repeats: int = 60) -> dict[str, float]:
     """CVAE/Social-STGCNN latency (one window) and batched/per-window throughput.
 
     Measured on one torch thread: tiny kernels on several threads mostly measure
@@ -124,14 +130,17 @@ def _timing_ratios(data_root: Path, repeats: int) -> dict[str, float]:
     one = collate(windows[:1], graph_frames=8)
     stgcnn = create_model("social_stgcnn")
     cvae = create_model("cvae_stgcnn.z20")
-    ratio = _latency(cvae, one, repeats) / _latency(stgcnn, one, repeats)
+    lat = _latencies({"cvae": cvae, "stgcnn": stgcnn}, one, repeats)
+    ratio = lat["cvae"] / lat["stgcnn"]
     subset = windows[:200]
-    t = time.perf_counter()
-    evaluate_windows(stgcnn, subset, metrics=GATE_METRICS, batch_size=1)
-    loop = time.perf_counter() - t
-    t = time.perf_counter()
-    evaluate_windows(stgcnn, subset, metrics=GATE_METRICS, batch_size=256)
-    batched = time.perf_counter() - t
+    loop = batched = float("inf")
+    for _ in range(3):  # taking turns, fastest of each (see ``_latencies``)
+        t = time.perf_counter()
+        evaluate_windows(stgcnn, subset, metrics=GATE_METRICS, batch_size=1)
+        loop = min(loop, time.perf_counter() - t)
+        t = time.perf_counter()
+        evaluate_windows(stgcnn, subset, metrics=GATE_METRICS, batch_size=256)
+        batched = min(batched, time.perf_counter() - t)
     return {"cvae_over_stgcnn_latency": ratio, "batched_speedup": loop / batched}
 
 

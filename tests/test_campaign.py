@@ -50,3 +50,27 @@ def test_states_follow_the_run_folder(tmp_path: Path, capsys) -> None:
     out = capsys.readouterr().out
     assert "| social_stgcnn | hotel   |      0 | partial  | 3/250    |" in out
     assert out.rstrip().endswith("1 done, 2 new, 1 partial, 1 running")
+
+
+def test_a_run_another_campaign_took_meanwhile_is_not_started_twice(tmp_path: Path, monkeypatch):
+    import sys
+
+    eth, hotel = Run("social_stgcnn", "eth", 0), Run("social_stgcnn", "hotel", 0)
+    hotel_pid = hotel.dir(tmp_path) / "campaign.pid"
+    hotel_pid.parent.mkdir(parents=True)
+    # eth's stand-in command plays the other campaign: it starts "training" hotel
+    other = (
+        "import subprocess, sys; p = subprocess.Popen(['sleep', '2']); "
+        "open(sys.argv[1], 'w').write(str(p.pid))"
+    )
+    started = []
+
+    def fake_command(run, reports, data_root, resume):
+        started.append(run)
+        return [sys.executable, "-c", other, str(hotel_pid)]
+
+    monkeypatch.setattr(campaign, "command", fake_command)
+    pause = campaign.time.sleep
+    monkeypatch.setattr(campaign.time, "sleep", lambda s: pause(min(s, 0.2)))
+    finished = campaign.run_campaign([eth, hotel], tmp_path, jobs=1)
+    assert started == [eth] and finished == [(eth, 0)]

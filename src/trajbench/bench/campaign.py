@@ -122,9 +122,15 @@ def run_campaign(
         elsewhere = [r for r in elsewhere if running(r, reports)]
         while todo and len(active) + len(elsewhere) < jobs:
             run = todo.pop(0)
+            now = status(run, reports)
+            if now == "running":  # another campaign took it since this one started
+                elsewhere.append(run)
+                continue
+            if now not in ("new", "partial"):
+                continue
             out = run.dir(reports)
             out.mkdir(parents=True, exist_ok=True)
-            resume = status(run, reports) == "partial"
+            resume = now == "partial"
             log = open(out / "stdout.log", "a")
             proc = subprocess.Popen(
                 command(run, reports, data_root, resume), stdout=log, stderr=subprocess.STDOUT

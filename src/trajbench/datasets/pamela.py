@@ -14,7 +14,7 @@ from __future__ import annotations
 import os
 import re
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal
 
@@ -275,8 +275,11 @@ def load_pamela(
         for run in _runs(root, scenario):
             name = f"{scenario}/{run.name}"
             traj = read_traj(run / "traj.txt")
+            # windows name their file as ETH/UCY's do: relative to the data root
+            rel = Path(root.name) / scenario / run.name / "traj.txt"
+            shown = replace(traj, path=rel.as_posix())
             windows[name], counts[name] = traj_windows(
-                traj,
+                shown,
                 include_robot=include_robot,
                 method=method,
                 max_gap=max_gap,

@@ -600,27 +600,16 @@ def recompute(
             failure.unlink(missing_ok=True)
             summary.ran.append(f"{job.protocol}/{job.name}")
             bar.write(f"wrote {job.path(reports)}")
-        for job in plan.latent:
-            name = f"latent/{job.name}"
-            if not force and latent_is_current(job, reports):
+        doc_jobs = [("latent", j, latent_is_current, run_latent_job) for j in plan.latent]
+        doc_jobs += [("paired", j, paired_is_current, run_paired_job) for j in plan.paired]
+        for kind, job, is_current_doc, run_doc in doc_jobs:
+            name = f"{kind}/{job.name}"
+            if not force and is_current_doc(job, reports):
                 summary.skipped.append(name)
                 continue
             bar.set_description(name)
             try:
-                run_latent_job(job, data_root, reports)
-            except (FileNotFoundError, ValueError, KeyError, RuntimeError) as e:
-                summary.failed.append((name, f"{type(e).__name__}: {e}"))
-                continue
-            summary.ran.append(name)
-            bar.write(f"wrote {job.path(reports)}")
-        for job in plan.paired:
-            name = f"paired/{job.name}"
-            if not force and paired_is_current(job, reports):
-                summary.skipped.append(name)
-                continue
-            bar.set_description(name)
-            try:
-                run_paired_job(job, data_root, reports)
+                run_doc(job, data_root, reports)
             except (FileNotFoundError, ValueError, KeyError, RuntimeError) as e:
                 summary.failed.append((name, f"{type(e).__name__}: {e}"))
                 continue

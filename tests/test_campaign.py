@@ -6,6 +6,8 @@ import json
 import os
 from pathlib import Path
 
+import pytest
+
 from trajbench.bench import campaign
 from trajbench.bench.campaign import Run, epochs, paper_grid, status
 from trajbench.bench.cli import main
@@ -74,3 +76,12 @@ def test_a_run_another_campaign_took_meanwhile_is_not_started_twice(tmp_path: Pa
     monkeypatch.setattr(campaign.time, "sleep", lambda s: pause(min(s, 0.2)))
     finished = campaign.run_campaign([eth, hotel], tmp_path, jobs=1)
     assert started == [eth] and finished == [(eth, 0)]
+
+
+def test_filters_pick_single_cells_and_name_unknown_values(tmp_path: Path, capsys) -> None:
+    base = ["campaign", "status", "--reports", str(tmp_path)]
+    assert main([*base, "--models", "cvae_stgcnn.z20", "--scenes", "hotel", "--seed", "2"]) == 0
+    rows = [ln for ln in capsys.readouterr().out.splitlines() if "| cvae_stgcnn" in ln]
+    assert rows == ["| cvae_stgcnn.z20 | hotel   |      2 | new      |          |"]
+    with pytest.raises(SystemExit, match="--scenes: unknown mars; expected eth"):
+        main([*base, "--scenes", "hotel,mars"])

@@ -6,26 +6,55 @@ from pathlib import Path
 
 from tabulate import tabulate
 
-from trajbench.bench.campaign import epochs, paper_grid, run_campaign, status
+from trajbench.bench.campaign import (
+    ETH_ONLY,
+    FULL,
+    Run,
+    epochs,
+    paper_grid,
+    run_campaign,
+    status,
+)
+from trajbench.datasets.scenes import SCENES
 
 
 def register(sub) -> None:
     p = sub.add_parser("campaign", help="train the paper's grid of runs (resumable)")
     p.add_argument("action", choices=("run", "status"))
     p.add_argument("--reports", default="reports", help="reports folder holding runs/")
-    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--seeds", type=int, default=3, help="training seeds 0..N-1")
+    p.add_argument("--seed", type=int, default=None, help="only this training seed")
     p.add_argument("--jobs", type=int, default=2, help="runs at a time (one thread each)")
     p.add_argument("--models", default=None, help="comma-separated subset of models")
+    p.add_argument("--scenes", default=None, help="comma-separated subset of scenes")
     p.add_argument("--data-root", default=None)
     p.set_defaults(func=run)
 
 
+def select(args) -> list[Run]:
+    """The grid's runs that the --seeds/--seed/--models/--scenes filters keep."""
+    seeds = args.seeds if args.seed is None else max(args.seeds, args.seed + 1)
+    runs = paper_grid(seeds)
+    for name, field, known in (
+        ("models", "model", FULL + ETH_ONLY),
+        ("scenes", "scene", tuple(SCENES)),
+    ):
+        value = getattr(args, name)
+        if not value:
+            continue
+        keep = set(value.split(","))
+        unknown = sorted(keep - set(known))
+        if unknown:
+            raise SystemExit(f"--{name}: unknown {', '.join(unknown)}; expected {', '.join(known)}")
+        runs = [r for r in runs if getattr(r, field) in keep]
+    if args.seed is not None:
+        runs = [r for r in runs if r.seed == args.seed]
+    return runs
+
+
 def run(args) -> int:
     reports = Path(args.reports)
-    runs = paper_grid(args.seeds)
-    if args.models:
-        keep = set(args.models.split(","))
-        runs = [r for r in runs if r.model in keep]
+    runs = select(args)
     if args.action == "status":
         rows, counts = [], {}
         for r in runs:

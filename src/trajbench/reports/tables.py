@@ -46,6 +46,26 @@ def _k_note(rows: Mapping[str, Sequence[EvalResult]]) -> tuple[str, dict[str, st
     }
 
 
+def _pair_cells(
+    label: str,
+    results: Sequence[EvalResult],
+    scenes: Sequence[str],
+    metrics: tuple[str, str],
+    records: list[Record],
+) -> list[str]:
+    """"ADE / FDE" cells for each scene and the scene average; their records go to
+    ``records``."""
+    cells = []
+    for s in (*scenes, AVG):
+        pair = []
+        for metric in metrics:
+            cell = average(results, scenes, metric) if s == AVG else combine(results, s, metric)
+            pair.append(cell)
+            records.append(Record.of(label, s, metric, cell))
+        cells.append(fmt_pair(*pair))
+    return cells
+
+
 def comparison_table(
     rows: Mapping[str, Sequence[EvalResult]],
     *,
@@ -78,14 +98,7 @@ def comparison_table(
     k_note, k_suffix = _k_note(rows)
     measured = []
     for label, results in rows.items():
-        cells = []
-        for s in scenes:
-            a, f = combine(results, s, ade), combine(results, s, fde)
-            cells.append(fmt_pair(a, f))
-            records += [Record.of(label, s, ade, a), Record.of(label, s, fde, f)]
-        a, f = average(results, scenes, ade), average(results, scenes, fde)
-        cells.append(fmt_pair(a, f))
-        records += [Record.of(label, AVG, ade, a), Record.of(label, AVG, fde, f)]
+        cells = _pair_cells(label, results, scenes, (ade, fde), records)
         measured.append((label + k_suffix.get(label, ""), *cells))
     if measured:
         groups.append(tuple(measured))
@@ -486,14 +499,7 @@ def best_of_k_table(
     for label, results in rows.items():
         group = []
         for name, (ade, fde) in (("per-agent", per_agent), ("joint", joint)):
-            cells = []
-            for s in scenes:
-                a, f = combine(results, s, ade), combine(results, s, fde)
-                cells.append(fmt_pair(a, f))
-                records += [Record.of(label, s, ade, a), Record.of(label, s, fde, f)]
-            a, f = average(results, scenes, ade), average(results, scenes, fde)
-            cells.append(fmt_pair(a, f))
-            records += [Record.of(label, AVG, ade, a), Record.of(label, AVG, fde, f)]
+            cells = _pair_cells(label, results, scenes, (ade, fde), records)
             group.append((label, name, *cells))
         groups.append(tuple(group))
     notes = (

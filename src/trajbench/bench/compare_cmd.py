@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -20,6 +20,7 @@ from tqdm import tqdm
 from trajbench.atomic import atomic_write_json
 from trajbench.bench.run_eval import EvalSpec, parse_scenes, run_eval
 from trajbench.datasets.scenes import load_split, resolve_data_root
+from trajbench.datasets.window import Window
 from trajbench.protocols.metric_registry import get_metric, resolve_metrics
 from trajbench.protocols.stats import paired_bootstrap
 
@@ -91,9 +92,12 @@ def compare_models(
     batch_size: int = 512,
     strict: bool = False,
     progress: Callable[[int], None] | None = None,
+    windows: Mapping[str, Sequence[Window]] | None = None,
 ) -> list[dict]:
-    """A and B on the same test windows of every scene: the records of ``compare_rows``."""
-    windows = {s: load_split(data_root, s, "test", strict=strict) for s in scenes}
+    """A and B on the same test windows of every scene: the records of ``compare_rows``.
+    ``windows`` (scene -> test windows) skips loading them again."""
+    if windows is None:
+        windows = {s: load_split(data_root, s, "test", strict=strict) for s in scenes}
     stats: dict[str, dict] = {"a": {}, "b": {}}
     for key, side in (("a", a), ("b", b)):
         spec = EvalSpec(
@@ -131,7 +135,8 @@ def _fmt(x: float | None) -> str:
 def run(args: argparse.Namespace) -> int:
     data_root = resolve_data_root(args.data_root)
     scenes = parse_scenes(args.scenes)
-    total = 2 * sum(len(load_split(data_root, s, "test", strict=args.strict)) for s in scenes)
+    windows = {s: load_split(data_root, s, "test", strict=args.strict) for s in scenes}
+    total = 2 * sum(len(w) for w in windows.values())
     with tqdm(total=total, unit="win", disable=args.no_progress, file=sys.stderr) as bar:
         rows = compare_models(
             Side(args.model_a, args.weights_a),
@@ -146,6 +151,7 @@ def run(args: argparse.Namespace) -> int:
             batch_size=args.batch_size,
             strict=args.strict,
             progress=bar.update,
+            windows=windows,
         )
     pct = f"{100 * args.level:g}%"
     print(f"A = {args.model_a}, B = {args.model_b}, K={args.k}, seed {args.seed}, {pct} CI")

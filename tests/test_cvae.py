@@ -305,7 +305,37 @@ def test_diagnostics_toy_case(name):
     assert dead.active_units == 0 and dead.active_units_conditional == 0
     assert dead.relative_gap_ade != dead.relative_gap_ade  # NaN: nothing to compare
     assert dead.to_dict()["relative_gap_ade"] is None
+    assert dead.prior_min_fde == pytest.approx(dead.posterior_min_fde, abs=1e-6)  # z is unused
     assert not model.training
+
+
+class _FutureInZ:
+    """A latent model whose posterior mean is the true future and whose decoder copies z:
+    posterior decodes are exact, prior decodes (z ~ N(0, I)) are not."""
+
+    obs_len = 8
+
+    def _gaussian(self, batch, mu, logvar):
+        return LatentGaussian(mu, torch.full_like(mu, logvar), batch.mask)
+
+    def encode_prior(self, batch):
+        return self._gaussian(batch, torch.zeros_like(batch.fut_rel.permute(0, 1, 3, 2)), 0.0)
+
+    def encode_posterior(self, batch):
+        return self._gaussian(batch, batch.fut_rel.permute(0, 1, 3, 2), -60.0)  # (B, 12, 2, V)
+
+    def decode(self, batch, z):
+        s, b, t, _, v = z.shape
+        raw = torch.zeros(s, b, self.obs_len + t, v, 5)
+        raw[:, :, self.obs_len :, :, :2] = z.permute(0, 1, 2, 4, 3)
+        return raw
+
+
+def test_posterior_decodes_of_a_future_copying_latent_are_exact():
+    batches = [collate(random_windows([2, 3], seed=s)) for s in (0, 2)]
+    diag = latent_diagnostics(_FutureInZ(), batches, generator=_gen(), num_samples=4)
+    assert diag.posterior_min_ade < 1e-5 and diag.posterior_min_fde < 1e-5
+    assert diag.prior_min_fde > 0.5 and diag.prior_min_ade > 0.1
 
 
 def test_encoder_summary_matches_the_paper_table_iii():

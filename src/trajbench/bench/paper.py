@@ -418,6 +418,8 @@ _LATENT_COLUMNS = (
     ("gap_ade", "Prior vs N(0,I) gap ADE (m)", 3),
     ("spread_ade", "Spread ADE (m)", 3),
     ("relative_gap_ade", "Relative gap", 2),
+    ("prior_min_fde", "Min FDE, prior z (m)", 3),
+    ("posterior_min_fde", "Min FDE, posterior z (m)", 3),
 )
 
 
@@ -469,6 +471,10 @@ def latent_table(inp: Inputs) -> Table:
         "Active units: Cov_x(E_q[z_u]) > 0.01 (Burda et al.); cond.: of E_q[z_u] - E_p[z_u]. "
         "Gap: ADE between decodes of z from the prior and of the same eps from N(0, I); "
         "spread: ADE of prior decodes to their mean; a collapsed latent has both near 0.",
+        "Min FDE: the best of the decoded means (no position noise) against the true future, "
+        "per agent, with z drawn from the prior (what the model can do at test time) or "
+        "from the recognition network, which has seen the future; a large difference means "
+        "the decoder reads the future out of z and the prior cannot supply it.",
     )
     return Table(
         key="latent_diagnostics",

@@ -35,6 +35,7 @@ from trajbench.bench.run_eval import EvalSpec, run_eval
 from trajbench.bench.weights import OFFICIAL, official_dir, resolve_weights
 from trajbench.datasets.cache import file_sha256
 from trajbench.datasets.scenes import SCENES, data_checksums, load_split, split_files
+from trajbench.protocols.latent import diagnostic_fields
 from trajbench.protocols.metric_registry import list_metrics, resolve_metrics
 from trajbench.protocols.results import EvalResult
 
@@ -203,6 +204,8 @@ class LatentJob:
             "seed": self.seed,
             "overrides": self.run.overrides(),
             "checkpoint_sha256": file_sha256(path / "weights.pt"),
+            # a result written before a diagnostic was added is stale
+            "diagnostics": diagnostic_fields(),
         }
 
 

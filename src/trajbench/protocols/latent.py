@@ -22,13 +22,20 @@ generated using the prior". These diagnostics put numbers on that for any model 
   = gap / spread (NaN when the spread is under 1e-6 m). A decoder that ignores z gives
   gap = spread = 0; a prior that has collapsed onto N(0, I) while z still matters gives
   gap ~ 0 with spread > 0.
+* **Prior vs posterior decodes.** ``prior_min_ade`` / ``prior_min_fde``: the best of the
+  S prior-decoded means against the true future, per scored agent (what sampling from
+  the prior can reach, without the position noise of ``decode="sample"``);
+  ``posterior_min_*``: the same with z from the recognition network, which has seen
+  the future. A posterior far better than the prior means the decoder reads the future
+  out of z and the prior cannot supply it: the information the KL term lets through
+  is lost at test time.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Iterable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from typing import Protocol
 
 import torch
@@ -69,11 +76,20 @@ class LatentDiagnostics:
     spread_fde: float
     relative_gap_ade: float
     relative_gap_fde: float
+    prior_min_ade: float
+    prior_min_fde: float
+    posterior_min_ade: float
+    posterior_min_fde: float
 
     def to_dict(self) -> dict:
         """JSON-ready (NaN becomes None)."""
         d = asdict(self)
         return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in d.items()}
+
+
+def diagnostic_fields() -> list[str]:
+    """The names of every diagnostic, in ``LatentDiagnostics`` order."""
+    return [f.name for f in fields(LatentDiagnostics)]
 
 
 def _per_window_mean(units: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -118,7 +134,11 @@ def _diagnose(
     n_windows = 0
     post_means: list[torch.Tensor] = []
     cond_means: list[torch.Tensor] = []
-    err = {"gap_ade": 0.0, "gap_fde": 0.0, "spread_ade": 0.0, "spread_fde": 0.0}
+    err = {
+        f"{k}_{m}": 0.0
+        for k in ("gap", "spread", "prior_min", "posterior_min")
+        for m in ("ade", "fde")
+    }
     n_scored = 0
     for batch in batches:
         q = model.encode_posterior(batch)
@@ -145,6 +165,12 @@ def _diagnose(
             ade, fde = dist.mean(2), dist[:, :, -1]
             err[f"{key}_ade"] += float((ade * scored).sum()) / num_samples
             err[f"{key}_fde"] += float((fde * scored).sum()) / num_samples
+        mean_post = _decoded_positions(model, batch, q.mu + q.std * eps)
+        for key, decoded in (("prior_min", mean_prior), ("posterior_min", mean_post)):
+            dist = torch.linalg.vector_norm(decoded - batch.fut[None], dim=-1)  # (S, B, T, V)
+            ade, fde = dist.mean(2).min(0).values, dist[:, :, -1].min(0).values  # (B, V)
+            err[f"{key}_ade"] += float((ade * scored[0]).sum())
+            err[f"{key}_fde"] += float((fde * scored[0]).sum())
         n_scored += int(scored.sum())
     if n_windows == 0 or kl_sum is None or prior_kl_sum is None:
         raise ValueError("latent_diagnostics needs at least one batch")
@@ -173,6 +199,10 @@ def _diagnose(
         spread_fde=e["spread_fde"],
         relative_gap_ade=_ratio(e["gap_ade"], e["spread_ade"]),
         relative_gap_fde=_ratio(e["gap_fde"], e["spread_fde"]),
+        prior_min_ade=e["prior_min_ade"],
+        prior_min_fde=e["prior_min_fde"],
+        posterior_min_ade=e["posterior_min_ade"],
+        posterior_min_fde=e["posterior_min_fde"],
     )
 
 

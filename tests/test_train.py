@@ -443,3 +443,28 @@ def test_a_diverging_run_stops_is_marked_and_is_not_resumed(tmp_path: Path):
     with pytest.raises(TrainingDiverged, match="epoch 2"):
         train(cfg, resume=True, data=synthetic_data(), progress=False)
     assert torch.load(run_dir / "last" / STATE_FILE, weights_only=True)["epoch"] == 3
+
+
+def test_latent_command_measures_a_checkpoint_on_val(tmp_path: Path, capsys, monkeypatch):
+    from trajbench.models.checkpoint import save_checkpoint
+    from trajbench.models.registry import create_model
+
+    monkeypatch.setenv("TRAJBENCH_CACHE", str(tmp_path / "cache"))
+    root = tmp_path / "data"
+    _write_scene(root, "val", 1)
+    torch.manual_seed(0)
+    save_checkpoint(tmp_path / "ckpt", create_model("cvae_stgcnn.z10").state_dict(), {})
+    out = tmp_path / "latent.json"
+    args = ["latent", "--model", "cvae_stgcnn.z10", "--weights", str(tmp_path / "ckpt")]
+    args += ["--data-root", str(root), "--samples", "4", "--output", str(out)]
+    assert cli_main(args) == 0
+    doc = json.loads(out.read_text())
+    diag = doc["diagnostics"]["eth"]
+    assert diag["num_units"] == 50 and diag["num_samples"] == 4
+    assert 0 <= diag["prior_min_fde"] and 0 <= diag["posterior_min_fde"]
+    assert doc["config"]["split"] == "val"
+    assert list(doc["provenance"]["data_sha256"]) == ["eth_ucy/eth/val/synthetic.txt"]
+    assert "min FDE post." in capsys.readouterr().out
+    bad = ["latent", "--model", "social_stgcnn", "--weights", "none"]
+    with pytest.raises(SystemExit, match="social_stgcnn has no latent"):
+        cli_main([*bad, "--data-root", str(root)])

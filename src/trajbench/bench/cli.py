@@ -15,6 +15,7 @@ COMMANDS = {
     "train": "trajbench.bench.train_cmd",
     "campaign": "trajbench.bench.campaign_cmd",
     "compare": "trajbench.bench.compare_cmd",
+    "latent": "trajbench.bench.latent_cmd",
     "paper": "trajbench.bench.paper_cmd",
     "check": "trajbench.bench.check_cmd",
 }

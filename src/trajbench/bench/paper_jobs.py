@@ -476,28 +476,24 @@ def run_job(job: Job, data_root: Path, digests: dict[str, str], progress: Callab
 
 def run_latent_job(job: LatentJob, data_root: Path, reports: Path) -> None:
     """Latent diagnostics of the run's checkpoint; written to ``results/latent``."""
-    import torch
-
-    from trajbench.datasets.batch import iter_batches
-    from trajbench.models.registry import create_model
-    from trajbench.protocols.evaluate import padding_order
-    from trajbench.protocols.latent import latent_diagnostics
+    from trajbench.bench.latent_cmd import measure
 
     cfg = job.config()
-    path = job.run.checkpoints[job.scene]
-    model = create_model(job.run.model, weights=str(path), **cfg["overrides"])
-    windows = load_split(data_root, job.scene, job.split)
-    ordered = [windows[i] for i in padding_order(windows)]
-    diag = latent_diagnostics(
-        model,
-        iter_batches(ordered, job.batch_size),
-        generator=torch.Generator().manual_seed(job.seed),
+    diag = measure(
+        job.run.model,
+        str(job.run.checkpoints[job.scene]),
+        job.scene,
+        data_root,
+        split=job.split,
         num_samples=job.num_samples,
+        seed=job.seed,
+        batch_size=job.batch_size,
+        overrides=cfg["overrides"],
     )
     files = split_files(data_root, job.scene, job.split)
     doc = {
         "config": cfg,
-        "diagnostics": diag.to_dict(),
+        "diagnostics": diag,
         "provenance": provenance(
             config=cfg, data_sha256=data_checksums(files, root=data_root), seeds=[job.seed]
         ),

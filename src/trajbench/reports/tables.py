@@ -53,7 +53,7 @@ def _pair_cells(
     metrics: tuple[str, str],
     records: list[Record],
 ) -> list[str]:
-    """"ADE / FDE" cells for each scene and the scene average; their records go to
+    """ "ADE / FDE" cells for each scene and the scene average; their records go to
     ``records``."""
     cells = []
     for s in (*scenes, AVG):

@@ -110,11 +110,21 @@ def _row_label(kind: str, model: str, results: Sequence[EvalResult]) -> str:
     if kind == "official":
         return f"{model_label(model)}, official checkpoints"
     if kind == "trained":
-        n = len({train_seed_of(r) for r in results})
-        return f"{model_label(model)}, trained ({n} seed{'s' if n != 1 else ''})"
+        return f"{model_label(model)}, trained ({_seed_count(results)})"
     if kind == "baseline":
         return model_label(model)
     return default_row_label(results[0])
+
+
+def _seed_count(results: Sequence[EvalResult]) -> str:
+    """"2 seeds", or "1-2 seeds" while some scenes have fewer training seeds than others."""
+    per_scene: dict[str, set] = {}
+    for r in results:
+        for sc in r.scenes:
+            per_scene.setdefault(sc.scene, set()).add(train_seed_of(r))
+    counts = [len(v) for v in per_scene.values()] or [0]
+    lo, hi = min(counts), max(counts)
+    return f"{hi} seed{'s' if hi != 1 else ''}" if lo == hi else f"{lo}–{hi} seeds"
 
 
 def _row_order(row: Row) -> tuple:
@@ -273,6 +283,11 @@ def table1(inp: Inputs) -> Table:
         notes.append(
             "Trained rows: mean ± sample std over training seeds (one sampling seed each); "
             "the official row: ± over its sampling seeds."
+        )
+    if any("–" in r.label for r in trained):
+        notes.append(
+            "A row marked 'a–b seeds' has not every scene at every training seed yet: "
+            "its cells without ± come from one training seed."
         )
     return _with_notes(tables.comparison_table(rows), notes)
 

@@ -391,7 +391,8 @@ def robot(inp: Inputs) -> Table:
     if any(r.kind == "trained" for r in inp.robot):
         notes.append(
             "Trained columns: each seed's value is the mean over its five leave-one-out "
-            "checkpoints; ± is the std over training seeds."
+            "checkpoints; ± is the std over training seeds, or over the five checkpoints "
+            "where a column has one training seed."
         )
     return _with_notes(table, notes)
 

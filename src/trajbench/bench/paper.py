@@ -116,14 +116,19 @@ def _row_label(kind: str, model: str, results: Sequence[EvalResult]) -> str:
     return default_row_label(results[0])
 
 
-def _seed_count(results: Sequence[EvalResult]) -> str:
-    """"2 seeds", or "1-2 seeds" while some scenes have fewer training seeds than others."""
+def _seed_range(results: Sequence[EvalResult]) -> tuple[int, int]:
+    """Fewest and most training seeds any scene of these results has."""
     per_scene: dict[str, set] = {}
     for r in results:
         for sc in r.scenes:
             per_scene.setdefault(sc.scene, set()).add(train_seed_of(r))
     counts = [len(v) for v in per_scene.values()] or [0]
-    lo, hi = min(counts), max(counts)
+    return min(counts), max(counts)
+
+
+def _seed_count(results: Sequence[EvalResult]) -> str:
+    """ "2 seeds", or "1–2 seeds" while some scenes have fewer training seeds than others."""
+    lo, hi = _seed_range(results)
     return f"{hi} seed{'s' if hi != 1 else ''}" if lo == hi else f"{lo}–{hi} seeds"
 
 
@@ -284,7 +289,7 @@ def table1(inp: Inputs) -> Table:
             "Trained rows: mean ± sample std over training seeds (one sampling seed each); "
             "the official row: ± over its sampling seeds."
         )
-    if any("–" in r.label for r in trained):
+    if any(len(set(_seed_range(r.results))) > 1 for r in trained):
         notes.append(
             "A row marked 'a–b seeds' has not every scene at every training seed yet: "
             "its cells without ± come from one training seed."

@@ -134,12 +134,12 @@ def _result(
     return EvalResult(model, weights, protocol, 20, [0], out, cfg, _prov())
 
 
-def _latent(model: str, seed: int, units: int, scale: float) -> dict:
+def _latent(model: str, seed: int, units: int, scale: float, scene: str = "eth") -> dict:
     kl = [scale * (u % 5) / 5 for u in range(units)]
     diag = {"kl_per_unit": kl, "kl_total": sum(kl), "num_units": units, "active_units": 3,
             "active_units_conditional": 2, "prior_kl_to_standard": 4.0, "gap_ade": 0.2 * scale,
             "spread_ade": 0.3, "relative_gap_ade": 0.66}  # fmt: skip
-    return {"config": {"model": model, "train_seed": seed, "scene": "eth", "split": "val",
+    return {"config": {"model": model, "train_seed": seed, "scene": scene, "split": "val",
                        "num_samples": 20}, "diagnostics": diag, "provenance": _prov()}  # fmt: skip
 
 
@@ -160,6 +160,8 @@ def _write_fixture(reports: Path) -> None:
     latent = reports / "results" / "latent"
     atomic_write_json(latent / "cvae_stgcnn.z20.seed0.json", _latent("cvae_stgcnn.z20", 0, 100, 1))
     atomic_write_json(latent / "spp_cvae.seed0.json", _latent("spp_cvae", 0, 20, 1e-3))
+    hotel = _latent("cvae_stgcnn.z20", 0, 100, 2, scene="hotel")
+    atomic_write_json(latent / "cvae_stgcnn.z20.seed0.hotel.json", hotel)
     timing = {
         "device": "cpu",
         "machine": {"cpu": "Test CPU", "cpu_count": 2, "torch_threads": 2},
@@ -215,6 +217,13 @@ def test_paper_pipeline_end_to_end(tmp_path: Path) -> None:
     assert "1.00" in t2 and "2.00" in t2  # latencies from timing.json, in ms
     assert "encoder_summary" in (reports / "tables" / "table3_encoders.md").read_text("utf-8")
     assert "S4 (Pepper robot)" in (reports / "tables" / "robot.md").read_text("utf-8")
+    # the ETH table keeps ETH; the per-scene table has both of z20's scenes, and no SPP
+    eth_latent = (reports / "tables" / "latent_diagnostics.md").read_text("utf-8")
+    assert " 40.00 |" in eth_latent and " 80.00 |" not in eth_latent  # kl_total: 40 vs 80
+    scenes = (reports / "tables" / "latent_scenes.md").read_text("utf-8").splitlines()
+    z20 = [line for line in scenes if line.startswith("| CVAE z_len=20")]
+    assert [line.split("|")[2].strip() for line in z20] == ["ETH", "HOTEL"]
+    assert " 80.00 |" in z20[1] and not any("SPP" in line for line in scenes)
     for stem in ("reliability", "latent_kl"):
         assert (reports / "figures" / f"{stem}.png").read_bytes().startswith(b"\x89PNG")
         assert (reports / "figures" / f"{stem}.pdf").is_file()
@@ -291,7 +300,8 @@ def test_plan_follows_the_runs_layout(tmp_path: Path) -> None:
     job = next(j for j in plan.jobs if j.name == "cvae_stgcnn.z20.seed0")
     assert list(job.spec.scenes) == ["eth", "hotel"]
     assert job.spec.weights.endswith("runs/cvae_stgcnn.z20/{scene}/seed0/best")
-    assert [j.name for j in plan.latent] == ["cvae_stgcnn.z20.seed0"]
+    assert [j.name for j in plan.latent] == ["cvae_stgcnn.z20.seed0.eth", "cvae_stgcnn.z20.seed0.hotel"]
+    assert plan.latent[1].path(tmp_path).name == "cvae_stgcnn.z20.seed0.hotel.json"
     assert any("robot protocol skipped" in n for n in plan.notes)
     assert any("official Social-STGCNN checkpoints not found" in n for n in plan.notes)
     digests = paper_jobs.checkpoint_digests(job, tmp_path / "data")

@@ -74,6 +74,7 @@ TABLE_ORDER = (
     "paired_bootstrap",
     "best_of_k",
     "latent_diagnostics",
+    "latent_scenes",
 )
 
 
@@ -453,11 +454,18 @@ def _cell_of(values: Sequence[float | None]) -> Cell:
     return Cell(statistics.fmean(vals), statistics.stdev(vals), len(vals))
 
 
-def latent_groups(docs: Sequence[Mapping[str, Any]]) -> dict[str, list[Mapping[str, Any]]]:
-    """Latent documents by model, in table order (seeds sorted)."""
+def latent_scene(doc: Mapping[str, Any]) -> str:
+    return str(doc["config"].get("scene", "eth"))
+
+
+def latent_groups(
+    docs: Sequence[Mapping[str, Any]], scene: str = "eth"
+) -> dict[str, list[Mapping[str, Any]]]:
+    """``scene``'s latent documents by model, in table order (seeds sorted)."""
     by_model: dict[str, list[Mapping[str, Any]]] = {}
     for d in sorted(docs, key=lambda d: (d["config"]["model"], d["config"].get("train_seed", 0))):
-        by_model.setdefault(d["config"]["model"], []).append(d)
+        if latent_scene(d) == scene:
+            by_model.setdefault(d["config"]["model"], []).append(d)
     order = [m for m in LATENT_MODELS if m in by_model] + sorted(set(by_model) - set(LATENT_MODELS))
     return {m: by_model[m] for m in order}
 
@@ -509,6 +517,62 @@ def latent_table(inp: Inputs) -> Table:
     )
 
 
+# The per-scene view keeps the columns that decide collapse and usefulness.
+_LATENT_SCENE_COLUMNS = tuple(
+    c for c in _LATENT_COLUMNS
+    if c[0] in ("kl_total", "active_units", "relative_gap_ade", "prior_min_fde",
+                "posterior_min_fde")
+)  # fmt: skip
+
+
+def latent_scenes_table(inp: Inputs) -> Table:
+    """Latent diagnostics of every model trained beyond ETH, one row per scene."""
+    title = "Latent diagnostics on every leave-one-out scene (each scene's checkpoint and val)."
+    models = [m for m in LATENT_MODELS if any(
+        d["config"]["model"] == m and latent_scene(d) != "eth" for d in inp.latent)]  # fmt: skip
+    if not models:
+        return placeholder_table(
+            "latent_scenes",
+            title,
+            "no latent diagnostics beyond ETH yet: they need trained CVAE / SPP checkpoints "
+            "on other scenes (reports/runs) and `trajbench paper --recompute`",
+        )
+    header = ("Model", "Scene", "Seeds", "Units", *(c[1] for c in _LATENT_SCENE_COLUMNS))
+    groups, records = [], []
+    for model in models:
+        label = model_label(model)
+        rows = []
+        for scene in paper_numbers.SCENES:
+            docs = latent_groups(inp.latent, scene).get(model)
+            if not docs:
+                continue
+            diags = [d["diagnostics"] for d in docs]
+            seeds = ", ".join(str(d["config"].get("train_seed")) for d in docs)
+            cells = []
+            for key, _, digits in _LATENT_SCENE_COLUMNS:
+                cell = _cell_of([d.get(key) for d in diags])
+                cells.append(fmt_cell(cell, digits))
+                records.append(Record.of(label, f"{scene} val", key, cell))
+            rows.append((label, paper_numbers.SCENE_LABELS[scene], seeds,
+                         str(diags[0]["num_units"]), *cells))  # fmt: skip
+        groups.append(tuple(rows))
+    notes = (
+        "Each row: the run's checkpoint for that leave-one-out scene, on that scene's "
+        "validation split, 20 latent samples; ± is the std over training seeds. Columns as "
+        "in the ETH latent-diagnostics table. Diverged runs have no checkpoint and no row.",
+    )
+    return Table(
+        key="latent_scenes",
+        title=title,
+        header=header,
+        groups=tuple(groups),
+        align=("l", "l", "l", "r", *("r" * len(_LATENT_SCENE_COLUMNS))),
+        notes=notes,
+        records=tuple(records),
+        wide=True,
+    )
+
+
 def paired(inp: Inputs) -> Table:
     if not inp.paired:
         return placeholder_table(
@@ -529,6 +593,7 @@ BUILDERS: Mapping[str, Callable[[Inputs], Table]] = {
     "paired_bootstrap": paired,
     "best_of_k": best_of_k,
     "latent_diagnostics": latent_table,
+    "latent_scenes": latent_scenes_table,
 }
 
 

@@ -5,7 +5,7 @@ Layout (the contract with the training campaign), under the reports folder:
 - ``runs/<model>/<scene>/seed<k>/best/``: a trained checkpoint (weights.pt, meta.json,
   config.toml); not every (model, scene, seed) needs to exist.
 - ``results/eth_ucy/<job>.json``, ``results/robot/<job>.json``: one ``EvalResult`` per
-  job; ``results/latent/<model>.seed<k>.json``: CVAE latent diagnostics;
+  job; ``results/latent/<model>.seed<k>.<scene>.json``: CVAE latent diagnostics;
   ``results/paired/<A>_vs_<B>.seed<k>.json``: paired bootstrap CIs of A - B (``PAIRED``).
 
 Jobs: the official Social-STGCNN checkpoints (5 sampling seeds), the constant-velocity
@@ -188,7 +188,7 @@ class LatentJob:
 
     @property
     def name(self) -> str:
-        return self.run.name
+        return f"{self.run.name}.{self.scene}"
 
     def path(self, reports: Path) -> Path:
         return reports / "results" / "latent" / f"{self.name}.json"
@@ -346,9 +346,9 @@ def plan_jobs(
             add(run.name, protocol, spec, run.seed)
     if latent:
         for run in runs:
-            if run.model in LATENT_MODELS and "eth" in run.checkpoints:
+            if run.model in LATENT_MODELS:
                 if not rows or any(fnmatch.fnmatchcase(run.name, p) for p in rows):
-                    plan.latent.append(LatentJob(run))
+                    plan.latent += [LatentJob(run, scene) for scene in run.checkpoints]
     plan.paired = paired_jobs(runs, rows)
     return plan
 

@@ -557,9 +557,10 @@ def latent_scenes_table(inp: Inputs) -> Table:
                          str(diags[0]["num_units"]), *cells))  # fmt: skip
         groups.append(tuple(rows))
     notes = (
-        "Each row: the run's checkpoint for that leave-one-out scene, on that scene's "
-        "validation split, 20 latent samples; ± is the std over training seeds. Columns as "
-        "in the ETH latent-diagnostics table. Diverged runs have no checkpoint and no row.",
+        "Each row: the run's checkpoint for that leave-one-out scene, on the validation "
+        "split of the same leave-one-out setting (the other scenes' val files), 20 latent "
+        "samples; ± is the std over training seeds. Columns as in the ETH latent-diagnostics "
+        "table. Diverged runs have no checkpoint and no row.",
     )
     return Table(
         key="latent_scenes",

@@ -300,7 +300,10 @@ def test_plan_follows_the_runs_layout(tmp_path: Path) -> None:
     job = next(j for j in plan.jobs if j.name == "cvae_stgcnn.z20.seed0")
     assert list(job.spec.scenes) == ["eth", "hotel"]
     assert job.spec.weights.endswith("runs/cvae_stgcnn.z20/{scene}/seed0/best")
-    assert [j.name for j in plan.latent] == ["cvae_stgcnn.z20.seed0.eth", "cvae_stgcnn.z20.seed0.hotel"]
+    assert [j.name for j in plan.latent] == [
+        "cvae_stgcnn.z20.seed0.eth",
+        "cvae_stgcnn.z20.seed0.hotel",
+    ]
     assert plan.latent[1].path(tmp_path).name == "cvae_stgcnn.z20.seed0.hotel.json"
     assert any("robot protocol skipped" in n for n in plan.notes)
     assert any("official Social-STGCNN checkpoints not found" in n for n in plan.notes)

@@ -317,7 +317,8 @@ def reliability(inp: Inputs, out: Path) -> list[FigureEntry]:
 
 
 def latent_kl(inp: Inputs, out: Path) -> FigureEntry:
-    stem, caption = "latent_kl", "Latent KL per unit, CVAEs and the SPP ablation (ETH checkpoints, ETH val)"
+    stem = "latent_kl"
+    caption = "Latent KL per unit, CVAEs and the SPP ablation (ETH checkpoints, ETH val)"
     groups = latent_groups(inp.latent)
     if not groups:
         return FigureEntry(

@@ -50,8 +50,33 @@ def test_states_follow_the_run_folder(tmp_path: Path, capsys) -> None:
     args = ["campaign", "status", "--reports", str(tmp_path), "--seeds", "1"]
     assert main([*args, "--models", "social_stgcnn"]) == 0
     out = capsys.readouterr().out
-    assert "| social_stgcnn | hotel   |      0 | partial  | 3/250    |" in out
-    assert out.rstrip().endswith("1 done, 2 new, 1 partial, 1 running")
+    assert "| social_stgcnn | hotel   |      0 | partial  | 3/250    | ?      |" in out
+    assert "1 done, 2 new, 1 partial, 1 running" in out
+    assert "4 run(s) have no epoch times to estimate from" in out  # no history.jsonl yet
+
+
+def _history(reports: Path, run: Run, times: list[float]) -> None:
+    run.dir(reports).mkdir(parents=True, exist_ok=True)
+    lines = [json.dumps({"epoch": i, "time_s": t}) for i, t in enumerate(times)]
+    (run.dir(reports) / "history.jsonl").write_text("\n".join(lines) + '\n{"epoch": 9, "ti')
+
+
+def test_time_left_reads_the_epoch_times(tmp_path: Path, capsys) -> None:
+    partial, done = Run("cvae_stgcnn.z20", "eth", 0), Run("cvae_stgcnn.z20", "eth", 1)
+    same_model, other = Run("cvae_stgcnn.z20", "hotel", 0), Run("social_stgcnn", "eth", 0)
+    _state(tmp_path, partial, 240)
+    _history(tmp_path, partial, [100.0] * 25 + [6.0] * 19 + [7.0])  # own last 20: median 6
+    _state(tmp_path, done, 250)
+    _history(tmp_path, done, [6.0] * 250)
+    left = campaign.time_left([partial, done, same_model, other], tmp_path)
+    assert left[partial] == 10 * 6.0 and left[done] == 0.0
+    # a new run borrows the model's epoch times (no run of hotel has any): the pooled median
+    assert left[same_model] == 250 * 6.0 and left[other] is None
+    args = ["campaign", "status", "--reports", str(tmp_path), "--seeds", "2", "--jobs", "2"]
+    assert main([*args, "--models", "cvae_stgcnn.z20", "--scenes", "eth"]) == 0
+    out = capsys.readouterr().out
+    assert "| cvae_stgcnn.z20 | eth     |      0 | partial  | 240/250  | 1 min  |" in out
+    assert "training left: about 1 min of one core, 0 min at --jobs 2" in out
 
 
 def test_a_run_another_campaign_took_meanwhile_is_not_started_twice(tmp_path: Path, monkeypatch):
@@ -82,6 +107,6 @@ def test_filters_pick_single_cells_and_name_unknown_values(tmp_path: Path, capsy
     base = ["campaign", "status", "--reports", str(tmp_path)]
     assert main([*base, "--models", "cvae_stgcnn.z20", "--scenes", "hotel", "--seed", "2"]) == 0
     rows = [ln for ln in capsys.readouterr().out.splitlines() if "| cvae_stgcnn" in ln]
-    assert rows == ["| cvae_stgcnn.z20 | hotel   |      2 | new      |          |"]
+    assert rows == ["| cvae_stgcnn.z20 | hotel   |      2 | new      |          | ?      |"]
     with pytest.raises(SystemExit, match="--scenes: unknown mars; expected eth"):
         main([*base, "--scenes", "hotel,mars"])

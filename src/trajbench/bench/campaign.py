@@ -10,6 +10,7 @@ still has one seed of every cell.
 from __future__ import annotations
 
 import json
+import statistics
 import subprocess
 import sys
 import time
@@ -80,6 +81,46 @@ def epochs(run: Run, reports: Path) -> tuple[int, int] | None:
         return int(m["epochs_done"]), int(m["config"]["epochs"])
     except (OSError, ValueError, KeyError, TypeError):
         return None
+
+
+def epoch_seconds(run: Run, reports: Path) -> list[float]:
+    """Wall seconds of each epoch the run has logged (``history.jsonl``), in order."""
+    out = []
+    try:
+        with open(run.dir(reports) / "history.jsonl") as f:
+            for line in f:
+                try:
+                    out.append(float(json.loads(line)["time_s"]))
+                except (ValueError, KeyError, TypeError):
+                    continue  # a line cut by a kill; the trainer rewrites it on resume
+    except OSError:
+        pass
+    return out
+
+
+def time_left(runs: list[Run], reports: Path, planned: int = 250) -> dict[Run, float | None]:
+    """Estimated seconds of training left per run; None where nothing to estimate from.
+
+    A run that has epochs uses the median of its own last 20. A new run uses the median
+    epoch of the finished runs of the same model and scene (any seed), else of the same
+    model. The times are those of the machine and load the runs had, so this is a guide,
+    not a measurement."""
+    logged = {r: epoch_seconds(r, reports) for r in runs}
+    pooled: dict[tuple[str, ...], list[float]] = {}
+    for r, times in logged.items():
+        for key in ((r.model, r.scene), (r.model,)):
+            pooled.setdefault(key, []).extend(times)
+    out: dict[Run, float | None] = {}
+    for r in runs:
+        state = status(r, reports)
+        if state in ("done", "diverged"):
+            out[r] = 0.0
+            continue
+        done, total = epochs(r, reports) or (0, planned)
+        own = logged[r][-20:]
+        times = own or pooled.get((r.model, r.scene)) or pooled.get((r.model,))
+        out[r] = (total - done) * statistics.median(times) if times else None
+    return out
 
 
 def command(run: Run, reports: Path, data_root: str | None, resume: bool) -> list[str]:

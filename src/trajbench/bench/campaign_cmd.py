@@ -14,6 +14,7 @@ from trajbench.bench.campaign import (
     paper_grid,
     run_campaign,
     status,
+    time_left,
 )
 from trajbench.datasets.scenes import SCENES
 
@@ -56,15 +57,7 @@ def run(args) -> int:
     reports = Path(args.reports)
     runs = select(args)
     if args.action == "status":
-        rows, counts = [], {}
-        for r in runs:
-            state, done = status(r, reports), epochs(r, reports)
-            counts[state] = counts.get(state, 0) + 1
-            progress = f"{done[0]}/{done[1]}" if done else ""
-            rows.append([r.model, r.scene, r.seed, state, progress])
-        headers = ["model", "scene", "seed", "status", "epochs"]
-        print(tabulate(rows, headers=headers, tablefmt="github"))
-        print(", ".join(f"{n} {state}" for state, n in sorted(counts.items())))
+        print_status(runs, reports, args.jobs)
         return 0
     failed = [
         r
@@ -72,3 +65,38 @@ def run(args) -> int:
         if rc != 0
     ]
     return 1 if failed else 0
+
+
+def _duration(seconds: float | None) -> str:
+    if seconds is None:
+        return "?"
+    if seconds == 0:
+        return ""
+    minutes = seconds / 60
+    return f"{minutes:.0f} min" if minutes < 90 else f"{minutes / 60:.1f} h"
+
+
+def print_status(runs: list[Run], reports: Path, jobs: int) -> None:
+    """The run table, the counts by state, and an estimate of the training left."""
+    left = time_left(runs, reports)
+    rows, counts = [], {}
+    for r in runs:
+        state, done = status(r, reports), epochs(r, reports)
+        counts[state] = counts.get(state, 0) + 1
+        progress = f"{done[0]}/{done[1]}" if done else ""
+        rows.append([r.model, r.scene, r.seed, state, progress, _duration(left[r])])
+    headers = ["model", "scene", "seed", "status", "epochs", "left"]
+    print(tabulate(rows, headers=headers, tablefmt="github"))
+    print(", ".join(f"{n} {state}" for state, n in sorted(counts.items())))
+    known = [v for v in left.values() if v]
+    unknown = sum(v is None for v in left.values())
+    if known or unknown:
+        total = sum(known)
+        line = (
+            f"training left: about {_duration(total) or '0 min'} of one core, "
+            f"{_duration(total / max(jobs, 1)) or '0 min'} at --jobs {jobs} "
+            "(from the epoch times in each history.jsonl)"
+        )
+        if unknown:
+            line += f"; {unknown} run(s) have no epoch times to estimate from"
+        print(line)

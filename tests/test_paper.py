@@ -410,3 +410,16 @@ def test_a_failed_evaluation_is_recorded_for_the_report_and_cleared(
     assert not record.exists()
     assert "failed" not in (reports / "README.md").read_text("utf-8")
     capsys.readouterr()
+
+
+def test_rows_take_several_globs_separated_by_commas(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
+    monkeypatch.setenv("TRAJBENCH_REFERENCE", str(tmp_path / "no-reference"))
+    data, reports = tmp_path / "data", tmp_path / "reports"
+    _synthetic_data(data)
+    args = ["paper", "--reports", str(reports), "--data-root", str(data), "--dry-run",
+            "--protocols", "eth_ucy", "--rows", "constant_velocity,nothing*"]  # fmt: skip
+    assert main(args) == 0
+    jobs = [ln.split(":")[0] for ln in capsys.readouterr().out.splitlines() if ": to run" in ln]
+    assert jobs == ["eth_ucy/constant_velocity"]  # not constant_velocity_sampled

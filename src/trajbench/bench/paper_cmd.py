@@ -40,7 +40,12 @@ def register(sub) -> None:
     p.add_argument("--recompute", action="store_true", help="re-run stale evaluations first")
     p.add_argument("--force", action="store_true", help="with --recompute: re-run every job")
     p.add_argument("--only", default=None, help=f"comma-separated steps: {', '.join(STEPS)}")
-    p.add_argument("--rows", action="append", default=[], help="only jobs matching this glob")
+    p.add_argument(
+        "--rows",
+        action="append",
+        default=[],
+        help="only jobs matching this glob (repeatable; commas separate several globs)",
+    )
     p.add_argument("--protocols", default=",".join(paper_jobs.PROTOCOLS))
     p.add_argument("--metrics", default=None, help="'core', 'all' or names, for every job")
     p.add_argument(
@@ -113,7 +118,7 @@ def run(args) -> int:
             data_root,
             protocols=[p.strip() for p in args.protocols.split(",") if p.strip()],
             metrics=args.metrics,
-            rows=args.rows,
+            rows=[g for value in args.rows for g in value.split(",") if g],
             latent="latent" in steps or args.dry_run,
             unfinished=args.unfinished,
         )

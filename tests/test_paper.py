@@ -305,6 +305,8 @@ def test_plan_follows_the_runs_layout(tmp_path: Path) -> None:
         "cvae_stgcnn.z20.seed0.hotel",
     ]
     assert plan.latent[1].path(tmp_path).name == "cvae_stgcnn.z20.seed0.hotel.json"
+    one = paper_jobs.plan_jobs(tmp_path, tmp_path / "data", rows=["*.hotel"], latent=True)
+    assert [j.name for j in one.latent] == ["cvae_stgcnn.z20.seed0.hotel"]
     assert any("robot protocol skipped" in n for n in plan.notes)
     assert any("official Social-STGCNN checkpoints not found" in n for n in plan.notes)
     digests = paper_jobs.checkpoint_digests(job, tmp_path / "data")

@@ -347,8 +347,11 @@ def plan_jobs(
     if latent:
         for run in runs:
             if run.model in LATENT_MODELS:
-                if not rows or any(fnmatch.fnmatchcase(run.name, p) for p in rows):
-                    plan.latent += [LatentJob(run, scene) for scene in run.checkpoints]
+                for job in (LatentJob(run, scene) for scene in run.checkpoints):
+                    # a glob may name the run (all its scenes) or one scene's job
+                    names = (run.name, job.name)
+                    if not rows or any(fnmatch.fnmatchcase(n, p) for n in names for p in rows):
+                        plan.latent.append(job)
     plan.paired = paired_jobs(runs, rows)
     return plan
 

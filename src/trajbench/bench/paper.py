@@ -458,6 +458,22 @@ def latent_scene(doc: Mapping[str, Any]) -> str:
     return str(doc["config"].get("scene", "eth"))
 
 
+def _latent_cells(
+    label: str,
+    where: str,
+    diags: Sequence[Mapping[str, Any]],
+    columns: Sequence[tuple[str, str, int]],
+    records: list[Record],
+) -> list[str]:
+    """Formatted mean ± std over seeds of each column; its records go to ``records``."""
+    cells = []
+    for key, _, digits in columns:
+        cell = _cell_of([d.get(key) for d in diags])
+        cells.append(fmt_cell(cell, digits))
+        records.append(Record.of(label, where, key, cell))
+    return cells
+
+
 def latent_groups(
     docs: Sequence[Mapping[str, Any]], scene: str = "eth"
 ) -> dict[str, list[Mapping[str, Any]]]:
@@ -486,11 +502,7 @@ def latent_table(inp: Inputs) -> Table:
         diags = [d["diagnostics"] for d in docs]
         label = model_label(model)
         seeds = ", ".join(str(d["config"].get("train_seed")) for d in docs)
-        cells = []
-        for key, _, digits in _LATENT_COLUMNS:
-            cell = _cell_of([d.get(key) for d in diags])
-            cells.append(fmt_cell(cell, digits))
-            records.append(Record.of(label, "eth val", key, cell))
+        cells = _latent_cells(label, "eth val", diags, _LATENT_COLUMNS, records)
         rows.append((label, seeds, str(diags[0]["num_units"]), *cells))
     cfg = inp.latent[0]["config"]
     notes = (
@@ -538,21 +550,18 @@ def latent_scenes_table(inp: Inputs) -> Table:
             "on other scenes (reports/runs) and `trajbench paper --recompute`",
         )
     header = ("Model", "Scene", "Seeds", "Units", *(c[1] for c in _LATENT_SCENE_COLUMNS))
+    by_scene = {scene: latent_groups(inp.latent, scene) for scene in paper_numbers.SCENES}
     groups, records = [], []
     for model in models:
         label = model_label(model)
         rows = []
-        for scene in paper_numbers.SCENES:
-            docs = latent_groups(inp.latent, scene).get(model)
+        for scene, by_model in by_scene.items():
+            docs = by_model.get(model)
             if not docs:
                 continue
             diags = [d["diagnostics"] for d in docs]
             seeds = ", ".join(str(d["config"].get("train_seed")) for d in docs)
-            cells = []
-            for key, _, digits in _LATENT_SCENE_COLUMNS:
-                cell = _cell_of([d.get(key) for d in diags])
-                cells.append(fmt_cell(cell, digits))
-                records.append(Record.of(label, f"{scene} val", key, cell))
+            cells = _latent_cells(label, f"{scene} val", diags, _LATENT_SCENE_COLUMNS, records)
             rows.append((label, paper_numbers.SCENE_LABELS[scene], seeds,
                          str(diags[0]["num_units"]), *cells))  # fmt: skip
         groups.append(tuple(rows))

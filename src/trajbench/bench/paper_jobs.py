@@ -250,6 +250,11 @@ class PairedJob:
         }
 
 
+def selected(rows: Sequence[str], *names: str) -> bool:
+    """Whether any of a job's names matches a ``--rows`` glob (no globs: every job)."""
+    return not rows or any(fnmatch.fnmatchcase(n, p) for n in names for p in rows)
+
+
 @dataclass
 class Plan:
     jobs: list[Job] = field(default_factory=list)
@@ -289,7 +294,7 @@ def plan_jobs(
     runs = find_runs(reports, unfinished=unfinished)
 
     def add(name: str, protocol: str, spec: EvalSpec, train_seed: int | None = None) -> None:
-        if rows and not any(fnmatch.fnmatchcase(name, pat) for pat in rows):
+        if not selected(rows, name):
             return
         plan.jobs.append(Job(name, protocol, spec, train_seed))
 
@@ -330,7 +335,7 @@ def plan_jobs(
         for run in runs:
             scenes = list(run.checkpoints)
             if robot and scenes != list(SCENES):
-                if not rows or any(fnmatch.fnmatchcase(run.name, p) for p in rows):
+                if selected(rows, run.name):
                     plan.notes.append(
                         f"{run.name}: robot protocol skipped, it needs all five leave-one-out "
                         f"checkpoints (found {', '.join(scenes)})"
@@ -349,8 +354,7 @@ def plan_jobs(
             if run.model in LATENT_MODELS:
                 for job in (LatentJob(run, scene) for scene in run.checkpoints):
                     # a glob may name the run (all its scenes) or one scene's job
-                    names = (run.name, job.name)
-                    if not rows or any(fnmatch.fnmatchcase(n, p) for n in names for p in rows):
+                    if selected(rows, run.name, job.name):
                         plan.latent.append(job)
     plan.paired = paired_jobs(runs, rows)
     return plan
@@ -367,8 +371,7 @@ def paired_jobs(runs: Sequence[Run], rows: Sequence[str] = ()) -> list[PairedJob
                 continue
             scenes = tuple(s for s in SCENES if s in a.checkpoints and s in b.checkpoints)
             job = PairedJob(a, b, scenes)
-            names = (job.name, a.name, b.name)
-            if scenes and (not rows or any(fnmatch.fnmatchcase(n, p) for n in names for p in rows)):
+            if scenes and selected(rows, job.name, a.name, b.name):
                 jobs.append(job)
     return jobs
 

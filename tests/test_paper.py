@@ -276,6 +276,23 @@ def test_rows_group_training_seeds_and_keep_kinds_apart() -> None:
     ]
 
 
+def test_uneven_seed_row_names_the_short_scenes() -> None:
+    spec = "reports/runs/spp_cvae/{scene}/seed%d/best"
+    rows = paper.build_rows(
+        [
+            _result("spp_cvae", spec % 0, 0.5, scenes=("eth", "univ")),
+            _result("spp_cvae", spec % 1, 0.5),
+            _result("spp_cvae", spec % 2, 0.5),
+        ]
+    )
+    (row,) = rows
+    assert row.label == "SPP-CVAE (ablation), trained (2–3 seeds)"
+    note = paper._uneven_seeds_note(row)
+    short = "HOTEL seeds 1, 2; ZARA1 seeds 1, 2; ZARA2 seeds 1, 2"
+    assert note.startswith(f"{row.label}: only {short} (")
+    assert "ETH" not in note and "UNIV" not in note
+
+
 # ---------------------------------------------------------------------------- recompute
 
 

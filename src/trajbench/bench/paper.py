@@ -117,14 +117,32 @@ def _row_label(kind: str, model: str, results: Sequence[EvalResult]) -> str:
     return default_row_label(results[0])
 
 
-def _seed_range(results: Sequence[EvalResult]) -> tuple[int, int]:
-    """Fewest and most training seeds any scene of these results has."""
+def _seeds_per_scene(results: Sequence[EvalResult]) -> dict[str, set]:
     per_scene: dict[str, set] = {}
     for r in results:
         for sc in r.scenes:
             per_scene.setdefault(sc.scene, set()).add(train_seed_of(r))
-    counts = [len(v) for v in per_scene.values()] or [0]
+    return per_scene
+
+
+def _seed_range(results: Sequence[EvalResult]) -> tuple[int, int]:
+    """Fewest and most training seeds any scene of these results has."""
+    counts = [len(v) for v in _seeds_per_scene(results).values()] or [0]
     return min(counts), max(counts)
+
+
+def _uneven_seeds_note(row: Row) -> str:
+    """Which scenes of a trained row have fewer training seeds than its others, and which."""
+    per_scene = _seeds_per_scene(row.results)
+    most = max(len(v) for v in per_scene.values())
+    short = [
+        f"{scene.upper()} seed{'s' if len(v) > 1 else ''} "
+        + ", ".join(str(s) for s in sorted(v, key=lambda s: (s is None, s)))
+        for scene, v in per_scene.items()
+        if len(v) < most
+    ]
+    missing = "the missing seeds diverged or are not trained yet"
+    return f"{row.label}: only {'; '.join(short)} ({missing})."
 
 
 def _seed_count(results: Sequence[EvalResult]) -> str:
@@ -290,11 +308,13 @@ def table1(inp: Inputs) -> Table:
             "Trained rows: mean ± sample std over training seeds (one sampling seed each); "
             "the official row: ± over its sampling seeds."
         )
-    if any(len(set(_seed_range(r.results))) > 1 for r in trained):
+    uneven = [r for r in trained if len(set(_seed_range(r.results))) > 1]
+    if uneven:
         notes.append(
-            "A row marked 'a–b seeds' has not every scene at every training seed yet: "
+            "A row marked 'a–b seeds' has fewer training seeds on some scenes; "
             "its cells without ± come from one training seed."
         )
+        notes.extend(_uneven_seeds_note(r) for r in uneven)
     return _with_notes(tables.comparison_table(rows), notes)
 
 

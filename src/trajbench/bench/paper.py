@@ -132,7 +132,7 @@ def _seed_range(results: Sequence[EvalResult]) -> tuple[int, int]:
 
 
 def _uneven_seeds_note(row: Row) -> str:
-    """Which scenes of a trained row have fewer training seeds than its others, and which."""
+    """The scenes of a trained row with fewer training seeds than its others, and their seeds."""
     per_scene = _seeds_per_scene(row.results)
     most = max(len(v) for v in per_scene.values())
     short = [

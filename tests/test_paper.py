@@ -400,6 +400,22 @@ def test_paired_jobs_pair_seeds_on_common_scenes_and_render(
     torch.manual_seed(0)
 
 
+def test_spp_runs_are_paired_with_social_stgcnn_on_common_scenes(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("TRAJBENCH_CACHE", str(tmp_path / "cache"))
+    data, reports = tmp_path / "data", tmp_path / "reports"
+    _synthetic_data(data)
+    torch.manual_seed(0)
+    for scene in ("eth", "hotel"):
+        _checkpoint(reports, "social_stgcnn", scene, 1)
+    _checkpoint(reports, "spp_cvae", "hotel", 1)
+    _checkpoint(reports, "cvae_stgcnn.z20", "zara1", 1)  # no scene in common: no pair
+    jobs = paper_jobs.plan_jobs(reports, data, latent=False).paired
+    assert [(j.name, j.scenes) for j in jobs] == [("spp_cvae_vs_social_stgcnn.seed1", ("hotel",))]
+    torch.manual_seed(0)
+
+
 def test_a_failed_evaluation_is_recorded_for_the_report_and_cleared(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
 ) -> None:

@@ -607,9 +607,9 @@ def paired(inp: Inputs) -> Table:
     if not inp.paired:
         return placeholder_table(
             "paired_bootstrap",
-            "Paired bootstrap: the CVAE against Social-STGCNN, window by window.",
-            "no paired results yet: they need trained CVAE z20 and Social-STGCNN runs of "
-            "the same seed (reports/runs) and `trajbench paper --recompute`",
+            "Paired bootstrap: each trained model against its baseline, window by window.",
+            "no paired results yet: they need a trained CVAE z20 or SPP-CVAE run and a "
+            "Social-STGCNN run of the same seed (reports/runs) and `trajbench paper --recompute`",
         )
     return tables.paired_table(inp.paired, label=model_label)
 

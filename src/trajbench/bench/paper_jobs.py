@@ -56,8 +56,9 @@ TRAINED_MODELS = (
 )
 LATENT_MODELS = ("cvae_stgcnn.z20", "spp_cvae", "cvae_stgcnn.z10", "cvae_stgcnn.z30")
 # (A, B) pairs compared window by window (paired bootstrap) for every training seed both
-# have: the paper's central claim is that the CVAE lowers FDE against Social-STGCNN.
-PAIRED = (("cvae_stgcnn.z20", "social_stgcnn"),)
+# have: the paper's central claim is that the CVAE lowers FDE against Social-STGCNN, and
+# the SPP ablation is set against the same baseline.
+PAIRED = (("cvae_stgcnn.z20", "social_stgcnn"), ("spp_cvae", "social_stgcnn"))
 SAMPLING_SEEDS = (0, 1, 2, 3, 4)
 CORE = "core"
 ALL = "all"

@@ -666,11 +666,13 @@ def paired_table(docs: Sequence[Mapping[str, Any]], label: Callable[[str], str] 
         f"{cfg['seed']}; the CI resamples windows ({cfg['bootstrap']} paired bootstrap "
         "resamples, trajbench.protocols.stats.paired_bootstrap).",
         "Negative A - B: A has the lower error. * marks a CI that excludes 0.",
+        "A and B are trained runs of the same training seed, each scene its leave-one-out "
+        "checkpoint.",
         "The paper's claim: the CVAE lowers FDE against Social-STGCNN at similar ADE.",
     )
     return Table(
         key="paired_bootstrap",
-        title="Paired bootstrap: the CVAE against Social-STGCNN, window by window.",
+        title="Paired bootstrap: each trained model against its baseline, window by window.",
         header=tuple(header),
         groups=tuple(groups),
         align=("l", "l", "r", *("r" * (3 * len(metrics)))),

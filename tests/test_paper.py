@@ -397,22 +397,12 @@ def test_paired_jobs_pair_seeds_on_common_scenes_and_render(
     _checkpoint(reports, "social_stgcnn", "eth", 0)  # new weights: the result is stale
     (job,) = paper_jobs.plan_jobs(reports, data, latent=False).paired
     assert not paper_jobs.paired_is_current(job, reports)
-    torch.manual_seed(0)
-
-
-def test_spp_runs_are_paired_with_social_stgcnn_on_common_scenes(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    monkeypatch.setenv("TRAJBENCH_CACHE", str(tmp_path / "cache"))
-    data, reports = tmp_path / "data", tmp_path / "reports"
-    _synthetic_data(data)
-    torch.manual_seed(0)
-    for scene in ("eth", "hotel"):
-        _checkpoint(reports, "social_stgcnn", scene, 1)
-    _checkpoint(reports, "spp_cvae", "hotel", 1)
-    _checkpoint(reports, "cvae_stgcnn.z20", "zara1", 1)  # no scene in common: no pair
+    _checkpoint(reports, "spp_cvae", "zara1", 0)  # the SPP ablation gets its own pair
     jobs = paper_jobs.plan_jobs(reports, data, latent=False).paired
-    assert [(j.name, j.scenes) for j in jobs] == [("spp_cvae_vs_social_stgcnn.seed1", ("hotel",))]
+    assert [(j.name, j.scenes) for j in jobs] == [
+        ("cvae_stgcnn.z20_vs_social_stgcnn.seed0", ("eth",)),
+        ("spp_cvae_vs_social_stgcnn.seed0", ("zara1",)),
+    ]
     torch.manual_seed(0)
 
 

@@ -392,8 +392,11 @@ def test_paired_jobs_pair_seeds_on_common_scenes_and_render(
     assert [(r["scene"], r["metric"]) for r in doc["rows"]] == [("eth", "ade"), ("eth", "fde")]
     row = doc["rows"][0]
     assert row["diff"] == pytest.approx(row["a"] - row["b"]) and row["lo"] <= row["hi"]
-    table = paper.paired(paper.read_inputs(reports))
+    inputs = paper.read_inputs(reports)
+    table = paper.paired(inputs)
     assert table.groups[0][0][:3] == ("CVAE z_len=20 - Social-STGCNN", "ETH", "0")
+    provenance = paper.provenance_text(inputs).split("### Paired bootstrap")[1]
+    assert "| cvae_stgcnn.z20 | social_stgcnn | 0 | eth | `" in provenance
     _checkpoint(reports, "social_stgcnn", "eth", 0)  # new weights: the result is stale
     (job,) = paper_jobs.plan_jobs(reports, data, latent=False).paired
     assert not paper_jobs.paired_is_current(job, reports)

@@ -720,6 +720,7 @@ def provenance_text(inp: Inputs) -> str:
         parts += [*lines, ""]
     else:
         parts += ["None yet.", ""]
+    parts += ["### Paired bootstrap", "", *_paired_provenance(inp.paired), ""]
     parts += ["### Trained checkpoints (reports/runs)", "", _runs_markdown(inp.runs)]
     if inp.timing:
         t = inp.timing
@@ -732,6 +733,25 @@ def provenance_text(inp: Inputs) -> str:
             "",
         ]
     return "\n".join(parts)
+
+
+def _paired_provenance(docs: Sequence[Mapping[str, Any]]) -> list[str]:
+    """One line per paired-bootstrap result: what was compared, where, and by what code."""
+    if not docs:
+        return ["None yet."]
+    lines = [
+        "| A | B | Seed | Scenes | Commit | torch | Data | Created |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for d in docs:
+        c, p = d["config"], d.get("provenance", {})
+        commit = str(p.get("commit") or "unknown")[:12] + ("+dirty" if p.get("dirty") else "")
+        lines.append(
+            f"| {c['model_a']} | {c['model_b']} | {c['train_seed']} | {', '.join(c['scenes'])} | "
+            f"`{commit}` | {p.get('torch_version', 'unknown')} | "
+            f"`{data_digest(p.get('data_sha256'))[:12]}` | {p.get('created', 'unknown')} |"
+        )
+    return lines
 
 
 def _summary_lines(inp: Inputs) -> list[str]:

@@ -18,7 +18,7 @@ import pytest
 import torch
 
 from trajbench.atomic import atomic_write_json
-from trajbench.bench import paper, paper_jobs
+from trajbench.bench import paper, paper_figures, paper_jobs
 from trajbench.bench.cli import main
 from trajbench.models.checkpoint import save_checkpoint
 from trajbench.models.registry import create_model
@@ -397,6 +397,15 @@ def test_paired_jobs_pair_seeds_on_common_scenes_and_render(
     assert table.groups[0][0][:3] == ("CVAE z_len=20 - Social-STGCNN", "ETH", "0")
     provenance = paper.provenance_text(inputs).split("### Paired bootstrap")[1]
     assert "| cvae_stgcnn.z20 | social_stgcnn | 0 | eth | `" in provenance
+    entry = paper_figures.paired_forest(inputs, reports)
+    drawn = json.loads((reports / "figures" / "paired_bootstrap.json").read_text())
+    assert entry.written and list(drawn) == [
+        "ADE: CVAE z_len=20 - Social-STGCNN",
+        "FDE: CVAE z_len=20 - Social-STGCNN",
+    ]
+    assert drawn["FDE: CVAE z_len=20 - Social-STGCNN"][0]["diff"] == pytest.approx(
+        doc["rows"][1]["diff"]
+    )
     _checkpoint(reports, "social_stgcnn", "eth", 0)  # new weights: the result is stale
     (job,) = paper_jobs.plan_jobs(reports, data, latent=False).paired
     assert not paper_jobs.paired_is_current(job, reports)

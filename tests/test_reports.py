@@ -433,7 +433,13 @@ def _figures() -> dict[str, Figure]:
             "spp": figures.latent_subtitle({"active_units": 0, "num_units": 4, "gap_ade": 1e-4})
         },
     )
-    return {"qualitative": qual, "robot_windows": robot, "latent_kl": kl}
+    iv = figures.PairedInterval
+    cvae = [iv("ETH, seed 0", -0.1, -0.2, -0.05), iv("HOTEL, seed 0", 0.02, -0.01, 0.05)]
+    spp = [iv("ETH, seed 1", 0.3, 0.1, 0.5)]
+    forest = figures.paired_forest_figure(
+        {"FDE: cvae - stgcnn": cvae, "FDE: spp - stgcnn": spp}, xlabel="A - B (m)"
+    )
+    return {"qualitative": qual, "robot_windows": robot, "latent_kl": kl, "paired": forest}
 
 
 @pytest.fixture(scope="module")
@@ -464,6 +470,21 @@ def test_figures_label_axes_in_metres(built_figures: dict[str, Figure]) -> None:
         assert all(ax.get_xlabel() == "x (m)" and ax.get_ylabel() == "y (m)" for ax in visible)
         assert all(math.isclose(ax.get_aspect(), 1.0) for ax in visible)
         assert figs[name].legends, name
+
+
+def test_paired_forest_colours_each_interval_by_the_side_of_zero(
+    built_figures: dict[str, Figure],
+) -> None:
+    iv = figures.PairedInterval
+    colours = [figures._interval_color(iv("x", d, lo, hi)) for d, lo, hi in
+               ((-0.1, -0.2, -0.05), (0.2, 0.1, 0.3), (0.0, -0.1, 0.1))]  # fmt: skip
+    assert colours == ["tab:blue", "tab:red", "0.5"]
+    left, right = built_figures["paired"].axes
+    at = {t.get_text(): y for t, y in zip(left.get_yticklabels(), left.get_yticks(), strict=True)}
+    assert at["ETH, seed 0"] > at["HOTEL, seed 0"]  # listed top to bottom
+    assert left.get_xlim() == right.get_xlim()  # one scale for every pair
+    with pytest.raises(ValueError, match="no intervals"):
+        figures.paired_forest_figure({"empty": []}, xlabel="m")
 
 
 def test_data_digest_is_sha256sum_of_sorted_lines() -> None:

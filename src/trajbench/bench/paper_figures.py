@@ -11,6 +11,8 @@
 - ``reliability``: coverage curves stored by ``paper_jobs`` in each result (per scene),
   one diagram per model and an overview with each model's mean over scenes.
 - ``latent_kl``: KL per latent unit from ``results/latent`` (mean over training seeds).
+- ``paired_bootstrap``: the paired-bootstrap differences of ``results/paired`` with their
+  CIs, per (scene, training seed), one column per pair.
 
 Each figure is written as PNG and PDF with a JSON of what it shows beside it, so it can
 be re-drawn without the models or the data.
@@ -351,6 +353,50 @@ def latent_kl(inp: Inputs, out: Path) -> FigureEntry:
     return FigureEntry(stem, caption, "(each panel has its own y scale)")
 
 
+# ---------------------------------------------------------------------------- paired
+
+
+def paired_forest(inp: Inputs, out: Path) -> FigureEntry:
+    """``results/paired`` as forest plots: one column per pair, ADE above FDE."""
+    stem = "paired_bootstrap"
+    caption = "Paired bootstrap: each trained model minus Social-STGCNN, per scene and seed"
+    if not inp.paired:
+        return FigureEntry(
+            stem, caption, "no paired results yet (`trajbench paper --recompute`)", written=False
+        )
+    metrics = ("ade", "fde")
+    pairs = {}
+    for d in inp.paired:
+        c = d["config"]
+        pairs.setdefault((c["model_a"], c["model_b"]), []).append(d)
+    panels: dict[str, list[figures.PairedInterval]] = {}
+    for metric in metrics:
+        for (a, b), docs in pairs.items():
+            rows = []
+            for d in docs:
+                seed = d["config"]["train_seed"]
+                rows += [
+                    (SCENES.index(r["scene"]), seed, r)
+                    for r in d["rows"]
+                    if r["metric"] == metric and r["scene"] in SCENES
+                ]
+            panels[f"{metric.upper()}: {model_label(a)} - {model_label(b)}"] = [
+                figures.PairedInterval(f"{scene_label(r['scene'])}, seed {seed}", *_ci(r))
+                for _, seed, r in sorted(rows, key=lambda t: t[:2])
+            ]
+    level = inp.paired[0]["config"]["level"]
+    fig = figures.paired_forest_figure(panels, xlabel="A - B (m)", ncols=len(pairs))
+    figures.save_figure(fig, out / "figures" / stem)
+    doc = {title: [asdict(iv) for iv in ivs] for title, ivs in panels.items()}
+    atomic_write_json(out / "figures" / f"{stem}.json", doc)
+    note = f"({level:.0%} CI; blue: A lower, red: A higher, grey: CI holds 0)"
+    return FigureEntry(stem, caption, note)
+
+
+def _ci(row: Mapping[str, Any]) -> tuple[float, float, float]:
+    return float(row["diff"]), float(row["lo"]), float(row["hi"])
+
+
 def draw_figures(inp: Inputs, data_root: Path | None, out: Path) -> list[FigureEntry]:
     """Every figure, and ``figures/index.json`` listing them (with why one is missing)."""
     entries = [
@@ -358,6 +404,7 @@ def draw_figures(inp: Inputs, data_root: Path | None, out: Path) -> list[FigureE
         robot_windows(data_root, out),
         *reliability(inp, out),
         latent_kl(inp, out),
+        paired_forest(inp, out),
     ]
     atomic_write_json(out / "figures" / "index.json", [asdict(e) for e in entries])
     return entries

@@ -361,3 +361,51 @@ def latent_kl_figure(
             ax.legend(loc="upper right")
         _hide_unused(fig, len(kl_per_unit))
         return _freeze(fig)
+
+
+# ---------------------------------------------------------------------------- paired
+
+
+@dataclass(frozen=True)
+class PairedInterval:
+    """One A - B difference with its confidence interval, e.g. one (scene, seed)."""
+
+    label: str
+    diff: float
+    lo: float
+    hi: float
+
+
+def _interval_color(iv: PairedInterval) -> str:
+    return "tab:blue" if iv.hi < 0 else "tab:red" if iv.lo > 0 else "0.5"
+
+
+def paired_forest_figure(
+    panels: Mapping[str, Sequence[PairedInterval]], *, xlabel: str, ncols: int | None = None
+) -> Figure:
+    """A forest plot per panel: each interval's A - B and CI on one line, top to bottom.
+
+    Blue: the CI lies below 0 (A has the lower error); red: above 0; grey: it holds 0.
+    Every panel has the same x axis (metres), so pairs and metrics compare directly.
+    """
+    if not panels or not all(panels.values()):
+        raise ValueError("no intervals to draw")
+    nrows, cols = _grid_shape(len(panels), ncols)
+    longest = max(len(v) for v in panels.values())
+    with figure_style():
+        fig = _new_figure(nrows, cols, panel=(3.8, 0.2 * longest + 1.2), sharex=True)
+        for ax, (title, rows) in zip(fig.axes, panels.items(), strict=False):
+            ys = np.arange(len(rows))[::-1]
+            for y, iv in zip(ys, rows, strict=True):
+                err = [[iv.diff - iv.lo], [iv.hi - iv.diff]]
+                c = _interval_color(iv)
+                ax.errorbar(iv.diff, y, xerr=err, fmt="o", color=c, ms=3, lw=1, capsize=2)
+            ax.axvline(0.0, color="black", lw=0.8)
+            ax.set_yticks(ys, [iv.label for iv in rows])
+            ax.set_ylim(-0.7, len(rows) - 0.3)
+            ax.set_title(title)
+            ax.set_xlabel(xlabel)
+            ax.tick_params(labelbottom=True)
+            ax.grid(True, axis="x", linewidth=0.4, alpha=0.4)
+        _hide_unused(fig, len(panels))
+        return _freeze(fig)

@@ -13,24 +13,35 @@ import torch
 
 import trajbench
 
+# Outputs, not code: a campaign rewrites tracked files here all the time, and counting
+# them would mark every result made while training as dirty.
+OUTPUT_DIRS = ("reports/",)
+MAX_DIRTY_FILES = 20
+
 
 def git_commit() -> dict[str, Any]:
-    """Commit of the trajbench checkout, and whether the tree had local changes."""
-    here = Path(trajbench.__file__).resolve().parent
+    """Commit of the trajbench checkout, and the code files changed since it."""
+    return git_state(Path(trajbench.__file__).resolve().parent)
+
+
+def git_state(where: Path) -> dict[str, Any]:
+    """``commit`` (HEAD of the repository holding ``where``), ``dirty`` (tracked files
+    outside ``OUTPUT_DIRS`` differ from it) and ``dirty_files`` (the first of them)."""
     try:
-        sha = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, check=True
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"],
-            cwd=here,
-            capture_output=True,
-            text=True,
-            check=True,
-        ).stdout.strip()
-        return {"commit": sha, "dirty": bool(dirty)}
+        sha = _git(where, "rev-parse", "HEAD").strip()
+        status = _git(where, "status", "--porcelain", "--untracked-files=no")
     except (OSError, subprocess.CalledProcessError):
         return {"commit": "unknown", "dirty": None}
+    # porcelain lines: "XY path" or "XY old -> new", paths relative to the repository root
+    paths = [line[3:].split(" -> ")[-1] for line in status.splitlines() if line.strip()]
+    code = sorted(p for p in paths if not p.startswith(OUTPUT_DIRS))
+    return {"commit": sha, "dirty": bool(code), "dirty_files": code[:MAX_DIRTY_FILES]}
+
+
+def _git(where: Path, *args: str) -> str:
+    return subprocess.run(
+        ["git", *args], cwd=where, capture_output=True, text=True, check=True
+    ).stdout
 
 
 def cpu_model() -> str:

@@ -1,9 +1,9 @@
 """Provenance blocks: where each number in a report came from, as markdown.
 
 Reads the dict that ``trajbench.bench.provenance.provenance()`` stores in every
-``EvalResult`` (commit, dirty, trajbench_version, torch_version, machine, seeds, config,
-data_sha256, created) and tolerates missing keys, so old results still render. Pure:
-the report's own timestamp is passed in, never read from the clock.
+``EvalResult`` (commit, dirty, dirty_files, trajbench_version, torch_version, machine,
+seeds, config, data_sha256, created) and tolerates missing keys, so old results still
+render. Pure: the report's own timestamp is passed in, never read from the clock.
 """
 
 from __future__ import annotations
@@ -45,7 +45,9 @@ def _commit_text(prov: Mapping[str, Any]) -> str:
     commit = str(prov.get("commit") or "unknown")
     text = f"`{commit}`"
     if prov.get("dirty"):
-        text += " (working tree had uncommitted changes)"
+        files = prov.get("dirty_files")
+        where = f": {', '.join(f'`{f}`' for f in files)}" if files else ""
+        text += f" (working tree had uncommitted changes{where})"
     return text
 
 

@@ -300,6 +300,9 @@ def test_resume_after_sigkill_gives_identical_weights(tmp_path: Path, kill_at: s
     epochs = [json.loads(x)["epoch"] for x in (resumed / "history.jsonl").read_text().splitlines()]
     assert epochs == [0, 1, 2, 3]
     assert "resumed after epoch" in (resumed / "train.log").read_text()
+    # the provenance keeps who trained the epochs before the kill
+    (segment,) = load_meta(resumed / "last")["provenance"]["earlier_segments"]
+    assert segment["until_epoch"] == saved["epoch"] - 1 and "machine" in segment
 
 
 def test_resume_refuses_a_changed_config(tmp_path: Path):

@@ -45,7 +45,7 @@ from trajbench.bench.config import ConfigError, TrainConfig
 from trajbench.bench.provenance import provenance
 from trajbench.datasets.batch import TrajBatch, collate
 from trajbench.datasets.window import Window
-from trajbench.models.checkpoint import save_checkpoint
+from trajbench.models.checkpoint import load_meta, save_checkpoint
 from trajbench.models.layers import WindowBatchNorm2d
 from trajbench.models.registry import create_model, list_models
 
@@ -476,6 +476,17 @@ class Trainer:
         log.error(msg)
         raise TrainingDiverged(msg)
 
+    def note_resume(self, previous_meta: dict[str, Any]) -> None:
+        """Keep, in this run's provenance, who trained the epochs before the resume: a run
+        resumed on another machine or commit would otherwise record only the last one."""
+        prev = previous_meta.get("provenance") or {}
+        if not prev:
+            return
+        keys = ("commit", "dirty", "torch_version", "machine", "created")
+        segment = {k: prev.get(k) for k in keys} | {"until_epoch": self.epoch - 1}
+        earlier = [s for s in prev.get("earlier_segments", []) if s["until_epoch"] < self.epoch - 1]
+        self.provenance = {**self.provenance, "earlier_segments": [*earlier, segment]}
+
     def _meta(self, record: dict[str, Any], kind: str) -> dict[str, Any]:
         return _finite(
             {
@@ -576,6 +587,7 @@ def train(
             trainer = Trainer(config, data, progress=progress)
             if state_path.is_file():
                 trainer.load_state_dict(torch.load(state_path, weights_only=True))
+                trainer.note_resume(load_meta(run_dir / "last"))
                 log.info("resumed after epoch %d", trainer.epoch - 1)
                 trainer.check_not_diverged()
             elif resume:

@@ -376,9 +376,7 @@ def paired_forest(inp: Inputs, out: Path) -> FigureEntry:
             for d in docs:
                 seed = d["config"]["train_seed"]
                 rows += [
-                    (SCENES.index(r["scene"]), seed, r)
-                    for r in d["rows"]
-                    if r["metric"] == metric and r["scene"] in SCENES
+                    (_scene_rank(r["scene"]), seed, r) for r in d["rows"] if r["metric"] == metric
                 ]
             panels[f"{metric.upper()}: {model_label(a)} - {model_label(b)}"] = [
                 figures.PairedInterval(f"{scene_label(r['scene'])}, seed {seed}", *_ci(r))
@@ -391,6 +389,11 @@ def paired_forest(inp: Inputs, out: Path) -> FigureEntry:
     atomic_write_json(out / "figures" / f"{stem}.json", doc)
     note = f"({level:.0%} CI; blue: A lower, red: A higher, grey: CI holds 0)"
     return FigureEntry(stem, caption, note)
+
+
+def _scene_rank(scene: str) -> tuple[int, str]:
+    """The paper's scene order; a scene outside it (a plugin's) goes last, by name."""
+    return (SCENES.index(scene) if scene in SCENES else len(SCENES), scene)
 
 
 def _ci(row: Mapping[str, Any]) -> tuple[float, float, float]:

@@ -42,6 +42,7 @@ from trajbench.reports.provenance import (
     data_digest,
     machine_text,
     results_provenance_markdown,
+    short_commit,
 )
 from trajbench.reports.render import Record, Table, table_files, to_markdown
 
@@ -745,10 +746,9 @@ def _paired_provenance(docs: Sequence[Mapping[str, Any]]) -> list[str]:
     ]
     for d in docs:
         c, p = d["config"], d.get("provenance", {})
-        commit = str(p.get("commit") or "unknown")[:12] + ("+dirty" if p.get("dirty") else "")
         lines.append(
             f"| {c['model_a']} | {c['model_b']} | {c['train_seed']} | {', '.join(c['scenes'])} | "
-            f"`{commit}` | {p.get('torch_version', 'unknown')} | "
+            f"`{short_commit(p)}` | {p.get('torch_version', 'unknown')} | "
             f"`{data_digest(p.get('data_sha256'))[:12]}` | {p.get('created', 'unknown')} |"
         )
     return lines

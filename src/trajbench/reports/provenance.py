@@ -41,6 +41,11 @@ def data_digest(data_sha256: Mapping[str, str] | str | None) -> str:
     return hashlib.sha256(lines.encode()).hexdigest()
 
 
+def short_commit(prov: Mapping[str, Any]) -> str:
+    """The first 12 hex digits of the commit, with ``+dirty`` for changed code."""
+    return str(prov.get("commit") or "unknown")[:12] + ("+dirty" if prov.get("dirty") else "")
+
+
 def _commit_text(prov: Mapping[str, Any]) -> str:
     commit = str(prov.get("commit") or "unknown")
     text = f"`{commit}`"
@@ -136,14 +141,13 @@ def results_provenance_markdown(
         p = r.provenance
         cfg = r.config or p.get("config", {})
         configs[digest(cfg)] = cfg
-        commit = str(p.get("commit") or "unknown")[:12] + ("+dirty" if p.get("dirty") else "")
         row = [
             r.model,
             r.weights or "—",
             r.protocol,
             str(r.k),
             _seeds_text(r.seeds),
-            f"`{commit}`",
+            f"`{short_commit(p)}`",
             str(p.get("torch_version", "unknown")),
             f"`{data_digest(p.get('data_sha256'))[:12]}`",
             f"`{digest(cfg)}`",

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+import warnings
 
 # command -> module with ``register(subparsers)``; only the invoked one is imported, so
 # ``trajbench eval`` does not pay for matplotlib or scipy.stats that ``paper`` needs
@@ -18,6 +19,7 @@ COMMANDS = {
     "latent": "trajbench.bench.latent_cmd",
     "paper": "trajbench.bench.paper_cmd",
     "check": "trajbench.bench.check_cmd",
+    "export-windows": "trajbench.bench.export_cmd",
 }
 
 
@@ -32,7 +34,29 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """A plugin's problem is one readable line, not a source location."""
+    from trajbench.models.registry import PluginWarning
+
+    if issubclass(category, PluginWarning):
+        print(f"trajbench: warning: {message}", file=file or sys.stderr)
+    else:
+        _default_show(message, category, filename, lineno, file, line)
+
+
+_default_show = warnings.showwarning
+
+
 def main(argv: list[str] | None = None) -> int:
+    previous = warnings.showwarning
+    warnings.showwarning = _show_warning
+    try:
+        return _main(argv)
+    finally:
+        warnings.showwarning = previous
+
+
+def _main(argv: list[str] | None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     only = argv[0] if argv and argv[0] in COMMANDS else None
     args = build_parser(only).parse_args(argv)

@@ -15,8 +15,10 @@ from trajbench.protocols.metric_registry import resolve_metrics
 from trajbench.protocols.results import EvalResult
 
 
-def add_common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--model", required=True, help="registered model name (see trajbench list)")
+def add_common(p: argparse.ArgumentParser, *, model_required: bool = True) -> None:
+    p.add_argument(
+        "--model", required=model_required, help="registered model name (see trajbench list)"
+    )
     p.add_argument("--weights", default=None, help="checkpoint file/dir, or 'official'")
     p.add_argument("--scenes", default="all", help="'all' or comma-separated scene names")
     p.add_argument(
@@ -50,7 +52,14 @@ def add_common(p: argparse.ArgumentParser) -> None:
 
 def register(sub) -> None:
     p = sub.add_parser("eval", help="evaluate a model and print a per-scene table")
-    add_common(p)
+    add_common(p, model_required=False)
+    p.add_argument(
+        "--predictions",
+        default=None,
+        metavar="DIR",
+        help="score prediction files written by any program instead of --model "
+        "(<scene>.npz or .jsonl keyed by the ids of export-windows; docs/plugins.md)",
+    )
     p.add_argument("--protocol", choices=("eth_ucy", "robot"), default="eth_ucy")
     p.add_argument("--no-robot-node", action="store_true", help="robot protocol: drop robot")
     p.add_argument("--output", default=None, help="write results JSON here")
@@ -99,8 +108,14 @@ def run(args) -> int:
             raise SystemExit("--split applies to ETH/UCY; the robot protocol scores every window")
         from trajbench.bench.robot_eval import run_robot_cmd
 
+        if args.predictions:
+            raise SystemExit("--predictions scores ETH/UCY windows; drop --protocol robot")
         return run_robot_cmd(args)
+    if bool(args.model) == bool(args.predictions):
+        raise SystemExit("trajbench eval: give one of --model NAME or --predictions DIR")
     data_root = resolve_data_root(args.data_root)
+    if args.predictions:
+        return run_predictions(args, data_root)
     spec = spec_from_args(args)
     windows = {s: load_split(data_root, s, spec.split, strict=spec.strict) for s in spec.scenes}
     total = sum(len(w) for w in windows.values()) * len(spec.seeds)
@@ -108,6 +123,42 @@ def run(args) -> int:
         result = run_eval(spec, data_root, progress=bar.update)
     extra = f"  {spec.overrides}" if spec.overrides else ""
     print(f"{spec.model}  split={spec.split}  K={spec.k}  seeds={spec.seeds}{extra}")
+    print(result_table(result))
+    if args.output:
+        result.save(args.output)
+        print(f"wrote {args.output}")
+    return 0
+
+
+def run_predictions(args, data_root) -> int:
+    """Prediction files as a predictor: the same evaluation, metrics and JSON as --model."""
+    from trajbench.datasets.scenes import SCENES
+    from trajbench.models.file_predictions import FilePredictions, scenes_in
+
+    if args.weights or args.model_option:
+        raise SystemExit("--weights and --model-option apply to --model, not --predictions")
+    if args.scenes == "all":  # every scene the folder has files for (printed below)
+        found = scenes_in(args.predictions, SCENES)
+        if not found:
+            raise FileNotFoundError(
+                f"no <scene>.npz or <scene>.jsonl prediction files in {args.predictions}"
+            )
+        args.scenes = ",".join(found)
+    probe = spec_from_args(argparse.Namespace(**{**vars(args), "model": "predictions"}))
+    windows = {s: load_split(data_root, s, probe.split, strict=probe.strict) for s in probe.scenes}
+    predictor = FilePredictions(args.predictions, windows)
+    spec = spec_from_args(argparse.Namespace(**{**vars(args), "model": predictor.meta.name}))
+    spec.predictor = predictor
+    total = sum(len(w) for w in windows.values()) * len(spec.seeds)
+    with tqdm(total=total, unit="win", disable=args.no_progress, file=sys.stderr) as bar:
+        result = run_eval(spec, data_root, progress=bar.update)
+    result.config["predictions"] = str(args.predictions)
+    result.provenance["model_source"] = {
+        "predictions": str(args.predictions),
+        "version": predictor.meta.version or None,
+    }
+    result.weights = f"predictions:{args.predictions}"
+    print(f"{spec.model} (predictions from {args.predictions})  split={spec.split}  K={spec.k}")
     print(result_table(result))
     if args.output:
         result.save(args.output)

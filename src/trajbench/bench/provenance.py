@@ -70,6 +70,7 @@ def provenance(
     return {
         **git_commit(),
         "trajbench_version": trajbench.__version__,
+        "model_source": _model_source(config.get("model")),
         "torch_version": torch.__version__,
         "machine": machine(),
         "seeds": seeds,
@@ -77,3 +78,13 @@ def provenance(
         "data_sha256": data_sha256,
         "created": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
     }
+
+
+def _model_source(model: Any) -> dict[str, Any] | None:
+    """The distribution (and version) the evaluated model's code comes from: a plugin's
+    release is part of where a number came from, as trajbench's commit is."""
+    if model is None:
+        return None
+    from trajbench.models.registry import model_source
+
+    return model_source(model)

@@ -6,6 +6,7 @@ import statistics
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from trajbench.bench.provenance import provenance
 from trajbench.bench.weights import resolve_weights
@@ -17,6 +18,7 @@ from trajbench.protocols.evaluate import (
     SceneEvaluation,
     evaluate_windows,
 )
+from trajbench.protocols.metric_registry import resolve_metrics
 from trajbench.protocols.results import EvalResult, SceneResult
 from trajbench.protocols.stats import mean_and_std
 
@@ -34,6 +36,33 @@ class EvalSpec:
     strict: bool = False
     overrides: dict = field(default_factory=dict)
     options: dict = field(default_factory=dict)  # metric options (see protocols.probabilistic)
+    predictor: Any = None  # a Predictor object evaluated instead of create_model(model)
+
+    def __post_init__(self) -> None:
+        """The checks (and messages) of the command line, for callers from Python too."""
+        if not isinstance(self.model, str):
+            raise TypeError(
+                f"EvalSpec.model is a name, got {type(self.model).__name__}; pass a "
+                "predictor object as EvalSpec(model=name, predictor=obj)"
+            )
+        if isinstance(self.scenes, str):
+            self.scenes = parse_scenes(self.scenes)
+        else:
+            self.scenes = parse_scenes(",".join(self.scenes)) if self.scenes else []
+        if not self.scenes:
+            raise ValueError("no scenes to evaluate; expected 'all' or some of " + ", ".join(SCENES))
+        if isinstance(self.metrics, str):
+            self.metrics = resolve_metrics(self.metrics)
+        else:
+            self.metrics = list(self.metrics)
+            for m in self.metrics:
+                resolve_metrics(m)
+        check_choice("split", self.split, SPLIT_CHOICES)
+        check_at_least("k", self.k, 1)
+        check_at_least("batch_size", self.batch_size, 1)
+        self.seeds = [int(s) for s in self.seeds]
+        if not self.seeds:
+            raise ValueError("seeds must name at least one sampling seed")
 
     def config(self) -> dict:
         return {
@@ -48,6 +77,20 @@ class EvalSpec:
             "overrides": dict(self.overrides),
             "options": dict(self.options),
         }
+
+
+SPLIT_CHOICES = ("test", "val")
+PROTOCOL_CHOICES = ("eth_ucy", "robot")
+
+
+def check_choice(name: str, value: Any, choices: Sequence[str]) -> None:
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {', '.join(choices)}, got {value!r}")
+
+
+def check_at_least(name: str, value: Any, lo: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < lo:
+        raise ValueError(f"{name} must be an integer >= {lo}, got {value!r}")
 
 
 def parse_scenes(value: str) -> list[str]:
@@ -66,6 +109,13 @@ def default_weights(model_name: str) -> str | None:
 
 
 def build_model(spec: EvalSpec, scene: str, data_root: Path):
+    if spec.predictor is not None:
+        if spec.weights is not None or spec.overrides:
+            raise ValueError(
+                "weights and model options apply to registered models; a predictor "
+                "object is evaluated as it is"
+            )
+        return spec.predictor, None
     weights_spec = spec.weights if spec.weights is not None else default_weights(spec.model)
     path = resolve_weights(weights_spec, scene, data_root)
     model = create_model(spec.model, weights=path, **spec.overrides)

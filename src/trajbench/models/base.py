@@ -21,6 +21,9 @@ class ModelMeta:
     has_gaussian: bool = False
     default_weights: str | None = None  # e.g. "official" for a shipped checkpoint set
     variant: dict = field(default_factory=dict)
+    version: str = ""  # the model's own version (a plugin's release, a checkpoint set)
+    source: str = ""  # where the code comes from: a URL, a repository, a paper's code
+    license: str = ""  # e.g. "MIT"; for weights or code a user may not redistribute
 
 
 @dataclass(frozen=True)

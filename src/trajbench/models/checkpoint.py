@@ -55,3 +55,18 @@ def load_meta(path: str | Path) -> dict[str, Any]:
         return {}
     with open(meta) as f:
         return json.load(f)
+
+
+def stored_model_kwargs(path: str | Path) -> dict[str, Any]:
+    """The ``model_kwargs`` a checkpoint was trained with (``meta.json``), else ``{}``.
+
+    Applied by ``create_model`` before explicit options, so a checkpoint trained with
+    ``model_kwargs={hidden=32}`` builds the model it fits without repeating them.
+    """
+    try:
+        meta = load_meta(path)
+    except (OSError, ValueError):
+        return {}
+    config = meta.get("config") if isinstance(meta, dict) else None
+    kwargs = config.get("model_kwargs") if isinstance(config, dict) else None
+    return dict(kwargs) if isinstance(kwargs, dict) else {}

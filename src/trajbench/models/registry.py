@@ -1,7 +1,16 @@
 """One registry for every predictor: in-package decorators plus an entry-point group.
 
 Third-party packages expose ``[project.entry-points."trajbench.models"]`` with
-``name = "pkg.module:factory"``; factories are loaded lazily, on first use.
+``name = "pkg.module:factory"``. Entry points are imported when the registry is first
+used; one that fails to import, or that is named like a built-in, is a warning naming
+the entry point, and every other model still lists and runs.
+
+A factory receives the model options (``--model-option``, ``create_model(**options)``)
+as keyword arguments, and ``weights=`` (a checkpoint path) when it declares that
+parameter. A factory without ``weights`` leaves loading to trajbench: the model it
+returns must then be an ``nn.Module`` and the checkpoint's state_dict is loaded into it.
+Either way a checkpoint's stored ``model_kwargs`` (``meta.json``) are applied first,
+so a ``hidden=32`` checkpoint builds a ``hidden=32`` model; explicit options win.
 """
 
 from __future__ import annotations
@@ -9,8 +18,10 @@ from __future__ import annotations
 import difflib
 import importlib
 import inspect
+import warnings
 from collections.abc import Callable
 from importlib.metadata import entry_points
+from typing import Any
 
 from trajbench.models.base import Predictor
 
@@ -24,12 +35,18 @@ _BUILTIN_MODULES = (
 
 Factory = Callable[..., Predictor]
 _REGISTRY: dict[str, Factory] = {}
+_SOURCES: dict[str, dict[str, Any]] = {}  # plugin name -> distribution, version, entry point
+_BROKEN: dict[str, str] = {}  # plugin name -> why it could not be loaded
 _loaded = False
 
 
 class UnknownModelError(KeyError):
     def __str__(self) -> str:
         return str(self.args[0])
+
+
+class PluginWarning(UserWarning):
+    """A plugin entry point could not be used (import error, name clash)."""
 
 
 def register_model(name: str) -> Callable[[Factory], Factory]:
@@ -56,23 +73,51 @@ def _load_all() -> None:
             if e.name != mod:
                 raise
     for ep in entry_points(group=ENTRY_POINT_GROUP):
-        if ep.name not in _REGISTRY:
-            _REGISTRY[ep.name] = _lazy(ep)
+        _load_entry_point(ep)
 
 
-def _lazy(ep) -> Factory:
-    def factory(**overrides):
-        return ep.load()(**overrides)
+def _describe(ep) -> str:
+    dist = getattr(ep, "dist", None)
+    where = f" (distribution {dist.name} {dist.version})" if dist is not None else ""
+    return f"entry point '{ep.name} = {ep.value}' in group {ENTRY_POINT_GROUP}{where}"
 
-    factory.__name__ = f"entry_point:{ep.value}"
-    return factory
+
+def _load_entry_point(ep) -> None:
+    if ep.name in _REGISTRY:
+        if ep.name not in _SOURCES:
+            warnings.warn(
+                f"{_describe(ep)} is named like the built-in model {ep.name!r} and is "
+                "ignored; rename the entry point",
+                PluginWarning,
+                stacklevel=3,
+            )
+        return
+    try:
+        factory = ep.load()
+    except Exception as e:  # a plugin's bug must not take the other models down
+        _BROKEN[ep.name] = f"{_describe(ep)} failed to load: {type(e).__name__}: {e}"
+        warnings.warn(f"{_BROKEN[ep.name]}; it is skipped", PluginWarning, stacklevel=3)
+        return
+    if not callable(factory):
+        _BROKEN[ep.name] = f"{_describe(ep)} points to a {type(factory).__name__}, not a factory"
+        warnings.warn(f"{_BROKEN[ep.name]}; it is skipped", PluginWarning, stacklevel=3)
+        return
+    _REGISTRY[ep.name] = factory
+    dist = getattr(ep, "dist", None)
+    _SOURCES[ep.name] = {
+        "distribution": dist.name if dist is not None else None,
+        "version": dist.version if dist is not None else None,
+        "entry_point": f"{ep.name} = {ep.value}",
+    }
 
 
 def reset_registry_cache() -> None:
     """Forget entry points so newly installed plugins are seen (for tests and notebooks)."""
     global _loaded
-    for name in [n for n, f in _REGISTRY.items() if f.__name__.startswith("entry_point:")]:
-        del _REGISTRY[name]
+    for name in list(_SOURCES):
+        _REGISTRY.pop(name, None)
+    _SOURCES.clear()
+    _BROKEN.clear()
     _loaded = False
 
 
@@ -81,30 +126,135 @@ def list_models() -> list[str]:
     return sorted(_REGISTRY)
 
 
+def broken_plugins() -> dict[str, str]:
+    """Entry points that could not be loaded: name -> the reason (also warned about)."""
+    _load_all()
+    return dict(_BROKEN)
+
+
+def model_source(model: str | object) -> dict[str, Any]:
+    """Where a model's code comes from: distribution name and version (for provenance).
+
+    ``model`` is a registered name or a predictor object; for an object the
+    distribution that installed its top-level package is looked up.
+    """
+    import trajbench
+
+    if isinstance(model, str):
+        _load_all()
+        if model in _SOURCES:
+            return dict(_SOURCES[model])
+        if model in _REGISTRY:
+            mod = getattr(_REGISTRY[model], "__module__", "") or ""
+            if mod.startswith("trajbench."):
+                return {"distribution": "trajbench", "version": trajbench.__version__}
+            return {"distribution": _distribution_of(mod), "module": mod}
+        return {"distribution": None}
+    mod = type(model).__module__
+    if mod.startswith("trajbench."):
+        return {"distribution": "trajbench", "version": trajbench.__version__}
+    dist = _distribution_of(mod)
+    out: dict[str, Any] = {"distribution": dist, "module": mod}
+    if dist is not None:
+        from importlib.metadata import version
+
+        out["version"] = version(dist)
+    return out
+
+
+def _distribution_of(module: str) -> str | None:
+    from importlib.metadata import packages_distributions
+
+    dists = packages_distributions().get(module.split(".")[0]) or []
+    return dists[0] if dists else None
+
+
 def create_model(name: str, weights: str | None = None, **overrides) -> Predictor:
     """Build a registered predictor; ``weights`` is a path or a name the model resolves."""
+    if not isinstance(name, str):
+        raise TypeError(
+            f"a model name must be a string, got {type(name).__name__}; to evaluate a "
+            "predictor object pass it to trajbench.evaluate(model) directly"
+        )
     _load_all()
     if name not in _REGISTRY:
+        if name in _BROKEN:
+            raise UnknownModelError(f"model {name!r} could not be loaded: {_BROKEN[name]}")
         close = difflib.get_close_matches(name, _REGISTRY, n=3, cutoff=0.5)
         hint = f" Did you mean {', '.join(repr(c) for c in close)}?" if close else ""
         raise UnknownModelError(
             f"unknown model {name!r}.{hint} Registered: {', '.join(sorted(_REGISTRY))}"
         )
+    factory = _REGISTRY[name]
     if weights is not None:
+        from trajbench.models.checkpoint import stored_model_kwargs
+
+        overrides = {**stored_model_kwargs(weights), **overrides}
+    params = _parameters(factory)
+    _check_options(name, params, overrides)
+    takes_weights = params is None or "weights" in params or _var_keyword(params)
+    if weights is not None and takes_weights:
         overrides["weights"] = weights
-    _check_options(name, _REGISTRY[name], overrides)
-    return _REGISTRY[name](**overrides)
-
-
-def _check_options(name: str, factory: Callable, overrides: dict) -> None:
-    """A misspelt option is named, with the ones the model takes, instead of a TypeError."""
     try:
-        params = inspect.signature(factory).parameters
+        model = factory(**overrides)
+    except TypeError as e:
+        if "unexpected keyword argument" in str(e):
+            raise ValueError(f"model {name!r}: {e}") from e
+        raise
+    except RuntimeError as e:
+        if weights is not None and "loading state_dict" in str(e):
+            raise _mismatch(name, weights, overrides, e) from e
+        raise
+    if weights is not None and not takes_weights:
+        _load_into(name, model, weights, overrides)
+    return model
+
+
+def _load_into(name: str, model: object, weights: str, overrides: dict) -> None:
+    """Generic loading for factories that take no ``weights``: a state_dict into a Module."""
+    from torch import nn
+
+    from trajbench.models.checkpoint import load_state_dict
+
+    if not isinstance(model, nn.Module):
+        raise ValueError(
+            f"model {name!r} has no weights to load (its factory takes no 'weights' and it "
+            "is not an nn.Module); drop --weights"
+        )
+    try:
+        model.load_state_dict(load_state_dict(weights))
+    except RuntimeError as e:
+        raise _mismatch(name, weights, overrides, e) from e
+    model.eval()
+
+
+def _mismatch(name: str, weights: str, overrides: dict, e: Exception) -> ValueError:
+    first = str(e).strip().splitlines()
+    detail = "; ".join(line.strip() for line in first[:3])
+    opts = {k: v for k, v in overrides.items() if k != "weights"}
+    return ValueError(
+        f"checkpoint {weights} does not fit model {name!r} built with options {opts or '{}'} "
+        f"({detail}); pass the options it was trained with (--model-option KEY=VALUE), or "
+        "keep its meta.json beside weights.pt so they are applied"
+    )
+
+
+def _parameters(factory: Callable) -> dict[str, inspect.Parameter] | None:
+    try:
+        return dict(inspect.signature(factory).parameters)
     except (TypeError, ValueError):
+        return None
+
+
+def _var_keyword(params: dict[str, inspect.Parameter]) -> bool:
+    return any(p.kind is p.VAR_KEYWORD for p in params.values())
+
+
+def _check_options(name: str, params: dict | None, overrides: dict) -> None:
+    """A misspelt option is named, with the ones the model takes, instead of a TypeError."""
+    if params is None or _var_keyword(params):
         return
-    if any(p.kind is p.VAR_KEYWORD for p in params.values()):
-        return
-    unknown = sorted(set(overrides) - set(params))
+    unknown = sorted(set(overrides) - set(params) - {"weights"})
     if unknown:
         known = ", ".join(sorted(set(params) - {"weights"})) or "none"
         raise ValueError(f"model {name!r} takes no option {', '.join(unknown)}; it takes: {known}")

@@ -66,3 +66,57 @@ class EvalResult:
     def load(path: str | Path) -> EvalResult:
         with open(path) as f:
             return EvalResult.from_dict(json.load(f))
+
+    def to_frame(self, *, wide: bool = False):
+        """A pandas DataFrame of the metrics (pandas is imported here, on first use).
+
+        Tidy (default): one row per scene x metric, columns ``tidy_columns()``:
+        ``model, protocol, split, weights, k, seeds`` (the sampling seeds, as
+        "0,1,2"), ``scene, num_windows, num_agents, metric, value`` (the mean over the
+        seeds; NaN where the metric is undefined for the model) and ``std`` (over the
+        seeds; NaN for one seed). ``wide=True``: one row per scene, one column per
+        metric (``<metric>_std`` beside it when several seeds ran).
+        """
+        import pandas as pd
+
+        base = {
+            "model": self.model,
+            "protocol": self.protocol,
+            "split": self.config.get("split", "test"),
+            "weights": self.weights,
+            "k": self.k,
+            "seeds": ",".join(str(s) for s in self.seeds),
+        }
+        nan = float("nan")
+        if wide:
+            rows = []
+            for s in self.scenes:
+                row = {**base, "scene": s.scene, "num_windows": s.num_windows,
+                       "num_agents": s.num_agents}  # fmt: skip
+                for m, v in s.metrics.items():
+                    row[m] = nan if v is None else v
+                    if s.metrics_std:
+                        std = s.metrics_std.get(m)
+                        row[f"{m}_std"] = nan if std is None else std
+                rows.append(row)
+            return pd.DataFrame(rows)
+        rows = [
+            {
+                **base,
+                "scene": s.scene,
+                "num_windows": s.num_windows,
+                "num_agents": s.num_agents,
+                "metric": m,
+                "value": nan if v is None else float(v),
+                "std": nan if s.metrics_std.get(m) is None else float(s.metrics_std[m]),
+            }
+            for s in self.scenes
+            for m, v in s.metrics.items()
+        ]
+        return pd.DataFrame(rows, columns=list(tidy_columns()))
+
+
+def tidy_columns() -> tuple[str, ...]:
+    """The columns of ``EvalResult.to_frame()``, in order."""
+    return ("model", "protocol", "split", "weights", "k", "seeds", "scene", "num_windows",
+            "num_agents", "metric", "value", "std")  # fmt: skip

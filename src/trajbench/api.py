@@ -1,0 +1,176 @@
+"""The public Python face of trajbench: evaluate a model, read stored results as tables.
+
+>>> import trajbench
+>>> res = trajbench.evaluate("constant_velocity_sampled", scenes="eth,hotel", seeds=3)
+>>> res.to_frame()                      # one row per scene x metric
+>>> trajbench.load_results("reports")   # every stored result, with provenance columns
+
+Arguments are checked as ``trajbench eval`` checks its flags, with the same messages
+(the checks live in ``trajbench.bench.run_eval`` and serve both).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import warnings
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from trajbench.models.registry import create_model, list_models
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+    from trajbench.protocols.results import EvalResult
+
+__all__ = ["create_model", "evaluate", "list_models", "load_results"]
+
+
+def evaluate(
+    model: Any,
+    *,
+    scenes: str | list[str] = "all",
+    protocol: str = "eth_ucy",
+    split: str = "test",
+    k: int = 20,
+    seed: int = 0,
+    seeds: int = 1,
+    metrics: str | list[str] = "core",
+    weights: str | None = None,
+    data_root: str | os.PathLike | None = None,
+    batch_size: int = 512,
+    strict: bool = False,
+    metric_options: dict[str, Any] | None = None,
+    robot_node: bool = True,
+    **options: Any,
+) -> EvalResult:
+    """Evaluate ``model`` as ``trajbench eval`` does and return its :class:`EvalResult`.
+
+    ``model`` is a registered name (``list_models()``) or any object with ``meta`` and
+    ``predict`` (a ``Predictor``). ``scenes``: "all", "eth,hotel" or a list;
+    ``protocol``: "eth_ucy" or "robot" (PAMELA, every ETH/UCY-trained checkpoint of
+    ``weights``; ``robot_node=False`` drops the robot from the graph); ``seeds``
+    sampling seeds from ``seed`` on; ``metrics``: "core", "all" or names;
+    ``weights``: a checkpoint, a folder of per-scene checkpoints, ``{scene}`` pattern
+    or "official"; ``data_root``: default ``$TRAJBENCH_DATA``. Other keyword
+    arguments are model options (``--model-option``), checked against the factory.
+    """
+    from trajbench.bench.run_eval import (
+        PROTOCOL_CHOICES,
+        EvalSpec,
+        check_at_least,
+        check_choice,
+        run_eval,
+    )
+    from trajbench.datasets.scenes import resolve_data_root
+    from trajbench.models.base import Predictor
+
+    check_choice("protocol", protocol, PROTOCOL_CHOICES)
+    check_at_least("seed", seed, 0)
+    check_at_least("seeds", seeds, 1)
+    if protocol == "robot" and split != "test":
+        raise ValueError("split applies to ETH/UCY; the robot protocol scores every window")
+    if isinstance(model, str):
+        name, predictor = model, None
+    else:
+        missing = [a for a in ("meta", "predict") if not hasattr(model, a)]
+        if missing or not isinstance(model, Predictor):
+            raise TypeError(
+                f"model must be a registered name or a Predictor (an object with meta and "
+                f"predict(batch, *, num_samples, ...)); {type(model).__name__} lacks "
+                f"{', '.join(missing) or 'a callable predict'}"
+            )
+        name, predictor = str(model.meta.name), model
+    spec = EvalSpec(
+        model=name,
+        weights=weights,
+        scenes=scenes,
+        split=split,
+        k=k,
+        seeds=list(range(seed, seed + seeds)),
+        metrics=metrics,
+        batch_size=batch_size,
+        strict=strict,
+        overrides=dict(options),
+        options=dict(metric_options or {}),
+        predictor=predictor,
+    )
+    root = resolve_data_root(data_root)
+    if protocol == "robot":
+        from trajbench.bench.robot_eval import run_robot
+
+        result = run_robot(spec, root, include_robot=robot_node)
+    else:
+        result = run_eval(spec, root)
+    if predictor is not None:
+        from trajbench.models.registry import model_source
+
+        result.provenance["model_source"] = model_source(predictor)
+    return result
+
+
+def load_results(reports_dir: str | os.PathLike = "reports") -> pd.DataFrame:
+    """Every stored result under ``reports_dir`` (searched recursively) as one tidy frame.
+
+    The columns of :meth:`EvalResult.to_frame` plus ``file`` (relative to
+    ``reports_dir``) and provenance: ``commit``, ``dirty``, ``trajbench_version``,
+    ``torch_version``, ``created``, ``model_distribution``, ``model_version``. JSON
+    files that are not results (gates, summaries) are passed over; a result written
+    with another schema version is skipped with a warning naming it.
+    """
+    import pandas as pd
+
+    from trajbench.protocols.results import EvalResult, tidy_columns
+
+    root = Path(reports_dir)
+    if not root.is_dir():
+        raise FileNotFoundError(f"results folder {root} does not exist")
+    frames = []
+    for path in sorted(root.rglob("*.json")):
+        try:
+            with open(path) as f:
+                doc = json.load(f)
+        except (OSError, ValueError) as e:
+            warnings.warn(f"{path}: not readable JSON ({e}); skipped", stacklevel=2)
+            continue
+        if not (isinstance(doc, dict) and {"model", "scenes", "provenance"} <= set(doc)):
+            continue
+        try:
+            result = EvalResult.from_dict(doc)
+        except (ValueError, TypeError) as e:
+            warnings.warn(f"{path}: {e}; skipped", stacklevel=2)
+            continue
+        frame = result.to_frame()
+        frame.insert(0, "file", path.relative_to(root).as_posix())
+        for col, value in provenance_columns(result.provenance).items():
+            frame[col] = value
+        frames.append(frame)
+    cols = ["file", *tidy_columns(), *PROVENANCE_COLUMNS]
+    if not frames:
+        return pd.DataFrame(columns=cols)
+    return pd.concat(frames, ignore_index=True)[cols]
+
+
+PROVENANCE_COLUMNS = (
+    "commit",
+    "dirty",
+    "trajbench_version",
+    "torch_version",
+    "created",
+    "model_distribution",
+    "model_version",
+)
+
+
+def provenance_columns(prov: dict[str, Any]) -> dict[str, Any]:
+    source = prov.get("model_source") or {}
+    return {
+        "commit": prov.get("commit"),
+        "dirty": prov.get("dirty"),
+        "trajbench_version": prov.get("trajbench_version"),
+        "torch_version": prov.get("torch_version"),
+        "created": prov.get("created"),
+        "model_distribution": source.get("distribution"),
+        "model_version": source.get("version"),
+    }

@@ -1,4 +1,10 @@
-"""``trajbench check``: run the metric and timing regression gates with a readable report."""
+"""``trajbench check``: run the metric and timing regression gates with a readable report.
+
+``--gates DIR`` holds ``metric_gate.json`` (metric cases: any model, options, metrics
+and per-case tolerance) and/or ``timing_bounds.json`` (ratios: the built-in ones and
+latency gates of any model against a reference measured in the same run); the format
+is in ``reports/gates/README.md`` and docs/plugins.md.
+"""
 
 from __future__ import annotations
 
@@ -11,10 +17,10 @@ from trajbench.atomic import atomic_write_json
 from trajbench.bench.gates import (
     evaluate_case,
     load_cases,
+    measure_ratios,
     metric_gate,
     save_cases,
     timing_gate,
-    timing_ratios,
 )
 from trajbench.datasets.scenes import resolve_data_root
 
@@ -36,17 +42,22 @@ def register(sub) -> None:
 def run(args) -> int:
     data_root = resolve_data_root(args.data_root)
     gates = Path(args.gates)
-    cases, tol = load_cases(gates / METRIC_FILE)
-    if args.update:
-        for c in cases:
-            c.expected = evaluate_case(c, data_root)
-        save_cases(gates / METRIC_FILE, cases, tol)
-        print(f"updated {gates / METRIC_FILE}")
-    results = metric_gate(cases, tol, data_root)
-    if not args.skip_timing:
-        with open(gates / TIMING_FILE) as f:
+    metric_file, timing_file = gates / METRIC_FILE, gates / TIMING_FILE
+    if not metric_file.is_file() and not timing_file.is_file():
+        raise FileNotFoundError(f"no {METRIC_FILE} or {TIMING_FILE} in gate folder {gates}")
+    results = []
+    if metric_file.is_file():
+        cases, tol = load_cases(metric_file)
+        if args.update:
+            for c in cases:
+                c.expected = evaluate_case(c, data_root)
+            save_cases(metric_file, cases, tol)
+            print(f"updated {metric_file}")
+        results += metric_gate(cases, tol, data_root, gate_file=metric_file)
+    if not args.skip_timing and timing_file.is_file():
+        with open(timing_file) as f:
             bounds = json.load(f)
-        ratios = timing_ratios(data_root)
+        ratios = measure_ratios(bounds, data_root)
         atomic_write_json(gates / "last_timing_ratios.json", ratios)
         results += timing_gate(ratios, bounds)
     rows = [

@@ -12,10 +12,12 @@ Social-STGCNN latency; batched throughput over a per-window loop), never absolut
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -26,17 +28,41 @@ from trajbench.datasets.scenes import load_split
 from trajbench.models.registry import create_model
 from trajbench.protocols.evaluate import evaluate_windows
 
-GATE_METRICS = ("ade", "fde")
+GATE_METRICS = ("ade", "fde")  # a case that names no metrics gates these
+
+
+class GateError(ValueError):
+    """A gate file that cannot be checked; the message says which case and what to do."""
 
 
 @dataclass
 class MetricCase:
+    """One model on one scene with a fixed sampling seed, and the values it must give.
+
+    ``metrics`` (default: those of ``expected``, else ADE/FDE) may name any registered
+    metric; ``tolerance`` (a number, or metric -> number) overrides the file's;
+    ``options`` are model options, ``metric_options`` metric options.
+    """
+
     model: str
-    weights: str
+    weights: str | None
     scene: str
     k: int = 20
     seed: int = 0
     expected: dict[str, float] = field(default_factory=dict)
+    metrics: list[str] | None = None
+    tolerance: float | dict[str, float] | None = None
+    options: dict[str, Any] = field(default_factory=dict)
+    metric_options: dict[str, Any] = field(default_factory=dict)
+    split: str = "test"
+
+    @property
+    def key(self) -> str:
+        opts = ",".join(f"{k}={v}" for k, v in sorted(self.options.items()))
+        return f"{self.model}:{self.scene}" + (f"[{opts}]" if opts else "")
+
+    def metric_names(self) -> list[str]:
+        return list(self.metrics or self.expected or GATE_METRICS)
 
 
 @dataclass
@@ -48,43 +74,107 @@ class GateResult:
     detail: str = ""
 
 
-def evaluate_case(case: MetricCase, data_root: Path, model=None) -> dict[str, float]:
+def build_case_model(case: MetricCase, data_root: Path):
+    path = resolve_weights(case.weights, case.scene, data_root)
+    return create_model(case.model, weights=path, **case.options)
+
+
+def evaluate_case(case: MetricCase, data_root: Path, model=None) -> dict[str, float | None]:
     if model is None:
-        path = resolve_weights(case.weights, case.scene, data_root)
-        model = create_model(case.model, weights=path)
-    windows = load_split(data_root, case.scene, "test")
-    ev = evaluate_windows(model, windows, metrics=GATE_METRICS, k=case.k, seed=case.seed)
-    return {m: float(ev.values[m]) for m in GATE_METRICS}
+        model = build_case_model(case, data_root)
+    if hasattr(model, "eval"):
+        model.eval()
+    windows = load_split(data_root, case.scene, case.split)
+    names = case.metric_names()
+    ev = evaluate_windows(
+        model, windows, metrics=names, k=case.k, seed=case.seed, options=case.metric_options
+    )
+    return {m: None if ev.values[m] is None else float(ev.values[m]) for m in names}
 
 
-def load_cases(path: Path) -> tuple[list[MetricCase], float]:
+_CASE_FIELDS = {f.name for f in dataclasses.fields(MetricCase)}
+
+
+def load_cases(path: Path) -> tuple[list[MetricCase], float | dict[str, float]]:
+    """The cases of a gate file and its default tolerance (a number or metric -> number)."""
     with open(path) as f:
         spec = json.load(f)
-    return [MetricCase(**c) for c in spec["cases"]], float(spec["tolerance"])
+    if "cases" not in spec:
+        raise GateError(f"{path}: expected an object with 'cases' (and 'tolerance')")
+    cases = []
+    for i, c in enumerate(spec["cases"]):
+        unknown = sorted(set(c) - _CASE_FIELDS)
+        missing = sorted({"model", "scene"} - set(c))
+        if unknown or missing:
+            what = f"unknown key(s) {', '.join(unknown)}" if unknown else ""
+            what += ("; " if unknown and missing else "") + (
+                f"missing {', '.join(missing)}" if missing else ""
+            )
+            raise GateError(
+                f"{path}: case {i}: {what}; a case takes {', '.join(sorted(_CASE_FIELDS))}"
+            )
+        cases.append(MetricCase(**{"weights": None, **c}))
+    return cases, spec.get("tolerance", DEFAULT_TOLERANCE)
 
 
-def save_cases(path: Path, cases: list[MetricCase], tolerance: float) -> None:
-    atomic_write_json(path, {"tolerance": tolerance, "cases": [asdict(c) for c in cases]})
+DEFAULT_TOLERANCE = 0.002
+
+
+def save_cases(path: Path, cases: list[MetricCase], tolerance: float | dict) -> None:
+    """Fields at their defaults are left out, so a plain ADE/FDE case stays as it was."""
+    defaults = {"metrics": None, "tolerance": None, "options": {}, "metric_options": {},
+                "split": "test"}  # fmt: skip
+    docs = [
+        {k: v for k, v in asdict(c).items() if k not in defaults or v != defaults[k]} for c in cases
+    ]
+    atomic_write_json(path, {"tolerance": tolerance, "cases": docs})
+
+
+def tolerance_for(case: MetricCase, metric: str, default: float | dict) -> float:
+    for tol in (case.tolerance, default):
+        if isinstance(tol, dict):
+            if metric in tol:
+                return float(tol[metric])
+        elif tol is not None:
+            return float(tol)
+    return DEFAULT_TOLERANCE
 
 
 def metric_gate(
-    cases: list[MetricCase], tolerance: float, data_root: Path, models: dict | None = None
+    cases: list[MetricCase],
+    tolerance: float | dict,
+    data_root: Path,
+    models: dict | None = None,
+    *,
+    gate_file: str | Path = "metric_gate.json",
 ) -> list[GateResult]:
     """One result per case and metric; ``models`` may supply already-built models."""
+    for i, case in enumerate(cases):
+        absent = [m for m in case.metric_names() if m not in case.expected]
+        if absent:
+            raise GateError(
+                f"{gate_file}: case {i} ({case.key}) has no expected value for "
+                f"{', '.join(absent)}; measure them with `trajbench check --gates "
+                f"{Path(gate_file).parent} --update` and commit the file"
+            )
     out = []
     for case in cases:
-        key = f"{case.model}:{case.scene}"
+        key = case.key
         got = evaluate_case(case, data_root, (models or {}).get(key))
-        for m in GATE_METRICS:
-            exp = case.expected[m]
-            diff = abs(got[m] - exp)
+        for m in case.metric_names():
+            exp, val, tol = case.expected[m], got[m], tolerance_for(case, m, tolerance)
+            if exp is None or val is None:
+                ok, diff = exp is None and val is None, "undefined"
+            else:
+                d = abs(val - exp)
+                ok, diff = d <= tol, f"diff {d:.2e}"
             out.append(
                 GateResult(
                     name=f"{key} {m}",
-                    passed=diff <= tolerance,
-                    measured=got[m],
-                    bound=f"{exp:.4f} ± {tolerance}",
-                    detail=f"diff {diff:.2e}",
+                    passed=ok,
+                    measured=float("nan") if val is None else val,
+                    bound="undefined" if exp is None else f"{exp:.4f} ± {tol}",
+                    detail=diff,
                 )
             )
     return out
@@ -142,6 +232,61 @@ def _timing_ratios(data_root: Path, repeats: int) -> dict[str, float]:
         evaluate_windows(stgcnn, subset, metrics=GATE_METRICS, batch_size=256)
         batched = min(batched, time.perf_counter() - t)
     return {"cvae_over_stgcnn_latency": ratio, "batched_speedup": loop / batched}
+
+
+BUILTIN_RATIOS = ("cvae_over_stgcnn_latency", "batched_speedup")
+_LATENCY_KEYS = {"model", "reference", "weights", "options", "reference_weights",
+                 "reference_options", "scene", "windows", "repeats", "min", "max"}  # fmt: skip
+
+
+def latency_ratio(entry: dict[str, Any], data_root: Path, repeats: int = 60) -> float:
+    """Latency of ``entry["model"]`` over that of ``entry["reference"]``, both measured in
+    this run, on this machine, on one torch thread, taking turns (see ``_latencies``).
+
+    ``scene`` (default zara1) and ``windows`` (default 1) pick the test windows of one
+    predict call; ``weights``/``options`` (and ``reference_*``) build the two models.
+    """
+    unknown = sorted(set(entry) - _LATENCY_KEYS)
+    if unknown or "model" not in entry or "reference" not in entry:
+        raise GateError(
+            f"latency gate {entry}: needs 'model' and 'reference'"
+            + (f"; unknown key(s) {', '.join(unknown)}" if unknown else "")
+            + f"; it takes {', '.join(sorted(_LATENCY_KEYS))}"
+        )
+    scene = entry.get("scene", "zara1")
+    windows = load_split(data_root, scene, "test")[: int(entry.get("windows", 1))]
+    batch = collate(windows, graph_frames=windows[0].obs_len)
+    models = {}
+    for side, prefix in (("model", ""), ("reference", "reference_")):
+        path = resolve_weights(entry.get(f"{prefix}weights"), scene, data_root)
+        m = create_model(entry[side], weights=path, **entry.get(f"{prefix}options", {}))
+        models[side] = m.eval() if hasattr(m, "eval") else m
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        lat = _latencies(models, batch, int(entry.get("repeats", repeats)))
+    finally:
+        torch.set_num_threads(threads)
+    return lat["model"] / lat["reference"]
+
+
+def measure_ratios(bounds: dict[str, dict[str, Any]], data_root: Path) -> dict[str, float]:
+    """Every ratio ``bounds`` names: the two built-in ones, and latency gates of any model
+    (entries with ``model`` and ``reference``)."""
+    out: dict[str, float] = {}
+    if any(name in BUILTIN_RATIOS for name in bounds):
+        builtin = timing_ratios(data_root)
+        out.update({k: v for k, v in builtin.items() if k in bounds})
+    for name, entry in bounds.items():
+        if name in BUILTIN_RATIOS:
+            continue
+        if "model" not in entry:
+            raise GateError(
+                f"timing gate {name!r} is neither a built-in ratio ({', '.join(BUILTIN_RATIOS)}) "
+                "nor a latency gate with 'model' and 'reference'"
+            )
+        out[name] = latency_ratio(entry, data_root)
+    return out
 
 
 def timing_gate(ratios: dict[str, float], bounds: dict[str, dict[str, float]]) -> list[GateResult]:

@@ -5,7 +5,7 @@ from __future__ import annotations
 from tabulate import tabulate
 
 from trajbench.datasets.scenes import SCENES
-from trajbench.models.registry import create_model, list_models
+from trajbench.models.registry import broken_plugins, create_model, list_models, model_source
 from trajbench.protocols.metric_registry import get_metric, list_metrics
 
 
@@ -22,9 +22,18 @@ def register(sub) -> None:
 def run(args) -> int:
     rows = []
     for name in list_models():
-        model = create_model(name)
-        rows.append([name, f"{parameter_count(model):,}", model.meta.description])
-    print(tabulate(rows, headers=["model", "params", "description"], tablefmt="github"))
+        src = model_source(name)
+        origin = f"{src.get('distribution') or '?'} {src.get('version') or ''}".strip()
+        try:
+            model = create_model(name)
+        except Exception as e:  # one plugin's bug must not hide the other models
+            rows.append([name, "-", origin, f"cannot be built: {type(e).__name__}: {e}"])
+            continue
+        rows.append([name, f"{parameter_count(model):,}", origin, model.meta.description])
+    for name, why in broken_plugins().items():
+        rows.append([name, "-", "-", f"not loaded: {why}"])
+    headers = ["model", "params", "from", "description"]
+    print(tabulate(rows, headers=headers, tablefmt="github"))
     print(f"\nscenes: {', '.join(SCENES)}")
     mrows = [[n, get_metric(n).group, get_metric(n).description] for n in list_metrics()]
     print()

@@ -50,7 +50,9 @@ class EvalSpec:
         else:
             self.scenes = parse_scenes(",".join(self.scenes)) if self.scenes else []
         if not self.scenes:
-            raise ValueError("no scenes to evaluate; expected 'all' or some of " + ", ".join(SCENES))
+            raise ValueError(
+                f"no scenes to evaluate; expected 'all' or some of {', '.join(SCENES)}"
+            )
         if isinstance(self.metrics, str):
             self.metrics = resolve_metrics(self.metrics)
         else:
@@ -80,6 +82,7 @@ class EvalSpec:
 
 
 SPLIT_CHOICES = ("test", "val")
+SCENE_LIST = ", ".join(SCENES)
 PROTOCOL_CHOICES = ("eth_ucy", "robot")
 
 

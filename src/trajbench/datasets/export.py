@@ -66,7 +66,9 @@ def windows_document(windows: Sequence[Window], *, scene: str, split: str) -> di
     }
 
 
-def export_windows(windows: Sequence[Window], out_dir: str | Path, *, scene: str, split: str) -> Path:
+def export_windows(
+    windows: Sequence[Window], out_dir: str | Path, *, scene: str, split: str
+) -> Path:
     path = Path(out_dir) / f"{scene}{WINDOWS_SUFFIX}"
     atomic_write_json(path, windows_document(windows, scene=scene, split=split))
     return path

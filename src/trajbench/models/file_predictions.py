@@ -182,7 +182,8 @@ class FilePredictions:
         unknown = sorted(set(info) - allowed)
         if unknown:
             raise PredictionFileError(
-                f"{path}: unknown key(s) {', '.join(unknown)}; allowed: {', '.join(sorted(allowed))}"
+                f"{path}: unknown key(s) {', '.join(unknown)}; "
+                f"allowed: {', '.join(sorted(allowed))}"
             )
         return ModelMeta(
             name=str(info.get("name", f"predictions:{self.directory.name}")),

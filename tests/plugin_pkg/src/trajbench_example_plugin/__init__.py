@@ -1,0 +1,1 @@
+"""An example trajbench plugin: a sample-only predictor and a small trainable one."""

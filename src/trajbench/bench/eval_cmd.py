@@ -149,6 +149,9 @@ def run_predictions(args, data_root) -> int:
     predictor = FilePredictions(args.predictions, windows)
     spec = spec_from_args(argparse.Namespace(**{**vars(args), "model": predictor.meta.name}))
     spec.predictor = predictor
+    if predictor.meta.has_gaussian and "draw_source" not in spec.options:
+        # a file holds K samples; metrics that draw more (kde_nll) draw them from its Gaussians
+        spec.options["draw_source"] = "gaussian"
     total = sum(len(w) for w in windows.values()) * len(spec.seeds)
     with tqdm(total=total, unit="win", disable=args.no_progress, file=sys.stderr) as bar:
         result = run_eval(spec, data_root, progress=bar.update)

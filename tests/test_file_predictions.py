@@ -1,0 +1,123 @@
+"""Predictions from files: exported windows in, any program's predictions scored."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from synthetic_root import synthetic_root
+
+from trajbench.bench.cli import main as cli_main
+from trajbench.datasets.export import window_id
+from trajbench.datasets.scenes import load_split
+from trajbench.models.file_predictions import FilePredictions, PredictionFileError
+from trajbench.models.registry import create_model
+from trajbench.protocols.evaluate import evaluate_windows
+
+
+@pytest.fixture
+def setup(tmp_path, monkeypatch):
+    monkeypatch.setenv("TRAJBENCH_CACHE", str(tmp_path / "cache"))
+    root = synthetic_root(tmp_path / "data")
+    windows = load_split(root, "eth", "test")
+    return root, windows, tmp_path / "preds"
+
+
+def cv_arrays(windows, k=3, gaussian=False):
+    """Constant-velocity predictions, computed from the windows' observed frames."""
+    out = {}
+    for w in windows:
+        obs = w.obs.double().numpy()
+        fut = obs[-1] + np.arange(1, 13)[:, None, None] * (obs[-1] - obs[-2])
+        out[f"samples/{window_id(w)}"] = np.repeat(fut[None], k, 0)
+        if gaussian:
+            v = w.num_agents
+            out[f"mu/{window_id(w)}"] = np.zeros((1, 12, v, 2))
+            out[f"sigma/{window_id(w)}"] = np.ones((1, 12, v, 2))
+            out[f"rho/{window_id(w)}"] = np.zeros((1, 12, v))
+    return out
+
+
+def write(folder, arrays, scene="eth"):
+    folder.mkdir(parents=True, exist_ok=True)
+    np.savez(folder / f"{scene}.npz", **arrays)
+
+
+def test_file_constant_velocity_equals_the_builtin_one(setup):
+    _, windows, preds = setup
+    write(preds, cv_arrays(windows))
+    model = FilePredictions(preds, {"eth": windows})
+    got = evaluate_windows(model, windows, metrics=["ade", "fde"], k=3, batch_size=4)
+    want = evaluate_windows(create_model("constant_velocity"), windows, metrics=["ade", "fde"])
+    for m in ("ade", "fde"):
+        assert got.values[m] == pytest.approx(want.values[m], rel=1e-6)
+
+
+def test_jsonl_is_read_like_npz(setup):
+    _, windows, preds = setup
+    preds.mkdir()
+    records: dict[str, dict] = {}
+    for key, arr in cv_arrays(windows, gaussian=True).items():
+        field, _, wid = key.partition("/")
+        records.setdefault(wid, {"id": wid})[field] = arr.tolist()
+    lines = [json.dumps(r) for r in records.values()]
+    (preds / "eth.jsonl").write_text("\n".join(lines) + "\n")
+    model = FilePredictions(preds, {"eth": windows})
+    assert model.meta.has_gaussian
+    ev = evaluate_windows(model, windows, metrics=["ade", "nll"], k=3)
+    assert ev.values["nll"] is not None
+    (preds / "eth.jsonl").write_text(lines[0] + "\n" + lines[0] + "\n")
+    with pytest.raises(PredictionFileError, match="eth.jsonl:2: window .* appears twice"):
+        FilePredictions(preds, {"eth": windows})
+
+
+@pytest.mark.parametrize(
+    "damage, message",
+    [
+        ("drop", r"1 window\(s\) missing: 'eth_ucy/eth/test/eth_test.txt:"),
+        ("extra", r"1 id\(s\) that are no window of the split: 'eth_ucy/eth/test/x.txt:0'"),
+        ("shape", r"samples have shape \(3, 12, 5, 2\), expected \(S, 12, 6, 2\)"),
+        ("half_gaussian", "has mu but a Gaussian needs all of mu, sigma, rho"),
+        ("bad_sigma", "sigma must be > 0"),
+        ("bad_key", "is not named '<field>/<window id>'"),
+    ],
+)
+def test_bad_files_are_named(setup, damage, message):
+    _, windows, preds = setup
+    arrays = cv_arrays(windows, gaussian=damage == "bad_sigma")
+    first = window_id(windows[0])
+    if damage == "drop":
+        del arrays[f"samples/{first}"]
+    elif damage == "extra":
+        arrays["samples/eth_ucy/eth/test/x.txt:0"] = np.zeros((3, 12, 1, 2))
+    elif damage == "shape":
+        arrays[f"samples/{first}"] = arrays[f"samples/{first}"][:, :, :-1]
+    elif damage == "half_gaussian":
+        arrays[f"mu/{first}"] = np.zeros((1, 12, windows[0].num_agents, 2))
+    elif damage == "bad_sigma":
+        arrays[f"sigma/{first}"] = -arrays[f"sigma/{first}"]
+    elif damage == "bad_key":
+        arrays["junk"] = np.zeros(1)
+    write(preds, arrays)
+    with pytest.raises(PredictionFileError, match=message) as e:
+        FilePredictions(preds, {"eth": windows})
+    assert "eth.npz" in str(e.value)
+
+
+def test_cli_exports_and_scores(setup, capsys):
+    root, windows, preds = setup
+    out = preds.parent / "exported"
+    export = ["export-windows", "--scene", "eth", "--out", str(out), "--data-root", str(root)]
+    assert cli_main(export) == 0
+    doc = json.loads((out / "eth.windows.json").read_text())
+    assert [w["id"] for w in doc["windows"]] == [window_id(w) for w in windows]
+    assert np.allclose(doc["windows"][0]["obs"], windows[0].obs.numpy(), atol=1e-6)
+    write(preds, cv_arrays(windows, k=20))
+    args = ["eval", "--predictions", str(preds), "--data-root", str(root), "--no-progress"]
+    assert cli_main(args) == 0
+    assert "predictions from" in capsys.readouterr().out
+    assert cli_main([*args, "--k", "50"]) == 2
+    assert "50 samples per window are needed but the files hold 20" in capsys.readouterr().err
+    assert cli_main([*args, "--scenes", "hotel"]) == 2
+    assert "no predictions for scene 'hotel'" in capsys.readouterr().err

@@ -89,3 +89,15 @@ def test_load_results_with_provenance(root, tmp_path):
     cv = df[df.model == "constant_velocity"]
     assert set(cv.model_distribution) == {"trajbench"}
     assert {"commit", "dirty", "created", "model_version"} <= set(df.columns)
+
+
+@pytest.mark.data
+def test_evaluate_robot_protocol_with_a_model_object():
+    from trajbench.datasets.scenes import resolve_data_root
+
+    root = resolve_data_root(None, must_exist=False)
+    if not (root / "pamela").is_dir():
+        pytest.skip("needs the PAMELA data under TRAJBENCH_DATA")
+    res = trajbench.evaluate(StandStill(), protocol="robot", data_root=root)
+    assert res.protocol == "robot"
+    assert list(res.to_frame(wide=True).scene) == ["S2-S4", "S2", "S3", "S4", "S1"]

@@ -49,3 +49,21 @@ def test_timing_gate_bounds():
     res = timing_gate({"ratio": 2.0, "speedup": 4.0}, bounds)
     assert [r.passed for r in res] == [True, False]
     assert isinstance(res[0], GateResult)
+
+
+def test_case_files_are_checked_and_tolerances_per_case(tmp_path):
+    from trajbench.bench.gates import GateError, MetricCase, save_cases, tolerance_for
+
+    path = tmp_path / "metric_gate.json"
+    path.write_text('{"tolerance": 0.002, "cases": [{"model": "m", "scene": "eth", "tol": 1}]}')
+    with pytest.raises(GateError, match="case 0: unknown key\\(s\\) tol; a case takes"):
+        load_cases(path)
+    case = MetricCase("m", None, "eth", metrics=["ade", "nll"], tolerance={"nll": 0.05})
+    assert tolerance_for(case, "nll", 0.002) == 0.05
+    assert tolerance_for(case, "ade", 0.002) == 0.002
+    assert tolerance_for(MetricCase("m", None, "eth", tolerance=0.1), "ade", 0.002) == 0.1
+    with pytest.raises(GateError, match="no expected value for ade, nll.*--update"):
+        metric_gate([case], 0.002, tmp_path, gate_file=path)
+    save_cases(path, [MetricCase("m", "none", "eth", expected={"ade": 1.0})], 0.002)
+    assert load_cases(path)[0][0].expected == {"ade": 1.0}
+    assert "options" not in path.read_text()  # defaults stay out of the file

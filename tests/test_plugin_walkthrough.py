@@ -84,6 +84,8 @@ def test_walkthrough(root: Path, tmp_path: Path, capsys):
     assert run(*args, "--metrics", "all", *data, "--no-progress", "--output", res / "mlp.json") == 0
     mlp = json.loads((res / "mlp.json").read_text())
     assert mlp["scenes"][0]["metrics"]["nll"] is not None
+    args = ["compare", "example_mlp", "constant_velocity", "--weights-a", run_dir / "best"]
+    assert run(*args, "--scenes", "eth", "--bootstrap", "50", *data, "--no-progress") == 0
 
     # 4. gated: a case without expected values names --update; then it passes
     gates = tmp_path / "gates"

@@ -24,6 +24,7 @@ from trajbench.protocols.evaluate import evaluate_windows
 
 PLUGIN = """
 import torch
+from torch import nn
 from trajbench.models.base import ModelMeta, Prediction, to_absolute
 
 class Lin(nn.Module):

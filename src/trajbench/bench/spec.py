@@ -1,0 +1,289 @@
+"""Benchmark specs: the rows of a report as a TOML file (issue 17, item 2).
+
+A spec lists rows; each names a registered model and either ``weights`` (evaluated as
+they are) or ``[row.train]`` (runs a campaign trains: scenes x seeds, a training config
+on top of the spec's reference config). ``tables`` says which report tables a row
+enters. A row's label defaults to its model's ``ModelMeta.description``; a trained row
+whose training config differs from the reference config says so in its label.
+
+This module only parses and validates a spec and exposes its rows, training runs and
+labels; ``trajbench paper --spec`` and ``trajbench campaign run --spec`` consume it.
+
+```toml
+reference = "paper"            # the reference training config: "paper" (TrainConfig's
+                               # defaults) or a TOML file of TrainConfig keys
+[[row]]
+name = "example_mlp"           # unique; names result files and run folders
+model = "example_mlp"
+label = "Tiny MLP (plugin)"    # optional
+tables = ["table1_compare", "probabilistic"]
+options = {hidden = 32}        # model options (also the runs' model_kwargs)
+seeds = [0, 1, 2, 3, 4]        # sampling seeds of the evaluation (default [0])
+[row.train]
+scenes = ["eth", "hotel"]      # default: all five
+seeds = [0, 1, 2]              # training seeds (default [0])
+config = {epochs = 50}         # TrainConfig keys on top of the reference
+```
+"""
+
+from __future__ import annotations
+
+import difflib
+import sys
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from trajbench.bench.config import ConfigError, TrainConfig
+from trajbench.datasets.scenes import SCENES
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+TABLES = ("table1_compare", "table2_latent", "table3_encoders", "robot", "probabilistic")
+ROW_KEYS = ("name", "model", "label", "weights", "tables", "options", "seeds", "train")
+TRAIN_KEYS = ("scenes", "seeds", "config")
+TOP_KEYS = ("reference", "row")
+# keys a run sets itself: a difference there is no departure from the reference config
+RUN_KEYS = ("model", "model_kwargs", "scene", "seed", "out_dir", "data_root", "num_threads")
+
+
+class SpecError(ValueError):
+    """A spec that cannot be used; the message names the file, the row and the key."""
+
+
+@dataclass(frozen=True)
+class TrainPlan:
+    scenes: tuple[str, ...] = SCENES
+    seeds: tuple[int, ...] = (0,)
+    config: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class SpecRow:
+    name: str
+    model: str
+    tables: tuple[str, ...]
+    label: str | None = None
+    weights: str | None = None
+    options: Mapping[str, Any] = field(default_factory=dict)
+    seeds: tuple[int, ...] = (0,)
+    train: TrainPlan | None = None
+
+    def run_dir(self, reports: Path, scene: str, seed: int) -> Path:
+        return Path(reports) / "runs" / self.name / scene / f"seed{seed}"
+
+    def weights_spec(self, reports: Path) -> str | None:
+        """``--weights`` for evaluation: the given weights, or the row's trained runs
+        (``{scene}`` pattern; the seed is chosen by the caller)."""
+        if self.train is None:
+            return self.weights
+        return str(Path(reports) / "runs" / self.name / "{scene}" / "seed{seed}" / "best")
+
+
+@dataclass(frozen=True)
+class BenchmarkSpec:
+    path: Path | None
+    reference: TrainConfig
+    rows: tuple[SpecRow, ...]
+
+    def rows_for(self, table: str) -> list[SpecRow]:
+        _check_table(table, f"{self.path or 'spec'}")
+        return [r for r in self.rows if table in r.tables]
+
+    def row(self, name: str) -> SpecRow:
+        for r in self.rows:
+            if r.name == name:
+                return r
+        raise SpecError(f"{self.path or 'spec'}: no row named {name!r}")
+
+    def train_config(self, row: SpecRow, scene: str, seed: int, reports: Path) -> TrainConfig:
+        """The training config of one run: reference < row's config < the run's own keys."""
+        if row.train is None:
+            raise SpecError(f"{self.path or 'spec'}: row {row.name!r} has no [row.train]")
+        own = {
+            "model": row.model,
+            "model_kwargs": dict(row.options),
+            "scene": scene,
+            "seed": seed,
+            "out_dir": str(row.run_dir(reports, scene, seed)),
+        }
+        where = f"{self.path or 'spec'}, row {row.name!r} train.config"
+        config = self.reference.with_overrides(dict(row.train.config), source=where)
+        return config.with_overrides(own, source=where)
+
+    def training_runs(self, reports: Path) -> list[tuple[SpecRow, TrainConfig]]:
+        """Every run the spec's trained rows need, seed by seed (most needed first)."""
+        out = []
+        trained = [r for r in self.rows if r.train is not None]
+        seeds = sorted({s for r in trained for s in r.train.seeds})  # type: ignore[union-attr]
+        for seed in seeds:
+            for r in trained:
+                if seed in r.train.seeds:  # type: ignore[union-attr]
+                    out += [(r, self.train_config(r, sc, seed, reports)) for sc in r.train.scenes]  # type: ignore[union-attr]
+        return out
+
+    def departures(self, row: SpecRow) -> dict[str, tuple[Any, Any]]:
+        """Training keys where ``row`` differs from the reference: key -> (reference, row)."""
+        if row.train is None:
+            return {}
+        ref = self.reference.to_dict()
+        cfg = self.reference.with_overrides(dict(row.train.config), source="spec").to_dict()
+        keys = (set(ref) | set(cfg)) - set(RUN_KEYS)
+        return {k: (ref.get(k), cfg.get(k)) for k in sorted(keys) if ref.get(k) != cfg.get(k)}
+
+    def label(self, row: SpecRow, meta: Any | None = None) -> str:
+        """The row's label, else its model's description (``meta``, or built to ask), else
+        its name; a trained row off the reference config is marked with what differs."""
+        text = row.label
+        if text is None:
+            if meta is None:
+                from trajbench.models.registry import create_model
+
+                meta = create_model(row.model, **dict(row.options)).meta
+            text = getattr(meta, "description", "") or row.name
+        diff = self.departures(row)
+        if diff:
+            text += " [config differs: " + ", ".join(f"{k}={v[1]}" for k, v in diff.items()) + "]"
+        return text
+
+
+def load_spec(path: str | Path, *, check_models: bool = False) -> BenchmarkSpec:
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            doc = tomllib.load(f)
+    except OSError as e:
+        raise SpecError(f"cannot read spec {path}: {e}") from e
+    except tomllib.TOMLDecodeError as e:
+        raise SpecError(f"{path}: not valid TOML: {e}") from e
+    return parse_spec(doc, path=path, check_models=check_models)
+
+
+def parse_spec(
+    doc: Mapping[str, Any], *, path: Path | None = None, check_models: bool = False
+) -> BenchmarkSpec:
+    where = str(path or "spec")
+    _unknown(doc, TOP_KEYS, where)
+    reference = _reference(doc.get("reference", "paper"), path, where)
+    raw_rows = doc.get("row", [])
+    if not isinstance(raw_rows, list) or not raw_rows:
+        raise SpecError(f"{where}: expected at least one [[row]] table")
+    rows, names = [], set()
+    for i, raw in enumerate(raw_rows):
+        row_where = f"{where}, row {i + 1}" + (f" ({raw['name']!r})" if "name" in raw else "")
+        row = _row(raw, row_where)
+        if row.name in names:
+            raise SpecError(f"{row_where}: the name {row.name!r} is used by an earlier row")
+        names.add(row.name)
+        rows.append(row)
+    spec = BenchmarkSpec(path, reference, tuple(rows))
+    for r in rows:
+        if r.train is not None:
+            try:
+                spec.train_config(r, r.train.scenes[0], r.train.seeds[0], Path("reports"))
+            except ConfigError as e:
+                raise SpecError(f"{where}, row {r.name!r}: {e}") from e
+    if check_models:
+        from trajbench.models.registry import create_model
+
+        for r in rows:
+            try:
+                create_model(r.model, **dict(r.options))
+            except (KeyError, ValueError) as e:
+                raise SpecError(f"{where}, row {r.name!r}: {e}") from e
+    return spec
+
+
+def _reference(value: Any, path: Path | None, where: str) -> TrainConfig:
+    if value == "paper":
+        return TrainConfig()
+    if not isinstance(value, str):
+        raise SpecError(f'{where}: reference must be "paper" or a TOML file, got {value!r}')
+    file = Path(value) if path is None else path.parent / value
+    try:
+        return TrainConfig.from_toml(file)
+    except (OSError, ConfigError) as e:
+        raise SpecError(f"{where}: reference config {file}: {e}") from e
+
+
+def _unknown(doc: Mapping[str, Any], allowed: Sequence[str], where: str) -> None:
+    for key in doc:
+        if key not in allowed:
+            close = difflib.get_close_matches(key, allowed, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise SpecError(
+                f"{where}: unknown key {key!r}{hint}; expected some of {', '.join(allowed)}"
+            )
+
+
+def _check_table(table: str, where: str) -> None:
+    if table not in TABLES:
+        close = difflib.get_close_matches(table, TABLES, n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise SpecError(f"{where}: unknown table {table!r}{hint}; expected {', '.join(TABLES)}")
+
+
+def _int_list(value: Any, key: str, where: str) -> tuple[int, ...]:
+    if not (isinstance(value, list) and value and all(isinstance(v, int) for v in value)):
+        raise SpecError(f"{where}: {key} must be a non-empty list of integers, got {value!r}")
+    return tuple(value)
+
+
+def _row(raw: Any, where: str) -> SpecRow:
+    if not isinstance(raw, dict):
+        raise SpecError(f"{where}: a row is a table")
+    _unknown(raw, ROW_KEYS, where)
+    for key in ("name", "model"):
+        if not isinstance(raw.get(key), str) or not raw[key]:
+            raise SpecError(f"{where}: {key} (a string) is required")
+    tables = raw.get("tables")
+    if not isinstance(tables, list) or not tables:
+        raise SpecError(
+            f"{where}: tables must list the tables the row enters ({', '.join(TABLES)})"
+        )
+    for t in tables:
+        _check_table(t, where)
+    if "weights" in raw and "train" in raw:
+        raise SpecError(f"{where}: give weights (evaluate them) or [row.train] (train), not both")
+    options = raw.get("options", {})
+    if not isinstance(options, dict):
+        raise SpecError(f"{where}: options must be a table of model options")
+    label = raw.get("label")
+    if label is not None and not isinstance(label, str):
+        raise SpecError(f"{where}: label must be a string")
+    train = None
+    if "train" in raw:
+        t = raw["train"]
+        if not isinstance(t, dict):
+            raise SpecError(f"{where}: train must be a table")
+        _unknown(t, TRAIN_KEYS, f"{where} train")
+        scenes = tuple(t.get("scenes", SCENES))
+        for s in scenes:
+            if s not in SCENES:
+                raise SpecError(
+                    f"{where}: train.scenes: unknown scene {s!r}; expected {', '.join(SCENES)}"
+                )
+        config = t.get("config", {})
+        if not isinstance(config, dict):
+            raise SpecError(f"{where}: train.config must be a table of TrainConfig keys")
+        clash = sorted(set(config) & set(RUN_KEYS))
+        if clash:
+            raise SpecError(
+                f"{where}: train.config sets {', '.join(clash)}, which each run sets itself "
+                "(model, options, scenes and seeds are row keys)"
+            )
+        train = TrainPlan(scenes, _int_list(t.get("seeds", [0]), "train.seeds", where), config)
+    return SpecRow(
+        name=raw["name"],
+        model=raw["model"],
+        tables=tuple(tables),
+        label=label,
+        weights=raw.get("weights"),
+        options=dict(options),
+        seeds=_int_list(raw.get("seeds", [0]), "seeds", where),
+        train=train,
+    )

@@ -12,12 +12,17 @@ import subprocess
 import sys
 import textwrap
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 from synthetic_root import synthetic_root
 
 import trajbench
 from trajbench.bench.cli import main as cli_main
+from trajbench.bench.spec import load_spec
+from trajbench.protocols.results import EvalResult
+from trajbench.reports.render import to_markdown
+from trajbench.reports.tables import comparison_table
 
 pytestmark = pytest.mark.skipif(
     importlib.util.find_spec("trajbench_example_plugin") is None,
@@ -45,6 +50,29 @@ EXTERNAL_PROGRAM = textwrap.dedent(
     np.savez(sys.argv[2], **arrays)
     """
 )
+
+
+SPEC = """
+[[row]]
+name = "example_drift"
+model = "example_drift"
+tables = ["table1_compare"]
+
+[[row]]
+name = "example_mlp"
+model = "example_mlp"
+label = "Tiny MLP (plugin)"
+options = {{hidden = 32}}
+tables = ["table1_compare", "probabilistic"]
+[row.train]
+scenes = ["eth"]
+config = {{epochs = 2, batch_size = 4}}
+
+[[row]]
+name = "external"
+predictions = "{preds}"
+tables = ["table1_compare"]
+"""
 
 
 @pytest.fixture
@@ -128,7 +156,22 @@ def test_walkthrough(root: Path, tmp_path: Path, capsys):
         assert ext["scenes"][0]["metrics"][m] == pytest.approx(cv.scenes[0].metrics[m], abs=1e-4)
     assert ext["scenes"][0]["metrics"]["nll"] is not None  # the file's Gaussians are scored
 
-    # 6. shown in a table, with provenance
+    # 6. entered in a spec and shown in Table I (the pure writer `trajbench paper` uses)
+    spec_file = tmp_path / "bench.toml"
+    spec_file.write_text(SPEC.format(run_dir=run_dir, preds=preds))
+    spec = load_spec(spec_file, check_models=True)
+    results = {"example_drift": drift, "example_mlp": mlp, "external": ext}
+    rows = {}
+    for row in spec.rows_for("table1_compare"):
+        result = EvalResult.from_dict(results[row.name])
+        # a predictions row is labelled by its folder's meta.json (the result's model name)
+        meta = SimpleNamespace(description=result.model) if row.predictions else None
+        rows[spec.label(row, meta)] = [result]
+    table = to_markdown(comparison_table(rows, reported=None, scenes=("eth",)))
+    assert "Tiny MLP (plugin) [config differs: batch_size=4, epochs=2]" in table
+    assert "external_cv" in table and "constant velocity + random-walk noise" in table
+
+    # 7. as a pandas table, with provenance
     df = trajbench.load_results(res)
     table = df[df.metric.isin(["ade", "fde"])].pivot_table(
         index="model", columns=["scene", "metric"], values="value"

@@ -48,6 +48,7 @@ def test_labels_default_to_meta_and_mark_departures():
         ({"row": [row(train={"scenes": ["eht"]})]}, "unknown scene 'eht'"),
         ({"rows": []}, "unknown key 'rows' \\(did you mean 'row'\\?\\)"),
         ({"row": [row(model="nope")]}, "unknown model 'nope'"),
+        ({"row": [row(predictions="p/")]}, "a predictions row scores files; model do not apply"),
     ],
 )
 def test_bad_specs_are_named(doc, message):

@@ -2,7 +2,8 @@
 
 A spec lists rows; each names a registered model and either ``weights`` (evaluated as
 they are) or ``[row.train]`` (runs a campaign trains: scenes x seeds, a training config
-on top of the spec's reference config). ``tables`` says which report tables a row
+on top of the spec's reference config), or instead of a model ``predictions``: a folder
+of prediction files (``trajbench eval --predictions``). ``tables`` says which report tables a row
 enters. A row's label defaults to its model's ``ModelMeta.description``; a trained row
 whose training config differs from the reference config says so in its label.
 
@@ -44,7 +45,9 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 TABLES = ("table1_compare", "table2_latent", "table3_encoders", "robot", "probabilistic")
-ROW_KEYS = ("name", "model", "label", "weights", "tables", "options", "seeds", "train")
+ROW_KEYS = (
+    "name", "model", "label", "weights", "predictions", "tables", "options", "seeds", "train"
+)  # fmt: skip
 TRAIN_KEYS = ("scenes", "seeds", "config")
 TOP_KEYS = ("reference", "row")
 # keys a run sets itself: a difference there is no departure from the reference config
@@ -72,6 +75,7 @@ class SpecRow:
     options: Mapping[str, Any] = field(default_factory=dict)
     seeds: tuple[int, ...] = (0,)
     train: TrainPlan | None = None
+    predictions: str | None = None  # a folder of prediction files (eval --predictions)
 
     def run_dir(self, reports: Path, scene: str, seed: int) -> Path:
         return Path(reports) / "runs" / self.name / scene / f"seed{seed}"
@@ -139,6 +143,8 @@ class BenchmarkSpec:
         """The row's label, else its model's description (``meta``, or built to ask), else
         its name; a trained row off the reference config is marked with what differs."""
         text = row.label
+        if text is None and row.predictions is not None and meta is None:
+            text = row.name  # the folder's meta.json is read when its files are scored
         if text is None:
             if meta is None:
                 from trajbench.models.registry import create_model
@@ -190,7 +196,7 @@ def parse_spec(
     if check_models:
         from trajbench.models.registry import create_model
 
-        for r in rows:
+        for r in (r for r in rows if r.predictions is None):
             try:
                 create_model(r.model, **dict(r.options))
             except (KeyError, ValueError) as e:
@@ -237,6 +243,15 @@ def _row(raw: Any, where: str) -> SpecRow:
     if not isinstance(raw, dict):
         raise SpecError(f"{where}: a row is a table")
     _unknown(raw, ROW_KEYS, where)
+    if "predictions" in raw:
+        if not isinstance(raw["predictions"], str):
+            raise SpecError(f"{where}: predictions must be a folder (a string)")
+        given = sorted({"model", "weights", "train", "options"} & set(raw))
+        if given:
+            raise SpecError(
+                f"{where}: a predictions row scores files; {', '.join(given)} do not apply"
+            )
+        raw = {**raw, "model": "predictions"}
     for key in ("name", "model"):
         if not isinstance(raw.get(key), str) or not raw[key]:
             raise SpecError(f"{where}: {key} (a string) is required")
@@ -286,4 +301,5 @@ def _row(raw: Any, where: str) -> SpecRow:
         options=dict(options),
         seeds=_int_list(raw.get("seeds", [0]), "seeds", where),
         train=train,
+        predictions=raw.get("predictions"),
     )

@@ -12,6 +12,7 @@ import torch
 from trajbench.datasets.batch import collate
 from trajbench.datasets.graph import build_laplacian
 from trajbench.datasets.window import Window
+from trajbench.datasets.windows import windows_from_array
 
 
 def anorm(p1, p2) -> float:
@@ -124,3 +125,36 @@ def test_position_kernel_option():
         build_laplacian(torch.zeros(1, 2, 2), None, kernel="position")
     with pytest.raises(ValueError, match="unknown kernel"):
         build_laplacian(torch.zeros(1, 2, 2), kernel="velocity")
+
+
+def _side_by_side_rows() -> np.ndarray:
+    """Two agents whose decimal steps are equal (0.1 m in x) at positions whose float32
+    roundings differ: float64 displacements cast to float32 are equal, float32 ones not."""
+    rows = []
+    for f in range(20):
+        rows += [[10.0 * f, 1.0, round(1.1 + 0.1 * f, 4), 0.5], [10.0 * f, 2.0, 7.3 + 0.1 * f, 0.5]]
+    return np.array(rows)
+
+
+def test_agents_moving_together_get_upstreams_graph():
+    w = windows_from_array(_side_by_side_rows(), source="toy")[0]
+    pos64 = np.round(_side_by_side_rows()[:, 2:], 4).reshape(20, 2, 2)
+    rel32 = np.zeros_like(pos64)
+    rel32[1:] = pos64[1:] - pos64[:-1]
+    rel32 = rel32.astype(np.float32)  # upstream: float64 subtraction, then one cast
+    from_f32 = w.positions[1:] - w.positions[:-1]
+    assert not torch.equal(from_f32[:, 0], from_f32[:, 1])  # the old pipeline's edge
+    assert np.array_equal(rel32[:, 0], rel32[:, 1])  # upstream: no edge
+    batch = collate([w])
+    assert np.array_equal(batch.rel[0].numpy(), rel32) and torch.equal(w.rel, batch.rel[0])
+    for t in range(20):
+        np.testing.assert_array_equal(batch.laplacian[0, t].numpy(), upstream_laplacian(rel32[t]))
+    assert torch.all(batch.laplacian[0, :, 0, 1] == 0)
+
+
+def test_window_displacements_default_and_checks():
+    pos = torch.tensor(np.random.default_rng(3).normal(size=(20, 3, 2)), dtype=torch.float32)
+    w = Window(pos, (0, 1, 2))
+    assert torch.equal(w.rel[1:], pos[1:] - pos[:-1]) and torch.all(w.rel[0] == 0)
+    with pytest.raises(ValueError, match="displacements must be float32"):
+        Window(pos, (0, 1, 2), displacements=torch.zeros(20, 2, 2))

@@ -44,3 +44,13 @@ def test_the_report_names_the_changed_code_files() -> None:
     text = _commit_text({"commit": "abc", "dirty": True, "dirty_files": ["src/a.py", "b.toml"]})
     assert text == "`abc` (working tree had uncommitted changes: `src/a.py`, `b.toml`)"
     assert _commit_text({"commit": "abc", "dirty": False, "dirty_files": []}) == "`abc`"
+
+
+def test_every_record_names_the_data_pipeline() -> None:
+    from trajbench.bench.provenance import provenance
+    from trajbench.datasets import PIPELINE_VERSION
+    from trajbench.reports.provenance import data_pipeline
+
+    prov = provenance(config={}, data_sha256={}, seeds=[0])
+    assert prov["data_pipeline"] == PIPELINE_VERSION == 2 and data_pipeline(prov) == 2
+    assert data_pipeline({"commit": "abc"}) == 1  # made before the version existed

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -146,3 +147,11 @@ def test_stride_and_crop_and_counts_add() -> None:
     assert [w.start_frame for w in windows] == [0.0, 2.0, 4.0]
     assert (counts + counts).windows == 6 == WindowCounts.total([counts, counts]).windows
     assert counts.as_dict()["scored_agents"] == 6
+
+
+def test_grid_windows_take_displacements_in_float64() -> None:
+    grid = stack([seg(1, 0, 20), seg(2, 0, 20)], times=np.arange(20))
+    grid.positions[:, 1] += 123.456789  # far from the origin: float32 positions lose digits
+    (w,), _ = grid_windows(grid, source="x")
+    step = np.diff(grid.positions, axis=0).astype(np.float32)
+    assert np.array_equal(w.rel[1:].numpy(), step) and torch.all(w.rel[0] == 0)

@@ -12,6 +12,7 @@ from typing import Any
 import torch
 
 import trajbench
+from trajbench.datasets import PIPELINE_VERSION
 
 # Outputs, not code: a campaign rewrites tracked files here all the time, and counting
 # them would mark every result made while training as dirty.
@@ -70,6 +71,7 @@ def provenance(
     return {
         **git_commit(),
         "trajbench_version": trajbench.__version__,
+        "data_pipeline": PIPELINE_VERSION,  # missing in older records: version 1
         "torch_version": torch.__version__,
         "machine": machine(),
         "seeds": seeds,

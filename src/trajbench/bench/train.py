@@ -482,7 +482,7 @@ class Trainer:
         prev = previous_meta.get("provenance") or {}
         if not prev:
             return
-        keys = ("commit", "dirty", "torch_version", "machine", "created")
+        keys = ("commit", "dirty", "torch_version", "data_pipeline", "machine", "created")
         segment = {k: prev.get(k) for k in keys} | {"until_epoch": self.epoch - 1}
         earlier = [s for s in prev.get("earlier_segments", []) if s["until_epoch"] < self.epoch - 1]
         self.provenance = {**self.provenance, "earlier_segments": [*earlier, segment]}

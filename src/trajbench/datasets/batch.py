@@ -95,16 +95,15 @@ def collate(
             raise ValueError(f"window from {w.source} has a different length than the first")
     b, v = len(windows), max(w.num_agents for w in windows)
     positions = torch.zeros(b, seq_len, v, 2)
+    rel = torch.zeros(b, seq_len, v, 2)
     mask = torch.zeros(b, v, dtype=torch.bool)
     scored = torch.zeros(b, v, dtype=torch.bool)
     for i, w in enumerate(windows):
         n = w.num_agents
         positions[i, :, :n] = w.positions
+        rel[i, :, :n] = w.rel  # upstream's float64-then-float32 values, not re-derived
         mask[i, :n] = True
         scored[i, :n] = w.scored
-    rel = torch.zeros_like(positions)
-    rel[:, 1:] = positions[:, 1:] - positions[:, :-1]
-    rel = rel * mask[:, None, :, None]
     t = seq_len if graph_frames is None else graph_frames
     laplacian = build_laplacian(rel[:, :t], positions[:, :t], mask, kernel)
     return TrajBatch(positions, rel, laplacian, mask, scored, obs_len=obs_len)

@@ -22,8 +22,9 @@ from trajbench.datasets.parse import parse_trajectory
 from trajbench.datasets.windows import DEFAULT_PARAMS, WindowParams, WindowTable, window_table
 
 # Bump whenever parsing or windowing changes what a file produces.
-CODE_VERSION = 1
-_TENSORS = ("positions", "agent_ids", "counts", "start_frames")
+# 2: entries carry the displacements subtracted in float64, as upstream (issue 14).
+CODE_VERSION = 2
+_TENSORS = ("positions", "agent_ids", "counts", "start_frames", "rel")
 
 
 def sha256_bytes(data: bytes) -> str:
@@ -84,11 +85,14 @@ def _load_entry(path: Path, key: dict[str, Any], params: WindowParams) -> Window
 
 def _check_table(t: WindowTable, params: WindowParams) -> None:
     n = t.agent_ids.numel()
-    if t.positions.dtype != torch.float32 or tuple(t.positions.shape) != (params.seq_len, n, 2):
-        raise ValueError(f"positions have shape {tuple(t.positions.shape)}")
+    for name in ("positions", "rel"):
+        x = getattr(t, name)
+        if x.dtype != torch.float32 or tuple(x.shape) != (params.seq_len, n, 2):
+            raise ValueError(f"{name} have shape {tuple(x.shape)}")
     if int(t.counts.sum()) != n or t.counts.numel() != t.start_frames.numel():
         raise ValueError("window counts do not match the agents")
-    if t.obs_len != params.obs_len or not np.isfinite(t.positions.numpy()).all():
+    finite = np.isfinite(t.positions.numpy()).all() and np.isfinite(t.rel.numpy()).all()
+    if t.obs_len != params.obs_len or not finite:
         raise ValueError("inconsistent contents")
 
 

@@ -16,11 +16,16 @@ Kernel = Literal["displacement", "position"]
 
 
 def inverse_distance_adjacency(x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
-    """Adjacency (..., V, V) from node features x (..., V, 2); padded nodes get no edges."""
-    x = x.to(torch.float64)
+    """Adjacency (..., V, V) from node features x (..., V, 2); padded nodes get no edges.
+
+    Upstream's ``anorm`` gets float32 tensors: it subtracts, squares and sums in float32,
+    then ``math.sqrt`` and ``1 / norm`` are float64. The same steps here, in x's dtype and
+    then float64, give upstream's weights and its exact-zero test bit for bit.
+    """
     diff = x.unsqueeze(-2) - x.unsqueeze(-3)
-    sq = diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1]
-    a = torch.where(sq > 0, sq.clamp_min(1e-300).rsqrt(), 0.0)
+    sq = (diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1]).to(torch.float64)
+    norm = sq.sqrt()
+    a = torch.where(norm > 0, 1.0 / norm.clamp_min(1e-300), 0.0)
     a.diagonal(dim1=-2, dim2=-1).fill_(1.0)
     if mask is not None:
         m = mask.to(a.dtype)

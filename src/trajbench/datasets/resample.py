@@ -16,7 +16,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 import torch
 
-from trajbench.datasets.window import DT, SEQ_LEN, Window
+from trajbench.datasets.window import DT, SEQ_LEN, Window, displacements_from
 
 DEFAULT_MAX_GAP = 0.8  # seconds: interpolation may invent at most one missing 0.4 s step
 _EPS = 1e-6  # in grid steps: a timestamp this close to a grid time counts as on it
@@ -180,13 +180,15 @@ def grid_windows(
     windows = []
     for s in np.flatnonzero(kept):
         cols = np.flatnonzero(full[s])
+        xy = grid.positions[s : s + seq_len, cols]
         windows.append(
             Window(
-                torch.from_numpy(grid.positions[s : s + seq_len, cols]).float(),
+                torch.from_numpy(xy).float(),
                 tuple(int(a) for a in grid.agent_ids[cols]),
                 source=source,
                 start_frame=float(grid.times[s]),
                 scored=torch.from_numpy(scored[cols]),
+                displacements=displacements_from(xy),  # float64, then float32, as upstream
             )
         )
     return windows, _counts(grid, scored, full, partial, kept, starts, seq_len)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 
 OBS_LEN = 8
@@ -12,14 +13,35 @@ SEQ_LEN = OBS_LEN + PRED_LEN
 DT = 0.4  # seconds between frames at 2.5 Hz
 
 
+def displacements_from(positions: torch.Tensor | np.ndarray) -> torch.Tensor:
+    """Per-frame displacements (T, V, 2) float32 taken upstream's way; frame 0 is zero.
+
+    Upstream Social-STGCNN subtracts the float64 (rounded) positions and casts the result
+    to float32 once. Subtracting float32 positions instead gives agents whose float64
+    displacements are equal values about 1e-7 apart, and the graph an edge of weight ~1e7
+    where upstream has none (docs/architecture.md, "Displacements and graphs"). Pass the
+    float64 positions; float32 ones give the same as subtracting in float32.
+    """
+    p = torch.as_tensor(positions).to(torch.float64)
+    rel = torch.zeros_like(p)
+    rel[1:] = p[1:] - p[:-1]
+    return rel.to(torch.float32)
+
+
 @dataclass(frozen=True)
 class Window:
     """Absolute positions of the agents of one window, time-major.
 
-    ``positions`` has shape (SEQ_LEN, V, 2) in metres. ``scored`` marks the agents whose
-    future counts in metrics (False for a robot, which the model sees as a graph node).
-    ``source`` names the file and ``start_frame`` the first frame number, for tracing
-    a number back to the raw data.
+    ``positions`` has shape (SEQ_LEN, V, 2) in metres (float32). ``scored`` marks the
+    agents whose future counts in metrics (False for a robot, which the model sees as a
+    graph node). ``source`` names the file and ``start_frame`` the first frame number, for
+    tracing a number back to the raw data.
+
+    ``displacements`` (SEQ_LEN, V, 2) float32 are the per-frame displacements as upstream
+    computes them, from the float64 positions before their cast to float32 (see
+    :func:`displacements_from`); the data loaders always pass them. Left out, ``rel``
+    derives them from ``positions``. A ``dataclasses.replace`` that changes ``positions``
+    must pass new ``displacements`` (or ``None``), or ``rel`` keeps the old ones.
     """
 
     positions: torch.Tensor
@@ -28,10 +50,17 @@ class Window:
     start_frame: float = 0.0
     scored: torch.Tensor | None = field(default=None)
     obs_len: int = OBS_LEN
+    displacements: torch.Tensor | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         if self.positions.ndim != 3 or self.positions.shape[-1] != 2:
             raise ValueError(f"positions must be (T, V, 2), got {tuple(self.positions.shape)}")
+        d = self.displacements
+        if d is not None and (d.shape != self.positions.shape or d.dtype != torch.float32):
+            raise ValueError(
+                f"displacements must be float32 {tuple(self.positions.shape)} like positions, "
+                f"got {d.dtype} {tuple(d.shape)}"
+            )
         if len(self.agent_ids) != self.positions.shape[1]:
             raise ValueError("agent_ids must name every agent of positions")
         if self.scored is None:
@@ -53,7 +82,7 @@ class Window:
 
     @property
     def rel(self) -> torch.Tensor:
-        """Per-frame displacement; the first frame is zero, as upstream."""
-        rel = torch.zeros_like(self.positions)
-        rel[1:] = self.positions[1:] - self.positions[:-1]
-        return rel
+        """Per-frame displacement (float32); the first frame is zero, as upstream."""
+        if self.displacements is not None:
+            return self.displacements
+        return displacements_from(self.positions)

@@ -2,8 +2,9 @@
 
 Upstream slides over the *unique frames* of a file (stride 1, spanning gaps in frame
 numbers), keeps an agent only if it is present in all 20 frames, keeps a window only if
-more than ``min_ped=1`` agents remain, rounds coordinates to 4 decimals and orders agents
-by ascending id. Here every (agent, start) pair comes from run lengths of consecutive
+more than ``min_ped=1`` agents remain, rounds coordinates to 4 decimals, subtracts them
+in float64 for the displacements before casting both to float32, and orders agents by
+ascending id. Here every (agent, start) pair comes from run lengths of consecutive
 frames per agent, so the whole file is a handful of numpy operations.
 """
 
@@ -14,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from trajbench.datasets.window import OBS_LEN, PRED_LEN, Window
+from trajbench.datasets.window import OBS_LEN, PRED_LEN, Window, displacements_from
 
 
 @dataclass(frozen=True)
@@ -45,13 +46,16 @@ class WindowTable:
     """All windows of one file in flat arrays: what the cache stores.
 
     positions (T, N, 2) float32 for the N (window, agent) pairs, window-major then by id;
-    agent_ids (N,) int64; counts (W,) agents per window; start_frames (W,) float64.
+    agent_ids (N,) int64; counts (W,) agents per window; start_frames (W,) float64;
+    rel (T, N, 2) float32 per-frame displacements, subtracted in float64 before the cast
+    as upstream does (``window.displacements_from``).
     """
 
     positions: torch.Tensor
     agent_ids: torch.Tensor
     counts: torch.Tensor
     start_frames: torch.Tensor
+    rel: torch.Tensor
     obs_len: int
 
     def __len__(self) -> int:
@@ -63,12 +67,15 @@ class WindowTable:
         ids = self.agent_ids.tolist()
         starts = self.start_frames.tolist()
         positions = self.positions.numpy()  # numpy slicing is far cheaper per window
+        rel = self.rel.numpy()
         scored = torch.ones(len(ids), dtype=torch.bool).split(counts)
         out, offset = [], 0
         for flags, n, start in zip(scored, counts, starts, strict=True):
-            chunk = torch.from_numpy(np.ascontiguousarray(positions[:, offset : offset + n]))
-            agents = tuple(ids[offset : offset + n])
-            out.append(Window(chunk, agents, source, start, flags, self.obs_len))
+            cols = slice(offset, offset + n)
+            chunk = torch.from_numpy(np.ascontiguousarray(positions[:, cols]))
+            disp = torch.from_numpy(np.ascontiguousarray(rel[:, cols]))
+            agents = tuple(ids[cols])
+            out.append(Window(chunk, agents, source, start, flags, self.obs_len, disp))
             offset += n
         return out
 
@@ -122,12 +129,13 @@ def window_table(data: np.ndarray, params: WindowParams = DEFAULT_PARAMS) -> Win
     keep = counts >= params.min_agents
     rows = rows[np.repeat(keep, counts)]
     xy = np.round(data[order, 2:4], 4)  # upstream: np.around(float64, 4), then float32
-    positions = xy[rows[None, :] + np.arange(seq_len)[:, None]].astype(np.float32)
+    positions = xy[rows[None, :] + np.arange(seq_len)[:, None]]
     return WindowTable(
-        positions=torch.from_numpy(positions),
+        positions=torch.from_numpy(positions.astype(np.float32)),
         agent_ids=torch.from_numpy(ai[rows].astype(np.int64)),
         counts=torch.from_numpy(counts[keep].astype(np.int64)),
         start_frames=torch.from_numpy(frames[starts[keep]]),
+        rel=displacements_from(positions),  # from the float64 positions, as upstream
         obs_len=params.obs_len,
     )
 
@@ -138,6 +146,7 @@ def _empty_table(params: WindowParams) -> WindowTable:
         agent_ids=torch.zeros(0, dtype=torch.int64),
         counts=torch.zeros(0, dtype=torch.int64),
         start_frames=torch.zeros(0, dtype=torch.float64),
+        rel=torch.zeros(params.seq_len, 0, 2),
         obs_len=params.obs_len,
     )
 

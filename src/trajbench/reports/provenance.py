@@ -2,8 +2,9 @@
 
 Reads the dict that ``trajbench.bench.provenance.provenance()`` stores in every
 ``EvalResult`` (commit, dirty, dirty_files, trajbench_version, torch_version, machine,
-seeds, config, data_sha256, created) and tolerates missing keys, so old results still
-render. Pure: the report's own timestamp is passed in, never read from the clock.
+seeds, config, data_sha256, data_pipeline, created) and tolerates missing keys, so old
+results still render (a result without ``data_pipeline`` predates it: version 1). Pure:
+the report's own timestamp is passed in, never read from the clock.
 """
 
 from __future__ import annotations
@@ -39,6 +40,11 @@ def data_digest(data_sha256: Mapping[str, str] | str | None) -> str:
         return data_sha256
     lines = "".join(f"{sha}  {path}\n" for path, sha in sorted(data_sha256.items()))
     return hashlib.sha256(lines.encode()).hexdigest()
+
+
+def data_pipeline(prov: Mapping[str, Any]) -> int:
+    """``trajbench.datasets.PIPELINE_VERSION`` the record was made with; 1 if it predates it."""
+    return int(prov.get("data_pipeline", 1))
 
 
 def short_commit(prov: Mapping[str, Any]) -> str:
@@ -93,6 +99,7 @@ def provenance_markdown(
         ("Commit", _commit_text(prov)),
         ("trajbench", str(prov.get("trajbench_version", "unknown"))),
         ("torch", str(prov.get("torch_version", "unknown"))),
+        ("Data pipeline", f"v{data_pipeline(prov)}"),
         ("Machine", machine_text(prov.get("machine"))),
         ("Seeds", _seeds_text(prov.get("seeds"))),
         ("Data", f"{n_files} files, sha256 of the sorted list `{data_digest(data)}`"),
@@ -132,7 +139,8 @@ def results_provenance_markdown(
     generated_at: str | None = None,
 ) -> str:
     """One row per result (sorted), then each distinct config once, keyed by digest."""
-    header = ["Model", "Weights", "Protocol", "K", "Seeds", "Commit", "torch", "Data", "Config"]
+    header = ["Model", "Weights", "Protocol", "K", "Seeds", "Commit", "torch", "Pipeline", "Data"]
+    header.append("Config")
     if include_timestamps:
         header.append("Created")
     rows = []
@@ -149,6 +157,7 @@ def results_provenance_markdown(
             _seeds_text(r.seeds),
             f"`{short_commit(p)}`",
             str(p.get("torch_version", "unknown")),
+            f"v{data_pipeline(p)}",
             f"`{data_digest(p.get('data_sha256'))[:12]}`",
             f"`{digest(cfg)}`",
         ]

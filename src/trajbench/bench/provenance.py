@@ -12,6 +12,7 @@ from typing import Any
 import torch
 
 import trajbench
+from trajbench.datasets import PIPELINE_VERSION
 
 # Outputs, not code: a campaign rewrites tracked files here all the time, and counting
 # them would mark every result made while training as dirty.
@@ -71,6 +72,7 @@ def provenance(
         **git_commit(),
         "trajbench_version": trajbench.__version__,
         "model_source": _model_source(config.get("model")),
+        "data_pipeline": PIPELINE_VERSION,  # missing in older records: version 1
         "torch_version": torch.__version__,
         "machine": machine(),
         "seeds": seeds,

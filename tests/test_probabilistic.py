@@ -37,7 +37,9 @@ PROBABILISTIC = {
     "amv",
     "apd",
     "fpd",
-    "collision",
+    "collision_all_pairs",
+    "col_i",
+    "col_ii",
     "miss_rate",
 }
 
@@ -406,7 +408,7 @@ def test_collision_needs_interpolation_between_frames():
     window = still_window(path + 10.0)  # truth elsewhere; only predictions matter here
     samples = (path + 0).expand(4, 1, 12, 2, 2).clone()
     samples[2:, 0, :, 1, 1] += 1.0  # half the samples: agent 1 passes 1 m to the side
-    metric = get_metric("collision")
+    metric = get_metric("collision_all_pairs")
     assert float(metric.compute(context(samples, [window])).rows[0, 0]) == 0.5
     assert float(metric.compute(context(samples, [window], collision_parts=0)).rows[0, 0]) == 0.5
     frames_only = metric.compute(context(samples, [window], collision_parts=1))
@@ -416,14 +418,13 @@ def test_collision_needs_interpolation_between_frames():
 def test_collision_counts_real_pairs_and_robot_truth():
     path = _crossing(0.4)
     lone = still_window(path[:, :1])
-    assert (
-        get_metric("collision").compute(context(path[None, None, :, :1], [lone])).rows.numel() == 0
-    )
+    metric = get_metric("collision_all_pairs")
+    assert metric.compute(context(path[None, None, :, :1], [lone])).rows.numel() == 0
     # agent 1 is a robot: its prediction is far away, but its true path crosses agent 0's
     robot = still_window(path, scored=torch.tensor([True, False]))
     samples = path[None, None].clone()
     samples[..., 1, :] += 50.0
-    rows = get_metric("collision").compute(context(samples, [robot])).rows
+    rows = get_metric("collision_all_pairs").compute(context(samples, [robot])).rows
     assert rows.tolist() == [[1.0, 1.0]]
 
 

@@ -86,7 +86,8 @@ PROB = {
     "ece": 0.04321,
     "apd": 0.5432,
     "fpd": 0.9876,
-    "collision": 0.0123,
+    "collision_all_pairs": 0.0123,
+    "col_i": 0.0045,
     "miss_rate": 0.0456,
 }
 

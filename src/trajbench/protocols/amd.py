@@ -409,9 +409,11 @@ register_metric(
     Metric(
         name="amv",
         description=(
-            "AMV (Social-Implicit): largest eigenvalue of the GMM mixture covariance (law of "
-            "total covariance) averaged over the window's (agent, step); the spread of the "
-            "prediction, lower is tighter; read together with amd"
+            "AMV (Social-Implicit): the largest eigenvalue of the averaged covariance: each "
+            "(agent, step)'s GMM mixture covariance (law of total covariance; at an EM fixed "
+            "point this is the sample covariance of the K samples plus reg_covar, whatever "
+            "the fit) averaged over the window's scored (agent, step), then its top "
+            "eigenvalue; a spread, lower is tighter; read together with amd"
         ),
         higher_is_better=False,
         compute=lambda ctx: _amd_stats(ctx, 1),

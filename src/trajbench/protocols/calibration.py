@@ -10,12 +10,22 @@ the coverage at every level, and the reliability diagram at any resolution.
   cumsum(Sigma)), see ``nll``) the HDR is the Mahalanobis ellipse and u = 1 - exp(-d^2/2),
   d the truth's Mahalanobis distance (the chi-square(2) CDF). Exact.
 - Mixture (CVAE): the HDR of the mixture, by Monte Carlo: ``hdr_samples`` (default 200)
-  draws from the position mixture, u = fraction of draws denser than the truth.
+  draws from the position mixture, R = the number of draws denser than the truth.
 - Sample-only models: a Gaussian KDE (as in ``kde``) of ``coverage_kde_samples``
   (default 100) fresh model samples defines the density; u = fraction of
   ``coverage_eval_samples`` (default 100) further, independent model samples that are
   denser than the truth under that KDE. Held-out samples avoid the self-density bias of
   scoring the KDE's own centres, and measure mass under the model itself.
+
+Both Monte-Carlo paths use a *randomised rank*, u = (R + U) / (n + 1), U ~ U[0, 1) per
+point. When the truth is a draw of the model, R is uniform on 0..n; R / n would then put
+coverage(p) at (floor(n p) + 1) / (n + 1) instead of p, a floor of about 0.0023 (n = 200)
+or 0.0045 (n = 100) on the ECE of a perfectly calibrated model. (R + U) / (n + 1) is
+exactly uniform on [0, 1) in that case, so the floor is gone (tests: n = 4, ECE 0.065 ->
+0.001). (The mixture's draws are stratified, h mod M, which makes R a little less
+variable than for i.i.d. draws; the level is then nearly, not exactly, uniform.) U comes
+from a generator derived from the evaluation seed, the windows and ``SALT_RANK``, so it
+never moves the K samples and is reproducible.
 
 ECE = mean over p in {0.1, ..., 0.9, 0.95} of |coverage(p) - p|.
 """
@@ -46,6 +56,14 @@ from trajbench.protocols.metric_registry import (
 LEVELS: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95)
 _ELEMENTS_PER_PASS = 1 << 20
 DEFAULT_HDR_SAMPLES = 200
+# salt of the randomised-rank U draws; draws.py's SALT_* are 1-3, kept apart from them
+SALT_RANK = 101
+
+
+def randomised_level(denser: torch.Tensor, n: int, u: torch.Tensor) -> torch.Tensor:
+    """(R + U) / (n + 1) from R = ``denser`` (count of the n draws denser than the truth)
+    and U ~ U[0, 1) of the same shape: exactly uniform when the truth is a model draw."""
+    return (denser.double() + u.double()) / (n + 1)
 
 
 def coverage(rows: torch.Tensor, p: float) -> float:
@@ -66,12 +84,19 @@ def expected_calibration_error(rows: torch.Tensor) -> float:
 
 
 def mixture_hdr_level(
-    mean: torch.Tensor, cov: torch.Tensor, truth: torch.Tensor, draws: int, gen: torch.Generator
+    mean: torch.Tensor,
+    cov: torch.Tensor,
+    truth: torch.Tensor,
+    draws: int,
+    gen: torch.Generator,
+    rank_gen: torch.Generator | None = None,
 ) -> torch.Tensor:
     """u (G,) of truth (2, G) under equal-weight mixtures: means (M, 2, G), covariances
     (M, 4, G) as (xx, xy, yx, yy). Monte Carlo: ``draws`` points from the mixture, draw h
-    from component h mod M (stratified, as ``sample_displacements``); u = fraction of
-    draws denser than the truth. Computed relative to the truth, in float32.
+    from component h mod M (stratified, as ``sample_displacements``); R = the number of
+    draws denser than the truth, u = (R + U) / (draws + 1) with U from ``rank_gen``
+    (without one: R / draws, the old, floored level). Computed relative to the truth, in
+    float32.
     """
     m, _, g = mean.shape
     comp = torch.arange(draws, device=mean.device) % m
@@ -97,8 +122,11 @@ def mixture_hdr_level(
         q = torch.addcmul(torch.addcmul(a * p0 * p0, b * p0, p1), c * p1, p1)
         logp = q.mul_(-0.5).sub_(0.5 * torch.log(det).float()[:, None])
         dens = _logsumexp0(logp)  # (1 + H, g); constants common to all points dropped
-        out[e] = (dens[1:] > dens[:1]).double().mean(0)
-    return out
+        out[e] = (dens[1:] > dens[:1]).double().sum(0)
+    if rank_gen is None:
+        return out / draws
+    u = torch.rand(g, generator=rank_gen, dtype=torch.float64, device=rank_gen.device)
+    return randomised_level(out, draws, u.to(out.device))
 
 
 def _logsumexp0(x: torch.Tensor) -> torch.Tensor:
@@ -121,8 +149,9 @@ def _gaussian_levels(ctx: MetricContext) -> tuple[torch.Tensor, torch.Tensor]:
     c = sample_major(cov.flatten(-2), b_idx, v_idx)  # (M, 4, A * T)
     truth = sample_major(batch.fut.double()[None], b_idx, v_idx)[0]  # (2, A * T)
     gen = derived_generator(ctx, slice(None), SALT_HDR, device=mean.device)
+    rank_gen = derived_generator(ctx, slice(None), SALT_RANK)
     n = option(ctx, "hdr_samples", DEFAULT_HDR_SAMPLES)
-    return mixture_hdr_level(mu, c, truth, n, gen).reshape(a, t), b_idx
+    return mixture_hdr_level(mu, c, truth, n, gen, rank_gen).reshape(a, t), b_idx
 
 
 def _sample_levels(ctx: MetricContext) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
@@ -139,8 +168,10 @@ def _sample_levels(ctx: MetricContext) -> tuple[list[torch.Tensor], list[torch.T
         truth = sample_major(sub.fut[None].to(pts.dtype), b_idx, v_idx)  # (1, 2, A * T)
         query = torch.cat([truth, pts[n_kde:]], 0)
         logp, _ = kde_logpdf(pts[:n_kde], query, min_var=min_var)  # (1 + n_eval, A * T)
-        u = (logp[1:] > logp[:1]).double().mean(0)
-        levels.append(u.reshape(a, t).cpu())
+        denser = (logp[1:] > logp[:1]).double().sum(0).cpu()
+        gen = derived_generator(ctx, sl, SALT_RANK)
+        u = randomised_level(denser, n - n_kde, torch.rand(denser.shape, generator=gen))
+        levels.append(u.reshape(a, t))
         wins.append(ctx.window_index[sl][b_idx.cpu()])
     return levels, wins
 
@@ -161,8 +192,9 @@ register_metric(
             "expected calibration error: mean over p in 0.1..0.9, 0.95 of |coverage(p) - p|, "
             "coverage(p) the fraction of true positions inside the model's p-probability "
             "region of the position (Mahalanobis ellipse of the Gaussian; mixture HDR by "
-            "Monte Carlo; KDE HDR for sample-only models); per-level coverage from the rows "
-            "via calibration_curve"
+            "Monte Carlo; KDE HDR for sample-only models; both Monte-Carlo paths with a "
+            "randomised rank (R + U)/(n + 1), so a calibrated model has no floor); per-level "
+            "coverage from the rows via calibration_curve"
         ),
         higher_is_better=False,
         compute=compute_hdr_levels,

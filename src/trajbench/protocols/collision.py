@@ -1,13 +1,26 @@
-"""Collision rate, TrajNet++ Col-I (Kothari et al., T-ITS 2021), for multi-agent windows.
+"""Collision rates after TrajNet++ (Kothari et al., T-ITS 2021).
 
-TrajNet++ checks whether the primary pedestrian's predicted path comes within twice the
-person radius (2 x 0.1 m) of a neighbour's predicted path, on the predicted frames and at
+TrajNet++'s test (``trajnetplusplustools.metrics.collision``) checks whether two paths
+come within twice the person radius (2 x 0.1 m), on the predicted frames and at
 ``inter_parts = 2`` linearly interpolated parts per frame-to-frame segment (the segment's
-midpoint as well as its ends). ETH/UCY windows have no primary pedestrian, so here a
-window collides in a sample when *any* pair of its agents does; the metric is the
-fraction of (window, sample) pairs that collide, i.e. per window the fraction of its K
-samples with a collision, averaged over windows. Option ``collision_parts`` sets the
-interpolation (0: the exact minimum distance of linear motion within each segment).
+midpoint as well as its ends). Option ``collision_parts`` sets the interpolation (0: the
+exact minimum distance of linear motion within each segment). Three metrics use it:
+
+- ``collision_all_pairs`` (called ``collision`` before; the old name is an alias and
+  stored results are renamed on load): a window collides in a sample when *any* pair of
+  its agents does; the fraction of (window, sample) pairs that collide, i.e. per window
+  the fraction of its K samples with a collision, averaged over windows. Not TrajNet++'s
+  number: it scores every pair and every sample, so it grows with crowd size and K.
+- ``col_i``: TrajNet++ Col-I literally (its evaluator's "collision in predictions"):
+  the *primary* agent's prediction 0 against every neighbour's prediction 0, 1 if any
+  neighbour is hit, averaged over scenes that have a neighbour. TrajNet++ builds one
+  scene per primary pedestrian; here every scored agent of a window is the primary once,
+  so a row is a (window, scored agent with a real neighbour).
+- ``col_ii``: TrajNet++ Col-II (its "collisions in GT"): the primary's prediction 0
+  against the neighbours' *true* futures, same rows.
+
+(TrajNet++'s ``fast_evaluator.py`` prints these two under swapped labels; the names here
+follow the paper and ``trajnet_evaluator.py``.)
 
 Only real agents (mask) count, and only pairs with at least one scored agent. A robot
 node (seen, never scored) is an obstacle at its *ground-truth* future: its prediction is
@@ -112,14 +125,80 @@ def compute_collision(ctx: MetricContext) -> MetricStats:
     return MetricStats(rows.cpu(), ctx.window_index[has.cpu()])
 
 
+def compute_primary_collisions(ctx: MetricContext) -> MetricStats:
+    """Per (window, scored agent with a real neighbour): [Col-I hit, Col-II hit] of its
+    prediction 0 against the neighbours' prediction 0 (robots: their true path) and
+    against the neighbours' true futures."""
+
+    def make() -> MetricStats:
+        batch = ctx.batch
+        parts = option(ctx, "collision_parts", INTER_PARTS)
+        thresh = (2 * option(ctx, "person_radius", PERSON_RADIUS)) ** 2
+        v, nb = batch.max_agents, batch.batch_size
+        real, primary = batch.mask, batch.mask & batch.scored
+        pred0 = ctx.prediction.samples[:1]
+        fut = batch.fut.unsqueeze(0).to(pred0.dtype)
+        robot = (real & ~batch.scored)[None, :, None, :, None]
+        pred0 = torch.where(robot, fut, pred0)
+        paths = torch.cat([pred0, fut], 3).contiguous()  # agents 0..V-1 predicted, V.. true
+        i, j = torch.meshgrid(torch.arange(v), torch.arange(v), indexing="ij")
+        off = i != j
+        i, j = i[off].to(real.device), j[off].to(real.device)
+        b, p = (primary[:, i] & real[:, j]).nonzero(as_tuple=True)
+        i, j = i[p], j[p]
+        flat = b * v + i
+        rows = []
+        for target in (j, j + v):  # Col-I: predicted neighbours; Col-II: true neighbours
+            hit = min_pair_distance(paths, b, i, target, parts)[0] <= thresh
+            per = torch.zeros(nb * v, dtype=torch.float64, device=hit.device)
+            rows.append(per.index_add_(0, flat, hit.double()).gt(0).double())
+        has = (
+            torch.zeros(nb * v, device=flat.device)
+            .index_add_(0, flat, torch.ones_like(flat, dtype=torch.float32))
+            .gt(0)
+        )
+        out = torch.stack(rows, 1)[has]
+        win = torch.div(has.nonzero().flatten(), v, rounding_mode="floor")
+        return MetricStats(out.cpu(), ctx.window_index[win.cpu()])
+
+    return ctx.memo("collision.primary", make)
+
+
+def _mean_of_second(rows: torch.Tensor) -> float:
+    return float(rows[:, 1].mean()) if rows.numel() else float("nan")
+
+
+for _name, _what, _agg in (
+    ("col_i", "neighbours' prediction 0 (robots: their true path)", mean_of_first),
+    ("col_ii", "neighbours' true futures", _mean_of_second),
+):
+    register_metric(
+        Metric(
+            name=_name,
+            description=(
+                f"TrajNet++ {'Col-I' if _name == 'col_i' else 'Col-II'}: fraction of primary "
+                f"agents whose prediction 0 comes within 0.2 m of one of the {_what}, at the "
+                "predicted frames and segment midpoints; each scored agent is the primary once"
+            ),
+            higher_is_better=False,
+            compute=compute_primary_collisions,
+            aggregate=_agg,
+            unit="fraction",
+            group="probabilistic",
+            aggregation="mean over (window, scored agent) with a real neighbour",
+        )
+    )
+
+
 register_metric(
     Metric(
-        name="collision",
+        name="collision_all_pairs",
         description=(
-            "TrajNet++ Col-I for multi-agent windows: fraction of (window, sample) where "
-            "two predicted agents come within 0.2 m, checked at the predicted frames and "
-            "segment midpoints (linear interpolation); per sample, averaged over samples; "
-            "robots are obstacles at their true path"
+            "collisions over all pairs and all samples (not TrajNet++ Col-I, see col_i): "
+            "fraction of (window, sample) where any two predicted agents come within 0.2 m, "
+            "checked at the predicted frames and segment midpoints (linear interpolation); "
+            "per window over its K samples, averaged over windows; robots are obstacles at "
+            "their true path"
         ),
         higher_is_better=False,
         compute=compute_collision,

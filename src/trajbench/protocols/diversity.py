@@ -45,7 +45,7 @@ def pairwise_distance(ctx: MetricContext, final: bool) -> MetricStats | None:
 
 for _name, _final, _what in (
     ("apd", False, "mean over the horizon of"),
-    ("fpd", True, "the final-step"),
+    ("fpd", True, "at the final step,"),
 ):
     register_metric(
         Metric(

@@ -69,6 +69,9 @@ class Metric:
 
 
 _METRICS: dict[str, Metric] = {}
+# old name -> new name: a spec naming the old one gets the new metric, and stored results
+# are renamed on load (protocols.results); "collision" was never TrajNet++'s Col-I
+ALIASES: dict[str, str] = {"collision": "collision_all_pairs"}
 _CORE_MODULE = "trajbench.protocols.best_of_k"
 _FULL_MODULE = "trajbench.protocols.probabilistic"  # scipy/sklearn: imported on demand
 _loaded: set[str] = set()
@@ -96,6 +99,7 @@ def list_metrics(group: str | None = None) -> list[str]:
 
 
 def get_metric(name: str) -> Metric:
+    name = ALIASES.get(name, name)
     _load(full=False)
     if name not in _METRICS:
         _load(full=True)
@@ -110,7 +114,7 @@ def resolve_metrics(spec: str) -> list[str]:
     """'core', 'all', or a comma-separated list of names."""
     if spec in ("core", "all"):
         return list_metrics(None if spec == "all" else "core")
-    names = [s.strip() for s in spec.split(",") if s.strip()]
+    names = [ALIASES.get(s.strip(), s.strip()) for s in spec.split(",") if s.strip()]
     for n in names:
         get_metric(n)
     return names

@@ -2,7 +2,8 @@
 
 Each family lives in its own module: ``nll`` (analytic NLL), ``kde`` (KDE-NLL and its
 degenerate count), ``calibration`` (coverage, ECE), ``amd`` (AMD/AMV), ``diversity``
-(APD/FPD), ``collision`` (TrajNet++ Col-I). The miss rate is small enough to live here.
+(APD/FPD), ``collision`` (``collision_all_pairs``, TrajNet++ ``col_i`` / ``col_ii``).
+The miss rate is small enough to live here.
 All of them are in group "probabilistic"; options come from ``ctx.options``:
 
 ========================  =======  ==================================================
@@ -19,8 +20,9 @@ amd_max_components        4        amd/amv
 amd_backend               torch    amd/amv: "torch" (batched EM) or "sklearn"
 amd_workers               2        amd/amv with the sklearn backend: processes
 amd_seed                  0        amd/amv: seeds the k-means++ initialisation
-collision_parts           2        collision: interpolated parts per segment (0: exact)
-person_radius             0.1      collision (m)
+collision_parts           2        collision_all_pairs, col_i, col_ii: interpolated
+                                   parts per segment (0: exact)
+person_radius             0.1      collision_all_pairs, col_i, col_ii (m)
 miss_threshold            2.0      miss_rate (m)
 draw_budget               8e6      values per chunk of a fresh draw (memory bound)
 draw_source               model    fresh draws: "model" (predict) or "gaussian" (own mixture)

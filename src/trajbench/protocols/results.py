@@ -56,6 +56,7 @@ class EvalResult:
             raise ValueError(
                 f"results schema {d.get('schema_version')} is not {SCHEMA_VERSION}; regenerate"
             )
+        d = _renamed_metrics(d)
         scenes = [SceneResult(**s) for s in d["scenes"]]
         return EvalResult(**{**d, "scenes": scenes})
 
@@ -66,3 +67,23 @@ class EvalResult:
     def load(path: str | Path) -> EvalResult:
         with open(path) as f:
             return EvalResult.from_dict(json.load(f))
+
+
+# metrics renamed since results were first written (old -> new); see metric_registry
+RENAMED_METRICS = {"collision": "collision_all_pairs"}
+
+
+def _renamed_metrics(d: dict[str, Any]) -> dict[str, Any]:
+    """A stored result with old metric names, under the current ones (values unchanged)."""
+
+    def rename(m: dict) -> dict:
+        return {RENAMED_METRICS.get(k, k): v for k, v in m.items()}
+
+    scenes = [
+        {**s, "metrics": rename(s["metrics"]), "metrics_std": rename(s.get("metrics_std", {}))}
+        for s in d["scenes"]
+    ]
+    config = dict(d.get("config") or {})
+    if isinstance(config.get("metrics"), list):
+        config["metrics"] = [RENAMED_METRICS.get(m, m) for m in config["metrics"]]
+    return {**d, "scenes": scenes, "config": config}

@@ -433,7 +433,8 @@ PROBABILISTIC_COLUMNS: tuple[MetricColumn, ...] = (
     MetricColumn("ece", "ECE ↓", 3),
     MetricColumn("apd", "APD (m)"),
     MetricColumn("fpd", "FPD (m)"),
-    MetricColumn("collision", "Col. ↓", 3),
+    MetricColumn("collision_all_pairs", "Col. pairs ↓", 3),
+    MetricColumn("col_i", "Col-I ↓", 3),
     MetricColumn("miss_rate", "Miss ↓", 3),
 )
 
@@ -465,7 +466,9 @@ def probabilistic_table(
         "NLL: analytic, of the model's own distribution (n/a for sample-only models); "
         "KDE-NLL from samples; AMD/AMV after Social-Implicit; ECE from coverage levels; "
         "APD/FPD: average/final pairwise distance of the samples (a spread, not a score); "
-        "Col.: TrajNet++ Col-I, predicted agents within 0.2 m; Miss: fraction of agents "
+        "Col. pairs: fraction of (window, sample) in which any two predicted agents come "
+        "within 0.2 m (all pairs, all samples); Col-I: TrajNet++'s, each scored agent's "
+        "prediction 0 against its neighbours' prediction 0; Miss: fraction of agents "
         "with best-of-K FDE > 2 m.",
         "n/a: undefined for the model; —: not evaluated.",
     )

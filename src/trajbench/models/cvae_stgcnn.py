@@ -54,6 +54,7 @@ The methods ``encode_prior``, ``encode_posterior`` and ``decode`` are what
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -356,8 +357,11 @@ class LatentSTGCNBase(nn.Module):
         num_components: int | None = None,
         rng: Literal["per_window", "batch"] = "per_window",
         reshape: Reshape = "view",
+        prior_std_scale: float = 1.0,
     ):
         super().__init__()
+        if not prior_std_scale > 0:
+            raise ValueError(f"prior_std_scale must be > 0, got {prior_std_scale!r}")
         if nll_frames not in ("all", "future", "all_but_first"):
             raise ValueError(f"nll_frames must be all, future or all_but_first: {nll_frames!r}")
         if decode not in ("sample", "mean"):
@@ -369,6 +373,9 @@ class LatentSTGCNBase(nn.Module):
         self.nll_frames, self.kl_anneal, self.kl_max = nll_frames, kl_anneal, kl_max
         self.decode_mode, self.num_components, self.rng = decode, num_components, rng
         self.reshape = reshape
+        # sampling temperature: the prior's std is multiplied by this at inference only
+        # (predict); training, the posterior and the latent diagnostics never see it
+        self.prior_std_scale = float(prior_std_scale)
         self.base_config: dict[str, Any] = {
             "obs_len": obs_len,
             "pred_len": pred_len,
@@ -386,8 +393,13 @@ class LatentSTGCNBase(nn.Module):
             "rng": rng,
             "reshape": reshape,
         }
+        if prior_std_scale != 1.0:  # only when set, so default configs stay as they were
+            self.base_config["prior_std_scale"] = float(prior_std_scale)
         self.prior_encoder = STGCNEncoder(prior_blocks, kernel_size, dropout=0.0)
         self.recog_encoder = STGCNEncoder(recog_blocks, kernel_size, dropout=recog_dropout)
+
+    # the model option ``trajbench.protocols.temperature`` scales (spread-matched best-of-K)
+    temperature_option = "prior_std_scale"
 
     # -- to implement
     prior_heads: nn.Module
@@ -453,6 +465,22 @@ class LatentSTGCNBase(nn.Module):
         w = self.kl_anneal * epoch
         return w if self.kl_max is None else min(w, self.kl_max)
 
+    def window_kl(self, q: LatentGaussian, p: LatentGaussian, batch: TrajBatch) -> torch.Tensor:
+        """(B,) the KL term per window: summed over latent units, averaged over the
+        latent's agents (``kl_per_window``). Variants change the normalisation here."""
+        return kl_per_window(q, p)
+
+    def kl_loss(
+        self, q: LatentGaussian, p: LatentGaussian, w: float, batch: TrajBatch
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(the KL part of the loss, the mean KL(q || p) to log): the paper's w * KL(q || p).
+
+        Variants (``cvae_klbal``) split the gradient here; a fast training path that does
+        not call ``training_loss`` must call this to train them correctly.
+        """
+        kl = self.window_kl(q, p, batch).mean()
+        return w * kl, kl
+
     def _frames(self) -> slice:
         return {
             "all": slice(0, self.seq_len),
@@ -484,10 +512,10 @@ class LatentSTGCNBase(nn.Module):
         frames = self._frames()
         g = BivariateGaussian.from_raw(raw[:, :, frames])
         nll_w = bivariate_nll_per_window(g, batch.rel[:, frames], batch.mask)
-        kl_w = kl_per_window(q, p)
         w = self.kl_weight(epoch)
-        nll, kl = nll_w.mean(), kl_w.mean()
-        loss = nll + w * kl
+        kl_term, kl = self.kl_loss(q, p, w, batch)
+        nll = nll_w.mean()
+        loss = nll + kl_term
         logs = {"loss": float(loss.detach()), "nll": float(nll.detach())}
         logs.update({"kl": float(kl.detach()), "w_kl": float(w)})
         return loss, logs
@@ -501,6 +529,9 @@ class LatentSTGCNBase(nn.Module):
         rng = WindowRandom(generator, batch.batch_size, self.rng)
         m = self.num_components or num_samples
         p = self.encode_prior(batch)
+        if self.prior_std_scale != 1.0:  # the sampling temperature
+            logvar = p.logvar + 2 * math.log(self.prior_std_scale)
+            p = LatentGaussian(p.mu, logvar, p.mask)
         z = self.sample_latent(p, m, rng)
         raw = self.decode(batch, z)[:, :, self.obs_len :]  # (M, B, 12, V, 5)
         g = _mask_gaussian(BivariateGaussian.from_raw(raw), batch.mask)

@@ -20,6 +20,7 @@ _BUILTIN_MODULES = (
     "trajbench.models.constant_velocity",
     "trajbench.models.cvae_stgcnn",
     "trajbench.models.spp_cvae",
+    "trajbench.models.cvae_variants",
 )
 
 Factory = Callable[..., Predictor]

@@ -38,8 +38,13 @@ class SocialSTGCNN(nn.Module):
         seq_len: int = 8,
         pred_seq_len: int = 12,
         kernel_size: int = 3,
+        sigma_scale: float = 1.0,
     ):
         super().__init__()
+        if not sigma_scale > 0:
+            raise ValueError(f"sigma_scale must be > 0, got {sigma_scale!r}")
+        # sampling temperature: predict() multiplies every sigma by it (training does not)
+        self.sigma_scale = float(sigma_scale)
         self.n_stgcnn, self.n_txpcnn = n_stgcnn, n_txpcnn
         self.st_gcns = nn.ModuleList(
             [STGCNBlock(input_feat, output_feat, kernel_size)]
@@ -83,10 +88,15 @@ class SocialSTGCNN(nn.Module):
         raw = self(batch.obs_rel.permute(0, 3, 1, 2), batch.obs_laplacian, batch.mask)
         return BivariateGaussian.from_raw(raw.permute(0, 2, 3, 1).unsqueeze(0))
 
+    # the model option ``trajbench.protocols.temperature`` scales (spread-matched best-of-K)
+    temperature_option = "sigma_scale"
+
     def predict(
         self, batch: TrajBatch, *, num_samples: int, generator: torch.Generator
     ) -> Prediction:
         g = self.gaussian(batch)
+        if self.sigma_scale != 1.0:
+            g = BivariateGaussian(g.mu, g.sigma * self.sigma_scale, g.rho)
         disp = sample_displacements(g, num_samples, generator)
         return Prediction(samples=to_absolute(disp, batch.last_obs), gaussian=g)
 

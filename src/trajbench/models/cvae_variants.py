@@ -1,0 +1,167 @@
+"""Variants of the seed paper's CVAE and SPP ablation that test issue 18's explanations.
+
+Each has its own registered name, so its runs, results and table rows never mix with the
+paper's models (``cvae_stgcnn.z*`` and ``spp_cvae`` stay exactly as they are):
+
+* ``cvae_stgcnn_klbal.z10/z20/z30`` - **KL balancing.** Under the paper's objective the
+  prior's only signal is w_KL * KL(q || p), with w_KL <= 5e-3. Here the KL is split by
+  stop-gradients (sg) into two terms with the same value:
+  ``loss = NLL + w_KL * KL(q || sg(p)) + prior_kl_weight * KL(sg(q) || p)``.
+  The recognition network and the decoder get exactly the paper's gradients (the second
+  term does not depend on them); the prior network gets the gradient of the KL at full
+  weight (``prior_kl_weight = 1``), i.e. it fits the posterior as a maximum-likelihood
+  density would. The logged ``loss`` (and the validation loss best/ is chosen on) is that
+  sum.
+* ``spp_cvae.kl_agent`` - the SPP latent is one vector per *scene*, so the paper-style
+  KL (summed over units, averaged over the latent's agents) is per scene, while the NLL
+  and the CVAE's KL are per agent. This variant divides the scene's KL by the window's
+  number of real agents, the CVAE's normalisation.
+* ``spp_cvae.bounded_logvar`` - the SPP's latent log-variances (prior and recognition
+  heads) pass through ``b * tanh(x / b)``, so they stay inside (-b, b) with b =
+  ``logvar_bound`` = 6 (std between 0.05 and 20; chosen before any run, not tuned): the
+  3 SPP divergences of the paper grid came with unbounded log-variances and no gradient
+  clipping. The KL stays per scene, as the paper's row.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+from trajbench.datasets.batch import TrajBatch
+from trajbench.models.base import ModelMeta
+from trajbench.models.checkpoint import load_state_dict
+from trajbench.models.cvae_stgcnn import CVAESTGCNN, PAPER, LatentGaussian
+from trajbench.models.registry import register_model
+from trajbench.models.spp_cvae import SPPCVAE, SPPHeads
+
+DEFAULT_LOGVAR_BOUND = 6.0
+
+
+def stop_gradient(d: LatentGaussian) -> LatentGaussian:
+    return LatentGaussian(d.mu.detach(), d.logvar.detach(), d.mask)
+
+
+class KLBalancedCVAE(CVAESTGCNN):
+    """The paper's CVAE trained with a KL-balanced loss (module docstring)."""
+
+    def __init__(self, z_len: int = 20, *, prior_kl_weight: float = 1.0, **kwargs: Any):
+        super().__init__(z_len, **kwargs)
+        self.prior_kl_weight = float(prior_kl_weight)
+        self.config = {**self.config, "kl_balance": True, "prior_kl_weight": prior_kl_weight}
+        self.meta = _renamed(
+            self.meta,
+            f"cvae_stgcnn_klbal.z{z_len}",
+            f"CVAE on Social-STGCNN (z_len {z_len}), KL-balanced: the prior fits "
+            "KL(sg(q) || p) at full weight",
+            self.config,
+        )
+
+    def kl_loss(
+        self, q: LatentGaussian, p: LatentGaussian, w: float, batch: TrajBatch
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        posterior = self.window_kl(q, stop_gradient(p), batch).mean()  # recognition net
+        prior = self.window_kl(stop_gradient(q), p, batch).mean()  # prior net only
+        return w * posterior + self.prior_kl_weight * prior, posterior.detach()
+
+
+class PerAgentKLSPP(SPPCVAE):
+    """SPP ablation whose scene KL is divided by the window's number of real agents."""
+
+    def __init__(self, latent_dim: int = 20, **kwargs: Any):
+        super().__init__(latent_dim, **kwargs)
+        self.config = {**self.config, "kl_per_agent": True}
+        self.meta = _renamed(
+            self.meta,
+            "spp_cvae.kl_agent",
+            f"SPP-pooled 1-D latent CVAE ablation (latent {latent_dim}), KL per agent",
+            self.config,
+        )
+
+    def window_kl(self, q: LatentGaussian, p: LatentGaussian, batch: TrajBatch) -> torch.Tensor:
+        agents = batch.mask.sum(-1).clamp_min(1).to(q.mu.dtype)
+        return super().window_kl(q, p, batch) / agents
+
+
+class BoundedSPPHeads(SPPHeads):
+    """SPPHeads whose log-variance is b * tanh(x / b): smooth, inside (-b, b)."""
+
+    def __init__(self, *args: Any, bound: float = DEFAULT_LOGVAR_BOUND, **kwargs: Any):
+        super().__init__(*args, **kwargs)
+        if not bound > 0:
+            raise ValueError(f"logvar_bound must be > 0, got {bound!r}")
+        self.bound = float(bound)
+
+    def forward(self, emb: torch.Tensor, mask: torch.Tensor) -> LatentGaussian:
+        g = super().forward(emb, mask)
+        return LatentGaussian(g.mu, self.bound * torch.tanh(g.logvar / self.bound), g.mask)
+
+
+class BoundedLogvarSPP(SPPCVAE):
+    """SPP ablation with bounded latent log-variances (module docstring)."""
+
+    def __init__(
+        self,
+        latent_dim: int = 20,
+        *,
+        logvar_bound: float = DEFAULT_LOGVAR_BOUND,
+        levels: tuple[int, ...] = (1, 2, 4),
+        pool: str = "max",
+        **kwargs: Any,
+    ):
+        super().__init__(latent_dim, levels=levels, pool=pool, **kwargs)
+        # same parameters (and state_dict keys) as SPPHeads, only the output is bounded
+        self.prior_heads = BoundedSPPHeads(
+            self.obs_len, latent_dim, levels, pool, bound=logvar_bound
+        )
+        self.recog_heads = BoundedSPPHeads(
+            self.seq_len, latent_dim, levels, pool, bound=logvar_bound
+        )
+        self.config = {**self.config, "logvar_bound": logvar_bound}
+        self.meta = _renamed(
+            self.meta,
+            "spp_cvae.bounded_logvar",
+            f"SPP-pooled 1-D latent CVAE ablation (latent {latent_dim}), latent log-variance "
+            f"bounded to (-{logvar_bound:g}, {logvar_bound:g})",
+            self.config,
+        )
+
+
+def _renamed(meta: ModelMeta, name: str, description: str, config: dict) -> ModelMeta:
+    return ModelMeta(
+        name=name,
+        description=description,
+        paper=PAPER + " (variant, issue 18)",
+        trainable=meta.trainable,
+        has_gaussian=meta.has_gaussian,
+        default_weights=meta.default_weights,
+        variant=config,
+    )
+
+
+def _factory(cls: type, name: str, **fixed: Any):
+    def factory(weights: str | None = None, **overrides: Any):
+        model = cls(**{**fixed, **overrides})
+        if weights is not None:
+            model.load_state_dict(load_state_dict(weights))
+        return model.eval()
+
+    factory.__name__ = name.replace(".", "_")
+    factory.__doc__ = (cls.__doc__ or "").strip()
+    return factory
+
+
+for _z in (10, 20, 30):
+    _n = f"cvae_stgcnn_klbal.z{_z}"
+    register_model(_n)(_factory(KLBalancedCVAE, _n, z_len=_z))
+register_model("spp_cvae.kl_agent")(_factory(PerAgentKLSPP, "spp_cvae.kl_agent"))
+register_model("spp_cvae.bounded_logvar")(_factory(BoundedLogvarSPP, "spp_cvae.bounded_logvar"))
+
+__all__ = [
+    "BoundedLogvarSPP",
+    "BoundedSPPHeads",
+    "KLBalancedCVAE",
+    "PerAgentKLSPP",
+    "stop_gradient",
+]

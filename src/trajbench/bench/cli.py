@@ -18,6 +18,8 @@ COMMANDS = {
     "latent": "trajbench.bench.latent_cmd",
     "paper": "trajbench.bench.paper_cmd",
     "check": "trajbench.bench.check_cmd",
+    "spread-match": "trajbench.bench.temperature_cmd",
+    "refit-prior": "trajbench.bench.refit_prior_cmd",
 }
 
 

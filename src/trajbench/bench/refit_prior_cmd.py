@@ -1,0 +1,51 @@
+"""``trajbench refit-prior RUN``: refit only the prior of a trained CVAE run.
+
+Decoder and recognition network frozen; the prior network alone is fitted to KL(q || p)
+on the run's train split with a fixed budget (Adam, lr 3e-3, 20 epochs); the epoch with
+the lowest validation KL goes to ``OUT/best`` (default ``RUN/refit_prior``), with
+``refit.json`` (settings, the source checkpoint's sha256, provenance) and
+``history.jsonl``. The test split is never read. See docs/cvae.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from trajbench.bench.refit_prior import RefitConfig, refit_prior
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "refit-prior",
+        help="refit a trained CVAE's prior alone (decoder and recognition net frozen)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("run", help="a training run directory holding best/")
+    p.add_argument("--out", default=None, help="output directory (default RUN/refit_prior)")
+    p.add_argument("--epochs", type=int, default=RefitConfig.epochs)
+    p.add_argument("--lr", type=float, default=RefitConfig.lr)
+    p.add_argument("--batch-size", type=int, default=None, help="default: the run's")
+    p.add_argument("--seed", type=int, default=None, help="shuffle seed (default: the run's)")
+    p.add_argument("--data-root", default=None, help="folder holding eth_ucy/")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    refit = RefitConfig(epochs=args.epochs, lr=args.lr, batch_size=args.batch_size, seed=args.seed)
+    try:
+        out = refit_prior(
+            args.run, out_dir=args.out, refit=refit, data_root=args.data_root,
+            num_threads=args.threads,
+        )  # fmt: skip
+    except FileExistsError as e:
+        print(f"trajbench refit-prior: error: {e}", file=sys.stderr)
+        return 2
+
+    with open(out / "refit.json") as f:
+        best = json.load(f)["best"]
+    print(f"refit: {out}  best epoch {best['epoch']}, validation KL {best['value']:.4f}")
+    return 0

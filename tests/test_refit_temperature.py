@@ -1,0 +1,205 @@
+"""``trajbench refit-prior`` (only the prior changes) and the spread-matched temperature
+selection (never reads the test split), on tiny synthetic scenes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from helpers import random_windows
+
+from trajbench.bench.cli import main
+from trajbench.bench.config import TrainConfig
+from trajbench.bench.refit_prior import RefitConfig, prior_parameters, refit_prior, sha256_file
+from trajbench.bench.run_eval import EvalSpec
+from trajbench.bench.temperature import parse_grid, select_temperature, spread_matched_eval
+from trajbench.bench.train import TrainData, train
+from trajbench.datasets import scenes as scene_data
+from trajbench.models.checkpoint import load_state_dict, save_checkpoint
+from trajbench.models.registry import create_model
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _write_scene(root: Path, seed: int) -> None:
+    """eth/{train,val,test}/a.txt: 4 people walking for 28 frames (9 windows per file)."""
+    g = torch.Generator().manual_seed(seed)
+    for i, split in enumerate(("train", "val", "test")):
+        lines = []
+        start = torch.rand(4, 2, generator=g) * 6
+        vel = (torch.rand(4, 2, generator=g) - 0.5) * 0.8
+        for f in range(28):
+            pos = start + vel * f + 0.05 * torch.randn(4, 2, generator=g)
+            for a in range(4):
+                x, y = pos[a].tolist()
+                lines.append(f"{10 * f}\t{a + 1 + 10 * i}\t{x:.4f}\t{y:.4f}")
+        folder = root / "eth_ucy" / "eth" / split
+        folder.mkdir(parents=True)
+        (folder / "a.txt").write_text("\n".join(lines) + "\n")
+
+
+@pytest.fixture()
+def data_root(tmp_path: Path) -> Path:
+    root = tmp_path / "data"
+    _write_scene(root, 0)
+    return root
+
+
+@pytest.fixture()
+def no_test_split(monkeypatch):
+    """Reading the test split fails, wherever the loader is called from."""
+    import trajbench.bench.run_eval as run_eval_mod
+
+    reads: list[str] = []
+
+    def guard(fn):
+        def wrapped(root, scene, split, *a, **kw):
+            reads.append(split)
+            if split == "test":
+                raise AssertionError(f"read the test split of {scene}")
+            return fn(root, scene, split, *a, **kw)
+
+        return wrapped
+
+    for mod in (scene_data, run_eval_mod):
+        for name in ("load_split", "split_files"):
+            monkeypatch.setattr(mod, name, guard(getattr(scene_data, name)))
+    return reads
+
+
+# -- refit-prior -----------------------------------------------------------------------
+
+
+def _trained_run(tmp_path: Path) -> tuple[Path, TrainData]:
+    windows = random_windows([2, 3, 4, 2, 3, 5, 2, 4, 3, 2, 3, 4], seed=5)
+    data = TrainData.from_windows(windows[:8], windows[8:])
+    config = TrainConfig(
+        model="cvae_stgcnn.z10", epochs=1, batch_size=4, out_dir=str(tmp_path / "run")
+    )
+    return train(config, data=data, progress=False), data
+
+
+def test_refit_changes_only_the_prior(tmp_path: Path):
+    run, data = _trained_run(tmp_path)
+    before = load_state_dict(run / "best")
+    out = refit_prior(run, refit=RefitConfig(epochs=3, lr=3e-2), data=data)
+    assert out == run / "refit_prior"
+    after = load_state_dict(out / "best")
+    model = create_model("cvae_stgcnn.z10")
+    prior = set(prior_parameters(model))
+    assert prior and all(n.startswith(("prior_encoder.", "prior_heads.")) for n in prior)
+    changed = {k for k in before if not torch.equal(before[k], after[k])}
+    assert changed, "the refit changed nothing"
+    outside = {k for k in changed if not k.startswith(("prior_encoder.", "prior_heads."))}
+    assert not outside, f"frozen tensors changed: {sorted(outside)}"
+    assert changed & prior  # learned prior parameters moved, not only BatchNorm buffers
+    record = json.loads((out / "refit.json").read_text())
+    assert record["source_sha256"] == sha256_file(run / "best" / "weights.pt")
+    assert record["refit"]["epochs"] == 3 and record["refit"]["optimizer"] == "adam"
+    assert record["provenance"]["data_sha256"] == data.sha256
+    history = [json.loads(x) for x in (out / "history.jsonl").read_text().splitlines()]
+    assert [h["epoch"] for h in history] == [-1, 0, 1, 2]
+    best = min(history, key=lambda h: h["val_kl"])
+    assert record["best"]["epoch"] == best["epoch"]
+    create_model("cvae_stgcnn.z10", weights=str(out / "best"))  # loads as the run's own
+    with pytest.raises(FileExistsError):
+        refit_prior(run, refit=RefitConfig(epochs=1), data=data)
+
+
+def test_refit_rejects_models_without_a_prior(tmp_path: Path):
+    run = tmp_path / "run"
+    save_checkpoint(
+        run / "best",
+        create_model("social_stgcnn").state_dict(),
+        {},
+        TrainConfig(model="social_stgcnn").to_toml(),
+    )
+    data = TrainData.from_windows(random_windows([2, 3]), random_windows([2]))
+    with pytest.raises(ValueError, match="no learned prior"):
+        refit_prior(run, data=data)
+
+
+def test_refit_command_reads_train_and_val_only(tmp_path: Path, data_root: Path, no_test_split):
+    config = TrainConfig(
+        model="cvae_stgcnn.z10",
+        epochs=1,
+        batch_size=4,
+        out_dir=str(tmp_path / "run"),
+        data_root=str(data_root),
+    )
+    train(config, progress=False)
+    args = ["refit-prior", str(tmp_path / "run"), "--epochs", "1", "--data-root", str(data_root)]
+    assert main(args) == 0
+    assert (tmp_path / "run" / "refit_prior" / "best" / "weights.pt").is_file()
+    assert "test" not in no_test_split and {"train", "val"} <= set(no_test_split)
+
+
+# -- spread-matched temperature --------------------------------------------------------
+
+
+def _social_weights(tmp_path: Path) -> str:
+    torch.manual_seed(0)
+    path = tmp_path / "ckpt"
+    save_checkpoint(path, create_model("social_stgcnn").state_dict(), {})
+    return str(path)
+
+
+def test_temperature_selection_never_reads_the_test_split(tmp_path, data_root, no_test_split):
+    spec = EvalSpec("social_stgcnn", weights=_social_weights(tmp_path), scenes=["eth"])
+    choice = select_temperature(spec, "eth", data_root, grid=(0.5, 1.0, 4.0))
+    assert set(no_test_split) == {"val"}
+    assert choice.option == "sigma_scale" and choice.temperature in (0.5, 1.0, 4.0)
+    assert set(choice.validation) == {"0.5", "1.0", "4.0"}
+    best = min(choice.validation.items(), key=lambda kv: kv[1])
+    assert choice.temperature == float(best[0])
+
+
+def test_spread_matched_eval_records_the_choice_and_reads_test_after(
+    tmp_path, data_root, monkeypatch
+):
+    reads: list[str] = []
+    real = scene_data.load_split
+
+    def spy(root, scene, split, *a, **kw):
+        reads.append(split)
+        return real(root, scene, split, *a, **kw)
+
+    import trajbench.bench.run_eval as run_eval_mod
+
+    monkeypatch.setattr(scene_data, "load_split", spy)
+    monkeypatch.setattr(run_eval_mod, "load_split", spy)
+    weights = _social_weights(tmp_path)
+    spec = EvalSpec("social_stgcnn", weights=weights, scenes=["eth"], metrics=["ade", "fde"])
+    result = spread_matched_eval(spec, data_root, grid=(1.0, 2.0))
+    assert reads == ["val", "test"]  # chosen on validation, test read once, after
+    t = result.config["temperature"]
+    assert t["option"] == "sigma_scale" and t["selected_on"] == "val" and t["grid"] == [1.0, 2.0]
+    chosen = t["chosen"]["eth"]
+    assert result.scenes[0].extra["temperature"]["temperature"] == chosen
+    direct = spread_matched_eval(spec, data_root, grid=(chosen,))
+    assert direct.scenes[0].metrics == result.scenes[0].metrics  # evaluated at the choice
+    out = tmp_path / "r.json"
+    args = ["spread-match", "--model", "social_stgcnn", "--weights", weights, "--scenes", "eth"]
+    assert main([*args, "--data-root", str(data_root), "--grid", "1,2", "--output", str(out)]) == 0
+    assert json.loads(out.read_text())["config"]["temperature"]["chosen"]["eth"] == chosen
+
+
+def test_cvae_temperature_option_and_grid_parsing():
+    from trajbench.bench.temperature import temperature_option
+
+    assert temperature_option("cvae_stgcnn.z20") == "prior_std_scale"
+    assert temperature_option("spp_cvae.bounded_logvar") == "prior_std_scale"
+    assert temperature_option("social_stgcnn") == "sigma_scale"
+    with pytest.raises(ValueError, match="no sampling temperature"):
+        temperature_option("constant_velocity")
+    assert parse_grid("1, 1.5,2") == (1.0, 1.5, 2.0)
+    with pytest.raises(ValueError, match="positive"):
+        parse_grid("1,-2")

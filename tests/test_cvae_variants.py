@@ -151,7 +151,7 @@ def test_bounded_logvar_spp_stays_inside_the_bound():
     q, p = m.encode_posterior(batch, generator=gen), m.encode_prior(batch)
     assert float(q.logvar.detach().min()) >= -6 and float(p.logvar.detach().max()) <= 6
     loss, logs = m.training_loss(batch, epoch=EPOCH, generator=gen)
-    assert math.isfinite(float(loss)) and math.isfinite(logs["kl"])
+    assert math.isfinite(float(loss.detach())) and math.isfinite(logs["kl"])
     loss.backward()
     assert all(torch.isfinite(x.grad).all() for x in m.parameters() if x.grad is not None)
     # inside the bound it is nearly the identity: b tanh(x / b) ~ x for |x| << b
@@ -198,3 +198,23 @@ def test_prior_std_scale_scales_the_prior_at_inference_only(monkeypatch):
     torch.testing.assert_close(seen[0].mu, prior.mu)
     with pytest.raises(ValueError, match="prior_std_scale"):
         create_model("cvae_stgcnn.z10", prior_std_scale=0.0)
+
+
+@pytest.mark.parametrize(
+    "name", ["cvae_stgcnn_klbal.z10", "spp_cvae.kl_agent", "spp_cvae.bounded_logvar"]
+)
+def test_variants_train_with_the_trainer_independent_of_packing(name, tmp_path):
+    from trajbench.bench.config import TrainConfig
+    from trajbench.bench.train import TrainData, train
+    from trajbench.models.checkpoint import load_state_dict
+
+    windows = random_windows([2, 3, 4, 2, 3, 5, 2, 4, 3, 2], seed=9)
+    data = TrainData.from_windows(windows[:8], windows[8:])
+    weights = {}
+    for packing in ("bucket", "window"):
+        out = tmp_path / packing
+        cfg = TrainConfig(model=name, epochs=1, batch_size=4, packing=packing, out_dir=str(out))
+        train(cfg, data=data, progress=False)
+        weights[packing] = load_state_dict(out / "best")
+    for k, v in weights["bucket"].items():
+        torch.testing.assert_close(v, weights["window"][k], rtol=1e-4, atol=1e-6)

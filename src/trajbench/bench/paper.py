@@ -52,6 +52,11 @@ MODEL_LABELS: Mapping[str, str] = {
     "cvae_stgcnn.z20": "CVAE z_len=20",
     "cvae_stgcnn.z30": "CVAE z_len=30",
     "spp_cvae": "SPP-CVAE (ablation)",
+    # issue 18's variants (trajbench.models.cvae_variants)
+    **{f"cvae_stgcnn_klbal.z{z}": f"CVAE z_len={z}, KL-balanced" for z in (10, 20, 30)},
+    **{f"cvae_stgcnn.z{z}.refit_prior": f"CVAE z_len={z}, prior refitted" for z in (10, 20, 30)},
+    "spp_cvae.kl_agent": "SPP-CVAE, KL per agent",
+    "spp_cvae.bounded_logvar": "SPP-CVAE, bounded log-variance",
     "constant_velocity": "Constant velocity",
     "constant_velocity_sampled": "Constant velocity, sampled heading (25 deg)",
 }

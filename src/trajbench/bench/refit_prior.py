@@ -20,6 +20,11 @@ checkpoint, epoch -1, if none beats it); the NLL term of the paper's loss does n
 depend on the prior, so this equals selecting on the paper's validation loss. The test
 split is never read.
 
+With ``as_run`` (``--as-run``) a campaign run ``<runs>/<model>/<scene>/seed<k>`` is
+refitted into ``<runs>/<model>.refit_prior/<scene>/seed<k>``: a run folder of the
+registered model ``<model>.refit_prior`` (the same network, its own name), which
+``trajbench paper`` then evaluates as a row of its own.
+
 The output directory (default ``RUN/refit_prior``) holds ``best/`` (a checkpoint that
 loads like the run's own: ``create_model(model, weights=".../refit_prior/best")``),
 ``history.jsonl`` and ``refit.json`` (the refit's settings and provenance, with the
@@ -71,6 +76,16 @@ class RefitConfig:
             raise ValueError(f"refit needs epochs >= 1 and lr > 0, got {self.epochs}, {self.lr}")
         if self.optimizer != "adam":
             raise ValueError(f"the refit's optimizer is adam, got {self.optimizer!r}")
+
+
+def as_run_dir(run_dir: str | Path) -> Path:
+    """``<runs>/<model>/<scene>/seed<k>`` -> ``<runs>/<model>.refit_prior/<scene>/seed<k>``."""
+    run = Path(run_dir)
+    if len(run.parts) < 4 or not run.name.startswith("seed"):
+        raise ValueError(
+            f"{run}: --as-run needs a campaign run folder <runs>/<model>/<scene>/seedK"
+        )
+    return run.parents[2] / f"{run.parents[1].name}.{OUT_NAME}" / run.parent.name / run.name
 
 
 def sha256_file(path: Path) -> str:

@@ -13,7 +13,7 @@ import argparse
 import json
 import sys
 
-from trajbench.bench.refit_prior import RefitConfig, refit_prior
+from trajbench.bench.refit_prior import RefitConfig, as_run_dir, refit_prior
 
 
 def register(sub) -> None:
@@ -25,6 +25,12 @@ def register(sub) -> None:
     )
     p.add_argument("run", help="a training run directory holding best/")
     p.add_argument("--out", default=None, help="output directory (default RUN/refit_prior)")
+    p.add_argument(
+        "--as-run",
+        action="store_true",
+        help="write <runs>/<model>.refit_prior/<scene>/seedK, a run folder trajbench paper "
+        "evaluates as its own row (model <model>.refit_prior)",
+    )
     p.add_argument("--epochs", type=int, default=RefitConfig.epochs)
     p.add_argument("--lr", type=float, default=RefitConfig.lr)
     p.add_argument("--batch-size", type=int, default=None, help="default: the run's")
@@ -36,9 +42,12 @@ def register(sub) -> None:
 
 def run(args) -> int:
     refit = RefitConfig(epochs=args.epochs, lr=args.lr, batch_size=args.batch_size, seed=args.seed)
+    if args.as_run and args.out:
+        raise ValueError("--as-run and --out both name the output; give one")
+    out_dir = as_run_dir(args.run) if args.as_run else args.out
     try:
         out = refit_prior(
-            args.run, out_dir=args.out, refit=refit, data_root=args.data_root,
+            args.run, out_dir=out_dir, refit=refit, data_root=args.data_root,
             num_threads=args.threads,
         )  # fmt: skip
     except FileExistsError as e:

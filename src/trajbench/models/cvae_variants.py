@@ -12,6 +12,10 @@ paper's models (``cvae_stgcnn.z*`` and ``spp_cvae`` stay exactly as they are):
   weight (``prior_kl_weight = 1``), i.e. it fits the posterior as a maximum-likelihood
   density would. The logged ``loss`` (and the validation loss best/ is chosen on) is that
   sum.
+* ``cvae_stgcnn.z10/z20/z30.refit_prior`` - the paper's CVAE exactly (same class, same
+  weights layout), under a name of its own for checkpoints whose prior was refitted by
+  ``trajbench refit-prior`` (``trajbench.bench.refit_prior``), so that their results
+  form their own rows.
 * ``spp_cvae.kl_agent`` - the SPP latent is one vector per *scene*, so the paper-style
   KL (summed over units, averaged over the latent's agents) is per scene, while the NLL
   and the CVAE's KL are per agent. This variant divides the scene's KL by the window's
@@ -152,9 +156,25 @@ def _factory(cls: type, name: str, **fixed: Any):
     return factory
 
 
+class RefitPriorCVAE(CVAESTGCNN):
+    """The paper's CVAE, named for checkpoints whose prior was refitted alone."""
+
+    def __init__(self, z_len: int = 20, **kwargs: Any):
+        super().__init__(z_len, **kwargs)
+        self.meta = _renamed(
+            self.meta,
+            f"cvae_stgcnn.z{z_len}.refit_prior",
+            f"CVAE on Social-STGCNN (z_len {z_len}), prior refitted alone to KL(q || p) "
+            "(trajbench refit-prior)",
+            self.config,
+        )
+
+
 for _z in (10, 20, 30):
     _n = f"cvae_stgcnn_klbal.z{_z}"
     register_model(_n)(_factory(KLBalancedCVAE, _n, z_len=_z))
+    _n = f"cvae_stgcnn.z{_z}.refit_prior"
+    register_model(_n)(_factory(RefitPriorCVAE, _n, z_len=_z))
 register_model("spp_cvae.kl_agent")(_factory(PerAgentKLSPP, "spp_cvae.kl_agent"))
 register_model("spp_cvae.bounded_logvar")(_factory(BoundedLogvarSPP, "spp_cvae.bounded_logvar"))
 
@@ -163,5 +183,6 @@ __all__ = [
     "BoundedSPPHeads",
     "KLBalancedCVAE",
     "PerAgentKLSPP",
+    "RefitPriorCVAE",
     "stop_gradient",
 ]

@@ -159,3 +159,54 @@ def test_old_collision_name_is_an_alias_and_stored_results_migrate():
     assert r.scenes[0].metrics == {"ade": 0.5, "collision_all_pairs": 0.1}
     assert r.scenes[0].metrics_std == {"collision_all_pairs": 0.01}
     assert r.config["metrics"] == ["ade", "collision_all_pairs"]
+
+
+def test_col_i_and_col_ii_equal_a_loop_over_primaries():
+    from helpers import random_windows
+
+    from trajbench.datasets.batch import collate
+    from trajbench.protocols.collision import pair_min_sqdist
+
+    windows = random_windows([2, 5, 3, 4, 2, 6], seed=3)
+    batch = collate(windows)
+    gen = torch.Generator().manual_seed(0)
+    # predictions near the truth, in a tight space, so that some pairs collide
+    samples = batch.fut[None] * 0.05 + 0.3 * torch.randn((2, *batch.fut.shape), generator=gen)
+    truth = batch.fut * 0.05
+    batch_small = type(batch)(
+        batch.positions * 0.05, batch.rel, batch.laplacian, batch.mask, batch.scored
+    )
+    assert torch.allclose(batch_small.fut, truth)
+    rows = get_metric("col_i").compute(context_for(samples, batch_small)).rows
+    expected = []
+    for b, w in enumerate(windows):
+        n = w.num_agents
+        for i in range(n):
+            if n < 2:
+                continue
+            hit1 = hit2 = False
+            for j in range(n):
+                if j == i:
+                    continue
+                for other, flag in ((samples[0, b, :, j], 1), (truth[b, :, j], 2)):
+                    rel = samples[0, b, :, i] - other
+                    close = float(pair_min_sqdist(rel[:, 0], rel[:, 1], 2)) <= 0.04
+                    if flag == 1:
+                        hit1 |= close
+                    else:
+                        hit2 |= close
+            expected.append([float(hit1), float(hit2)])
+    assert rows.tolist() == expected
+    assert 0 < rows[:, 0].sum() < len(expected)  # the case has hits and misses
+
+
+def context_for(samples: torch.Tensor, batch) -> object:
+    from trajbench.models.base import Prediction
+    from trajbench.protocols.metric_registry import MetricContext
+
+    return MetricContext(
+        prediction=Prediction(samples),
+        batch=batch,
+        window_index=torch.arange(batch.batch_size),
+        generator=torch.Generator().manual_seed(0),
+    )

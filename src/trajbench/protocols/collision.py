@@ -20,7 +20,10 @@ exact minimum distance of linear motion within each segment). Three metrics use 
   against the neighbours' *true* futures, same rows.
 
 (TrajNet++'s ``fast_evaluator.py`` prints these two under swapped labels; the names here
-follow the paper and ``trajnet_evaluator.py``.)
+follow the paper, ``trajnet_evaluator.py`` and the maintainers, for whom Col-I is -1 when
+a submission lacks the neighbours' predictions: vita-epfl/trajnetplusplusdataset#8.
+Col-I of one prediction is noisy: on HOTEL, official Social-STGCNN, sampling seeds 0-4
+give col_i 0.103 +- 0.009, col_ii 0.047 +- 0.003, collision_all_pairs 0.164.)
 
 Only real agents (mask) count, and only pairs with at least one scored agent. A robot
 node (seen, never scored) is an obstacle at its *ground-truth* future: its prediction is

@@ -201,20 +201,41 @@ def test_prior_std_scale_scales_the_prior_at_inference_only(monkeypatch):
 
 
 @pytest.mark.parametrize(
-    "name", ["cvae_stgcnn_klbal.z10", "spp_cvae.kl_agent", "spp_cvae.bounded_logvar"]
+    ("name", "kwargs"),
+    [
+        ("cvae_stgcnn_klbal.z10", {}),
+        ("spp_cvae.kl_agent", {}),
+        # a tight bound, so that the bound changes the loss already at initialisation
+        ("spp_cvae.bounded_logvar", {"logvar_bound": 0.3}),
+    ],
 )
-def test_variants_train_with_the_trainer_independent_of_packing(name, tmp_path):
+def test_variants_train_their_own_loss_under_the_default_packing(name, kwargs, tmp_path):
+    """The trainer's default packing (whatever fast path it uses) must train a variant
+    with the variant's own loss: equal to one window per pass through
+    ``model.training_loss``. A fast path that recomputes the paper's loss itself, without
+    the ``kl_loss`` / ``window_kl`` hooks or the bounded heads, fails here."""
     from trajbench.bench.config import TrainConfig
     from trajbench.bench.train import TrainData, train
     from trajbench.models.checkpoint import load_state_dict
 
     windows = random_windows([2, 3, 4, 2, 3, 5, 2, 4, 3, 2], seed=9)
     data = TrainData.from_windows(windows[:8], windows[8:])
-    weights = {}
-    for packing in ("bucket", "window"):
+    weights, history = {}, {}
+    for packing in (TrainConfig().packing, "window"):
         out = tmp_path / packing
-        cfg = TrainConfig(model=name, epochs=1, batch_size=4, packing=packing, out_dir=str(out))
+        cfg = TrainConfig(
+            model=name, model_kwargs=kwargs, epochs=2, batch_size=4, packing=packing,
+            out_dir=str(out),
+        )  # fmt: skip
         train(cfg, data=data, progress=False)
-        weights[packing] = load_state_dict(out / "best")
-    for k, v in weights["bucket"].items():
+        weights[packing] = load_state_dict(out / "last")
+        history[packing] = (out / "history.jsonl").read_text().splitlines()
+    default = TrainConfig().packing
+    for k, v in weights[default].items():
         torch.testing.assert_close(v, weights["window"][k], rtol=1e-4, atol=1e-6)
+    import json
+
+    for a, b in zip(history[default], history["window"], strict=True):
+        ra, rb = json.loads(a), json.loads(b)
+        assert ra["train_loss"] == pytest.approx(rb["train_loss"], rel=1e-5)
+        assert ra["val_loss"] == pytest.approx(rb["val_loss"], rel=1e-5)

@@ -20,6 +20,20 @@ from trajbench.models.spp_cvae import SPPCVAE
 EPOCH = 100  # w_KL = 2e-3
 
 
+def _predict(model, batch, num_samples: int, seed: int = 0):
+    """``model.predict`` with a seeded noise source, whichever keyword it takes: a
+    ``generator`` (today) or the per-window ``noise`` of the sampling rework."""
+    import inspect
+
+    if "noise" in inspect.signature(model.predict).parameters:
+        from trajbench.models.noise import WindowNoise  # after the sampling rework
+
+        keys = [("", float(i)) for i in range(batch.batch_size)]
+        return model.predict(batch, num_samples=num_samples, noise=WindowNoise(seed, keys))
+    gen = torch.Generator().manual_seed(seed)
+    return model.predict(batch, num_samples=num_samples, generator=gen)
+
+
 @pytest.fixture(autouse=True, scope="module")
 def _one_thread():
     before = torch.get_num_threads()
@@ -169,8 +183,8 @@ def test_sigma_scale_scales_only_the_predicted_sigmas():
     hot = SocialSTGCNN(sigma_scale=1.5).eval()
     hot.load_state_dict(base.state_dict())
     batch = _batch(4)
-    a = base.predict(batch, num_samples=3, generator=torch.Generator().manual_seed(0))
-    b = hot.predict(batch, num_samples=3, generator=torch.Generator().manual_seed(0))
+    a = _predict(base, batch, 3)
+    b = _predict(hot, batch, 3)
     torch.testing.assert_close(b.gaussian.sigma, 1.5 * a.gaussian.sigma)
     assert b.gaussian.mu.equal(a.gaussian.mu) and b.gaussian.rho.equal(a.gaussian.rho)
     with torch.no_grad():
@@ -192,7 +206,7 @@ def test_prior_std_scale_scales_the_prior_at_inference_only(monkeypatch):
         return orig(self, dist, num, rng)
 
     monkeypatch.setattr(type(m), "sample_latent", spy)
-    m.predict(batch, num_samples=4, generator=torch.Generator().manual_seed(0))
+    _predict(m, batch, 4)
     prior = m.encode_prior(batch)
     torch.testing.assert_close(seen[0].std, 2.0 * prior.std)
     torch.testing.assert_close(seen[0].mu, prior.mu)

@@ -15,11 +15,11 @@ COMMANDS = {
     "train": "trajbench.bench.train_cmd",
     "campaign": "trajbench.bench.campaign_cmd",
     "compare": "trajbench.bench.compare_cmd",
+    "spread-match": "trajbench.bench.temperature_cmd",
+    "refit-prior": "trajbench.bench.refit_prior_cmd",
     "latent": "trajbench.bench.latent_cmd",
     "paper": "trajbench.bench.paper_cmd",
     "check": "trajbench.bench.check_cmd",
-    "spread-match": "trajbench.bench.temperature_cmd",
-    "refit-prior": "trajbench.bench.refit_prior_cmd",
 }
 
 

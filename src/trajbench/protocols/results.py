@@ -11,6 +11,25 @@ from trajbench.atomic import atomic_write_json
 
 SCHEMA_VERSION = 1
 
+# metrics renamed since results were first written (old -> new); see metric_registry
+RENAMED_METRICS = {"collision": "collision_all_pairs"}
+
+
+def _renamed_metrics(d: dict[str, Any]) -> dict[str, Any]:
+    """A stored result with old metric names, under the current ones (values unchanged)."""
+
+    def rename(m: dict) -> dict:
+        return {RENAMED_METRICS.get(k, k): v for k, v in m.items()}
+
+    scenes = [
+        {**s, "metrics": rename(s["metrics"]), "metrics_std": rename(s.get("metrics_std", {}))}
+        for s in d["scenes"]
+    ]
+    config = dict(d.get("config") or {})
+    if isinstance(config.get("metrics"), list):
+        config["metrics"] = [RENAMED_METRICS.get(m, m) for m in config["metrics"]]
+    return {**d, "scenes": scenes, "config": config}
+
 
 @dataclass
 class SceneResult:
@@ -67,23 +86,3 @@ class EvalResult:
     def load(path: str | Path) -> EvalResult:
         with open(path) as f:
             return EvalResult.from_dict(json.load(f))
-
-
-# metrics renamed since results were first written (old -> new); see metric_registry
-RENAMED_METRICS = {"collision": "collision_all_pairs"}
-
-
-def _renamed_metrics(d: dict[str, Any]) -> dict[str, Any]:
-    """A stored result with old metric names, under the current ones (values unchanged)."""
-
-    def rename(m: dict) -> dict:
-        return {RENAMED_METRICS.get(k, k): v for k, v in m.items()}
-
-    scenes = [
-        {**s, "metrics": rename(s["metrics"]), "metrics_std": rename(s.get("metrics_std", {}))}
-        for s in d["scenes"]
-    ]
-    config = dict(d.get("config") or {})
-    if isinstance(config.get("metrics"), list):
-        config["metrics"] = [RENAMED_METRICS.get(m, m) for m in config["metrics"]]
-    return {**d, "scenes": scenes, "config": config}

@@ -398,7 +398,7 @@ class LatentSTGCNBase(nn.Module):
         self.prior_encoder = STGCNEncoder(prior_blocks, kernel_size, dropout=0.0)
         self.recog_encoder = STGCNEncoder(recog_blocks, kernel_size, dropout=recog_dropout)
 
-    # the model option ``trajbench.protocols.temperature`` scales (spread-matched best-of-K)
+    # the model option ``trajbench.bench.temperature`` scales (spread-matched best-of-K)
     temperature_option = "prior_std_scale"
 
     # -- to implement

@@ -88,7 +88,7 @@ class SocialSTGCNN(nn.Module):
         raw = self(batch.obs_rel.permute(0, 3, 1, 2), batch.obs_laplacian, batch.mask)
         return BivariateGaussian.from_raw(raw.permute(0, 2, 3, 1).unsqueeze(0))
 
-    # the model option ``trajbench.protocols.temperature`` scales (spread-matched best-of-K)
+    # the model option ``trajbench.bench.temperature`` scales (spread-matched best-of-K)
     temperature_option = "sigma_scale"
 
     def predict(

@@ -89,13 +89,14 @@ def mixture_hdr_level(
     truth: torch.Tensor,
     draws: int,
     gen: torch.Generator,
-    rank_gen: torch.Generator | None = None,
+    rank_gen: torch.Generator | torch.Tensor | None = None,
 ) -> torch.Tensor:
     """u (G,) of truth (2, G) under equal-weight mixtures: means (M, 2, G), covariances
     (M, 4, G) as (xx, xy, yx, yy). Monte Carlo: ``draws`` points from the mixture, draw h
     from component h mod M (stratified, as ``sample_displacements``); R = the number of
-    draws denser than the truth, u = (R + U) / (draws + 1) with U from ``rank_gen``
-    (without one: R / draws, the old, floored level). Computed relative to the truth, in
+    draws denser than the truth, u = (R + U) / (draws + 1) with U from ``rank_gen`` (a
+    generator, or the (G,) uniforms themselves; without one: R / draws, the old, floored
+    level). Computed relative to the truth, in
     float32.
     """
     m, _, g = mean.shape
@@ -125,7 +126,10 @@ def mixture_hdr_level(
         out[e] = (dens[1:] > dens[:1]).double().sum(0)
     if rank_gen is None:
         return out / draws
-    u = torch.rand(g, generator=rank_gen, dtype=torch.float64, device=rank_gen.device)
+    if isinstance(rank_gen, torch.Tensor):
+        u = rank_gen
+    else:
+        u = torch.rand(g, generator=rank_gen, dtype=torch.float64, device=rank_gen.device)
     return randomised_level(out, draws, u.to(out.device))
 
 

@@ -92,7 +92,7 @@ def test_a_run_another_campaign_took_meanwhile_is_not_started_twice(tmp_path: Pa
     )
     started = []
 
-    def fake_command(run, reports, data_root, resume):
+    def fake_command(run, reports, data_root, resume, extra=()):
         started.append(run)
         return [sys.executable, "-c", other, str(hotel_pid)]
 

@@ -48,13 +48,18 @@ def paper_grid(seeds: int = 3) -> list[Run]:
 
 
 def running(run: Run, reports: Path) -> bool:
-    """Whether a campaign process is training this run now (its pid file is live)."""
+    """Whether a campaign process is training this run now (its pid file is live).
+
+    The one "is this run taken" check of both executors (the Ray executor calls it on
+    the worker before it starts a run); a run-directory lock can replace it here."""
     pid_file = run.dir(reports) / "campaign.pid"
     try:
         pid = int(pid_file.read_text())
+        stat = Path(f"/proc/{pid}/stat").read_text()
     except (OSError, ValueError):
         return False
-    return Path(f"/proc/{pid}").exists()
+    # a killed trainer nobody has reaped yet (a zombie, state Z) is not training
+    return stat.rpartition(")")[2].split()[:1] != ["Z"]
 
 
 def status(run: Run, reports: Path) -> str:
@@ -123,7 +128,10 @@ def time_left(runs: list[Run], reports: Path, planned: int = 250) -> dict[Run, f
     return out
 
 
-def command(run: Run, reports: Path, data_root: str | None, resume: bool) -> list[str]:
+def command(
+    run: Run, reports: Path, data_root: str | None, resume: bool, extra: tuple[str, ...] = ()
+) -> list[str]:
+    """The ``trajbench train`` command line of one run; ``extra`` adds flags (``--epochs``)."""
     cmd = [
         sys.executable,
         "-m",
@@ -143,12 +151,32 @@ def command(run: Run, reports: Path, data_root: str | None, resume: bool) -> lis
     ]
     if data_root:
         cmd += ["--data-root", data_root]
-    return cmd + (["--resume"] if resume else [])
+    return cmd + list(extra) + (["--resume"] if resume else [])
+
+
+def train_flags(epochs: int | None = None) -> tuple[str, ...]:
+    """Flags every run of a campaign passes to ``trajbench train`` besides its cell's."""
+    return ("--epochs", str(epochs)) if epochs is not None else ()
+
+
+def retryable(run: Run, reports: Path, rc: int) -> bool:
+    """A failed run is tried again, unless it diverged (exit 3 or ``diverged.json``): the
+    same seed diverges again, so a retry would only burn time."""
+    return rc != 3 and status(run, reports) != "diverged"
 
 
 def run_campaign(
-    runs: list[Run], reports: Path, *, jobs: int = 2, data_root: str | None = None
+    runs: list[Run],
+    reports: Path,
+    *,
+    jobs: int = 2,
+    data_root: str | None = None,
+    epochs: int | None = None,
+    retries: int = 0,
 ) -> list[tuple[Run, int]]:
+    """Train ``runs`` as local subprocesses, ``jobs`` at a time; a run that fails (other
+    than by diverging) is started again, resuming, up to ``retries`` more times."""
+    tries: dict[Run, int] = {}
     states = {r: status(r, reports) for r in runs}
     todo = [r for r in runs if states[r] in ("new", "partial")]
     elsewhere = [r for r in runs if states[r] == "running"]
@@ -173,9 +201,9 @@ def run_campaign(
             out.mkdir(parents=True, exist_ok=True)
             resume = now == "partial"
             log = open(out / "stdout.log", "a")
-            proc = subprocess.Popen(
-                command(run, reports, data_root, resume), stdout=log, stderr=subprocess.STDOUT
-            )
+            cmd = command(run, reports, data_root, resume, train_flags(epochs))
+            proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+            tries[run] = tries.get(run, 0) + 1
             (out / "campaign.pid").write_text(str(proc.pid))
             active.append((run, proc))
             print(f"start {run.model} {run.scene} seed{run.seed}", flush=True)
@@ -183,8 +211,11 @@ def run_campaign(
         for run, proc in list(active):
             if proc.poll() is not None:
                 active.remove((run, proc))
-                finished.append((run, proc.returncode))
-                print(
-                    f"end {run.model} {run.scene} seed{run.seed}: rc={proc.returncode}", flush=True
-                )
+                rc = proc.returncode
+                print(f"end {run.model} {run.scene} seed{run.seed}: rc={rc}", flush=True)
+                if rc != 0 and tries[run] <= retries and retryable(run, reports, rc):
+                    todo.insert(0, run)
+                    print(f"retry {run.model} {run.scene} seed{run.seed}", flush=True)
+                    continue
+                finished.append((run, rc))
     return finished

@@ -16,6 +16,7 @@ from trajbench.bench.campaign import (
     status,
     time_left,
 )
+from trajbench.bench.campaign_state import is_live, load_state, shown
 from trajbench.datasets.scenes import SCENES
 
 
@@ -29,6 +30,22 @@ def register(sub) -> None:
     p.add_argument("--models", default=None, help="comma-separated subset of models")
     p.add_argument("--scenes", default=None, help="comma-separated subset of scenes")
     p.add_argument("--data-root", default=None)
+    p.add_argument("--epochs", type=int, default=None, help="epochs per run (default: paper's)")
+    p.add_argument("--retries", type=int, default=2, help="restarts of a failed run (not diverged)")
+    p.add_argument(
+        "--executor",
+        choices=("local", "ray"),
+        default="local",
+        help="local subprocesses (default) or one Ray task per run (extra: .[ray])",
+    )
+    p.add_argument("--address", default=None, help="Ray cluster address (default: start one)")
+    p.add_argument(
+        "--results",
+        choices=("auto", "shared", "ship"),
+        default="auto",
+        help="Ray: train in --reports where the workers share it, else ship files back",
+    )
+    p.add_argument("--device", default=None, help="Ray: cuda[:N] asks each run for a GPU")
     p.set_defaults(func=run)
 
 
@@ -57,14 +74,26 @@ def run(args) -> int:
     reports = Path(args.reports)
     runs = select(args)
     if args.action == "status":
-        print_status(runs, reports, args.jobs)
+        print_status(runs, reports, args.jobs, planned=args.epochs or 250)
         return 0
-    failed = [
-        r
-        for r, rc in run_campaign(runs, reports, jobs=args.jobs, data_root=args.data_root)
-        if rc != 0
-    ]
-    return 1 if failed else 0
+    common = dict(jobs=args.jobs, data_root=args.data_root, epochs=args.epochs)
+    if args.executor == "ray":
+        from trajbench.bench.campaign_ray import run_campaign_ray  # Ray only if asked for
+
+        finished = run_campaign_ray(
+            runs,
+            reports,
+            address=args.address,
+            retries=args.retries,
+            device=getattr(args, "device", None),
+            results=args.results,
+            **common,
+        )
+    else:
+        if args.address:
+            raise SystemExit("--address is a Ray cluster's; add --executor ray")
+        finished = run_campaign(runs, reports, retries=args.retries, **common)
+    return 1 if any(rc != 0 for _, rc in finished) else 0
 
 
 def _duration(seconds: float | None) -> str:
@@ -76,17 +105,26 @@ def _duration(seconds: float | None) -> str:
     return f"{minutes:.0f} min" if minutes < 90 else f"{minutes / 60:.1f} h"
 
 
-def print_status(runs: list[Run], reports: Path, jobs: int) -> None:
-    """The run table, the counts by state, and an estimate of the training left."""
-    left = time_left(runs, reports)
+def print_status(runs: list[Run], reports: Path, jobs: int, planned: int = 250) -> None:
+    """The run table, the counts by state, and an estimate of the training left; with a
+    Ray campaign's state file, also queued and failed runs and where each one runs."""
+    left = time_left(runs, reports, planned)
+    doc = load_state(reports)
     rows, counts = [], {}
     for r in runs:
-        state, done = status(r, reports), epochs(r, reports)
+        state, where = shown(doc, r, status(r, reports))
+        done = epochs(r, reports)
         counts[state] = counts.get(state, 0) + 1
         progress = f"{done[0]}/{done[1]}" if done else ""
         rows.append([r.model, r.scene, r.seed, state, progress, _duration(left[r])])
-    headers = ["model", "scene", "seed", "status", "epochs", "left"]
+        if doc:
+            rows[-1].append(where)
+    headers = ["model", "scene", "seed", "status", "epochs", "left"] + (["where"] if doc else [])
     print(tabulate(rows, headers=headers, tablefmt="github"))
+    if doc:
+        going = "going" if is_live(doc) else "ended"
+        print(f"{doc.get('executor')} campaign {going} (state of {doc.get('updated')}, "
+              f"driver on {doc.get('driver', {}).get('host')})")  # fmt: skip
     print(", ".join(f"{n} {state}" for state, n in sorted(counts.items())))
     known = [v for v in left.values() if v]
     unknown = sum(v is None for v in left.values())

@@ -5,6 +5,7 @@ from __future__ import annotations
 import datetime as dt
 import os
 import platform
+import socket
 import subprocess
 from pathlib import Path
 from typing import Any
@@ -17,6 +18,8 @@ import trajbench
 # them would mark every result made while training as dirty.
 OUTPUT_DIRS = ("reports/",)
 MAX_DIRTY_FILES = 20
+# set by a campaign executor for the runs it starts: its name for the worker (a Ray node id)
+WORKER_ENV = "TRAJBENCH_WORKER"
 
 
 def git_commit() -> dict[str, Any]:
@@ -62,6 +65,14 @@ def machine() -> dict[str, Any]:
         "torch_threads": torch.get_num_threads(),
         "python": platform.python_version(),
     }
+
+
+def worker() -> dict[str, Any]:
+    """Who is training: the hostname, and the executor's worker name where it set one."""
+    out: dict[str, Any] = {"hostname": socket.gethostname()}
+    if os.environ.get(WORKER_ENV):
+        out["node"] = os.environ[WORKER_ENV]
+    return out
 
 
 def provenance(

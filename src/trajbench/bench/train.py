@@ -42,7 +42,7 @@ from tqdm import tqdm
 
 from trajbench.atomic import atomic_write_bytes, atomic_write_text
 from trajbench.bench.config import ConfigError, TrainConfig
-from trajbench.bench.provenance import provenance
+from trajbench.bench.provenance import provenance, worker
 from trajbench.datasets.batch import TrajBatch, collate
 from trajbench.datasets.window import Window
 from trajbench.models.checkpoint import load_meta, save_checkpoint
@@ -322,7 +322,7 @@ class Trainer:
         self.history: list[dict[str, Any]] = []
         self.provenance = provenance(
             config=config.to_dict(), data_sha256=data.sha256, seeds=[config.seed]
-        )
+        ) | {"worker": worker()}  # who trains this segment (a campaign spans machines)
         wide = batch_wide_batchnorms(self.model)
         if wide and config.packing != "window":
             log.warning("BatchNorm layers %s are not per-window: results depend on packing", wide)
@@ -482,7 +482,7 @@ class Trainer:
         prev = previous_meta.get("provenance") or {}
         if not prev:
             return
-        keys = ("commit", "dirty", "torch_version", "machine", "created")
+        keys = ("commit", "dirty", "torch_version", "machine", "worker", "created")
         segment = {k: prev.get(k) for k in keys} | {"until_epoch": self.epoch - 1}
         earlier = [s for s in prev.get("earlier_segments", []) if s["until_epoch"] < self.epoch - 1]
         self.provenance = {**self.provenance, "earlier_segments": [*earlier, segment]}

@@ -1,6 +1,6 @@
 """The campaign on Ray, end to end: a local 2-CPU Ray instance trains a tiny grid
 (2 models x 2 scenes x 1 seed x 2 epochs on synthetic scenes) with one worker killed
-mid-run, and every run ends bitwise equal to the local executor's.
+mid-run, and every run ends bitwise equal to the local executor's command run here.
 
 The worker is killed from inside its own run (a ``sitecustomize`` on the workers'
 path, armed per test by a small JSON file): right after the run commits epoch 0, the
@@ -18,8 +18,7 @@ from types import SimpleNamespace
 import pytest
 import torch
 
-from trajbench.bench import campaign
-from trajbench.bench.campaign import Run, run_campaign
+from trajbench.bench.campaign import Run, command, train_flags
 from trajbench.bench.campaign_state import load_state
 from trajbench.bench.cli import main
 from trajbench.bench.train import STATE_FILE
@@ -38,7 +37,7 @@ _config = os.environ.get("TB_TEST_KILL_CONFIG")
 _argv = getattr(sys, "orig_argv", [])
 if _config and os.path.isfile(_config) and "trajbench.bench.cli" in _argv and "train" in _argv:
     _cfg = json.load(open(_config))
-    _cell = [_argv[_argv.index(f) + 1] if f in _argv else None for f in ("--model", "--scene", "--seed")]
+    _cell = [_argv[_argv.index(f) + 1] for f in ("--model", "--scene", "--seed") if f in _argv]
     if _cell == _cfg["run"]:
         import signal, time
         _replace = os.replace
@@ -105,15 +104,13 @@ def cluster(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def reference(cluster) -> Path:
-    """The same grid with the local executor (subprocesses on this machine), never killed."""
+    """The grid never killed: each run's ``trajbench train`` command line as the local
+    executor builds it, run in this process (the same code, without 4 interpreter starts)."""
     reports = cluster.root / "local"
-    sleep = campaign.time.sleep
-    campaign.time.sleep = lambda s: sleep(min(s, 0.2))
-    try:
-        finished = run_campaign(GRID, reports, jobs=2, data_root=str(cluster.data), epochs=EPOCHS)
-    finally:
-        campaign.time.sleep = sleep
-    assert {r: rc for r, rc in finished} == {r: 0 for r in GRID}
+    for run in GRID:
+        argv = command(run, reports, str(cluster.data), False, train_flags(EPOCHS))
+        assert argv[1:4] == ["-m", "trajbench.bench.cli", "train"]
+        assert main(argv[3:]) == 0
     return reports
 
 

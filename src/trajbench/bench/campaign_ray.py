@@ -42,6 +42,7 @@ EXTRA_HINT = "pip install -e '.[ray]'"
 RESULTS = ("auto", "shared", "ship")
 COMMIT = f"last/{STATE_FILE}"  # the trainer writes it last in every epoch: the commit point
 NOT_SHIPPED = ("campaign.pid",)
+RETRY_WAIT_S = 30.0
 # sets the parent-death signal, then becomes the trainer: a worker killed by Ray, the
 # OOM killer or a lost node takes its run with it, instead of leaving it training unseen
 _DIE_WITH_PARENT = (
@@ -130,9 +131,13 @@ def train_task(
     results: str,
     shipped: dict[str, bytes] | None,
     poll_s: float,
+    wait_s: float = 0.0,
 ) -> Iterator[dict[str, Any]]:
     """One run on a Ray worker: a generator of events for the driver ("started",
-    "progress", "files", "elsewhere", and "exit" with the trainer's exit status)."""
+    "progress", "files", "elsewhere", and "exit" with the trainer's exit status).
+
+    ``wait_s``: how long a run that looks taken may take to become free (a retry: the
+    killed attempt's trainer may still be dying) before it counts as another's."""
     import ray
 
     run = Run(*cell)
@@ -148,9 +153,12 @@ def train_task(
     root = Path(reports) if shared else scratch
     run_dir = run.dir(root)
     try:
-        if shared and running(run, root):
-            yield {"event": "elsewhere", "host": host, "node": node}
-            return
+        deadline = time.monotonic() + wait_s
+        while shared and running(run, root):
+            if time.monotonic() >= deadline:
+                yield {"event": "elsewhere", "host": host, "node": node}
+                return
+            time.sleep(0.2)
         if not shared:
             for rel, data in (shipped or {}).items():
                 atomic_write_bytes(run_dir / rel, data)
@@ -285,14 +293,19 @@ def _drive(ray, runs, reports, data_root, epochs, retries, device, results, poll
     finished: list[tuple[Run, int]] = []
 
     def submit(run: Run) -> None:
-        if running(run, reports):
+        attempts = state.get(run, "attempts", 0) + 1
+        # a retry's run may look taken by its own killed attempt for a moment: the worker
+        # waits for that to clear (a run trained in a scratch folder has no pid file here)
+        if attempts == 1 and running(run, reports):
             state.set(run, state="elsewhere")
             _say(run, "running elsewhere:")
             return
-        attempts = state.get(run, "attempts", 0) + 1
         shipped = None if results == "shared" else _files(run.dir(reports))
         cell = (run.model, run.scene, run.seed)
-        gen = task.remote(cell, str(reports), state.id, data_root, flags, results, shipped, poll_s)
+        wait_s = 0.0 if attempts == 1 else RETRY_WAIT_S
+        gen = task.remote(
+            cell, str(reports), state.id, data_root, flags, results, shipped, poll_s, wait_s
+        )
         inflight[gen] = run
         state.set(run, state="queued", attempts=attempts, host=None, node=None)
 

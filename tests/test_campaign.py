@@ -110,3 +110,76 @@ def test_filters_pick_single_cells_and_name_unknown_values(tmp_path: Path, capsy
     assert rows == ["| cvae_stgcnn.z20 | hotel   |      2 | new      |          | ?      |"]
     with pytest.raises(SystemExit, match="--scenes: unknown mars; expected eth"):
         main([*base, "--scenes", "hotel,mars"])
+
+
+def test_a_failed_run_is_retried_a_bounded_number_of_times_a_diverged_one_never(
+    tmp_path: Path, monkeypatch
+):
+    import sys
+
+    flaky, broken, diverged = (Run("social_stgcnn", s, 0) for s in ("eth", "hotel", "univ"))
+    tries: dict[Run, int] = {}
+
+    def fake_command(run, reports, data_root, resume, extra=()):
+        tries[run] = tries.get(run, 0) + 1
+        assert extra == ("--epochs", "2") and resume == (tries[run] > 1 and run is flaky)
+        if run is flaky:  # fails once, after writing an epoch
+            _state(reports, run, 1, 2) if tries[run] == 1 else None
+            return [sys.executable, "-c", f"raise SystemExit({int(tries[run] == 1)})"]
+        if run is diverged:
+            (run.dir(reports) / "diverged.json").write_text("{}")
+            return [sys.executable, "-c", "raise SystemExit(3)"]
+        return [sys.executable, "-c", "raise SystemExit(1)"]
+
+    monkeypatch.setattr(campaign, "command", fake_command)
+    pause = campaign.time.sleep
+    monkeypatch.setattr(campaign.time, "sleep", lambda s: pause(min(s, 0.05)))
+    finished = campaign.run_campaign(
+        [flaky, broken, diverged], tmp_path, jobs=3, epochs=2, retries=2
+    )
+    assert dict(finished) == {flaky: 0, broken: 1, diverged: 3}
+    assert tries == {flaky: 2, broken: 3, diverged: 1}
+
+
+def test_status_shows_a_ray_campaigns_queued_running_and_failed_runs(tmp_path: Path, capsys):
+    from trajbench.bench.campaign_state import CampaignState, load_state
+
+    runs = [Run("social_stgcnn", s, 0) for s in ("eth", "hotel", "univ", "zara1", "zara2")]
+    queued, live, failed, done, diverged = runs
+    _state(tmp_path, live, 3)
+    _state(tmp_path, failed, 1)
+    _state(tmp_path, done, 250)
+    diverged.dir(tmp_path).mkdir(parents=True)
+    (diverged.dir(tmp_path) / "diverged.json").write_text("{}")
+    state = CampaignState(tmp_path, runs, "ray", None)  # this process plays the driver
+    state.set(live, state="running", host="node7", node="0123456789abcdef")
+    state.set(failed, state="failed", host="node3", error="rc=1")
+    state.set(done, state="done")
+    state.write()
+    args = ["campaign", "status", "--reports", str(tmp_path), "--seeds", "1"]
+    assert main([*args, "--models", "social_stgcnn"]) == 0
+    out = capsys.readouterr().out
+    assert (
+        "| social_stgcnn | eth     |      0 | queued   |          | ?      |                  |"
+        in out
+    )
+    assert "| hotel   |      0 | running  | 3/250    | ?      | node7 (01234567) |" in out
+    assert "| univ    |      0 | failed   | 1/250    | ?      | node3            |" in out
+    assert "1 diverged, 1 done, 1 failed, 1 queued, 1 running" in out
+    assert "ray campaign going" in out
+    state.close()  # the driver ended: queued and running no longer apply, failed still does
+    assert load_state(tmp_path)["finished"] is True
+    assert main([*args, "--models", "social_stgcnn"]) == 0
+    out = capsys.readouterr().out
+    assert "1 diverged, 1 done, 1 failed, 1 new, 1 partial" in out and "campaign ended" in out
+
+
+def test_the_ray_executor_without_ray_names_the_extra(tmp_path: Path, monkeypatch, capsys):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray raises ImportError
+    args = ["campaign", "run", "--executor", "ray", "--reports", str(tmp_path), "--seed", "0"]
+    with pytest.raises(SystemExit, match=r"needs Ray.*pip install -e '\.\[ray\]'"):
+        main([*args, "--models", "social_stgcnn", "--scenes", "eth"])
+    with pytest.raises(SystemExit, match="--address is a Ray cluster's; add --executor ray"):
+        main(["campaign", "run", "--address", "auto", "--reports", str(tmp_path), "--seed", "0"])

@@ -183,3 +183,23 @@ def test_the_ray_executor_without_ray_names_the_extra(tmp_path: Path, monkeypatc
         main([*args, "--models", "social_stgcnn", "--scenes", "eth"])
     with pytest.raises(SystemExit, match="--address is a Ray cluster's; add --executor ray"):
         main(["campaign", "run", "--address", "auto", "--reports", str(tmp_path), "--seed", "0"])
+
+
+def test_compare_names_runs_whose_weights_differ(tmp_path: Path, capsys) -> None:
+    import torch
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    runs = [Run("social_stgcnn", s, 0) for s in ("eth", "hotel", "univ")]
+    for reports in (a, b):
+        for r in runs[:2]:
+            _state(reports, r, 2, 2)
+            w = torch.arange(3.0) + (r.scene == "hotel" and reports == b) * 1e-7
+            torch.save({"model": {"w": w}}, r.dir(reports) / "last" / "state.pt")
+            (r.dir(reports) / "best").mkdir()
+            torch.save({"w": torch.ones(2)}, r.dir(reports) / "best" / "weights.pt")
+    args = ["campaign", "compare", "--reports", str(a), "--against", str(b), "--seed", "0"]
+    assert main([*args, "--models", "social_stgcnn"]) == 1
+    out = capsys.readouterr().out
+    assert "same: social_stgcnn eth seed0" in out
+    assert "DIFFERENT last/state.pt: social_stgcnn hotel seed0" in out
+    assert "2 runs done in both, 1 with different weights" in out  # univ is in neither

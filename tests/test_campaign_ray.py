@@ -18,7 +18,7 @@ from types import SimpleNamespace
 import pytest
 import torch
 
-from trajbench.bench.campaign import Run, command, train_flags
+from trajbench.bench.campaign import Run, command, differing_weights, train_flags
 from trajbench.bench.campaign_state import load_state
 from trajbench.bench.cli import main
 from trajbench.bench.train import STATE_FILE
@@ -123,12 +123,7 @@ def _arm_kill(cluster, reports: Path) -> Path:
 
 
 def _assert_same_weights(a: Path, b: Path) -> None:
-    for name in (f"last/{STATE_FILE}", "best/weights.pt"):
-        wa, wb = (torch.load(d / name, weights_only=True) for d in (a, b))
-        wa, wb = (w["model"] if "model" in w else w for w in (wa, wb))
-        assert wa.keys() == wb.keys()
-        for k in wa:
-            assert torch.equal(wa[k], wb[k]), f"{a}/{name}: {k} differs from {b}"
+    assert differing_weights(a, b) == [], f"{a} differs from {b}"
 
 
 def _assert_resumed_on_a_worker(run_dir: Path) -> None:
@@ -151,14 +146,19 @@ def test_tiny_grid_survives_a_killed_worker_bitwise(cluster, reference, capsys):
     assert {r: rc for r, rc in finished} == {r: 0 for r in GRID}
     assert marker.is_file(), "the worker was never killed"
     _assert_resumed_on_a_worker(KILLED.dir(reports))
-    for run in GRID:
-        _assert_same_weights(run.dir(reports), run.dir(reference))
+    capsys.readouterr()
+    cells = ["--seeds", "1", "--models", ",".join(MODELS), "--scenes", ",".join(SCENES)]
+    assert (
+        main(
+            ["campaign", "compare", "--reports", str(reports), "--against", str(reference), *cells]
+        )
+        == 0
+    )
+    assert "4 runs done in both, 0 with different weights" in capsys.readouterr().out
     doc = load_state(reports)
     assert doc["finished"] and {v["state"] for v in doc["runs"].values()} == {"done"}
     assert doc["runs"]["social_stgcnn/eth/seed0"]["attempts"] == 2
-    capsys.readouterr()
-    args = ["campaign", "status", "--reports", str(reports), "--seeds", "1", "--epochs", "2"]
-    assert main([*args, "--models", ",".join(MODELS), "--scenes", ",".join(SCENES)]) == 0
+    assert main(["campaign", "status", "--reports", str(reports), "--epochs", "2", *cells]) == 0
     out = capsys.readouterr().out
     assert "4 done" in out and "ray campaign ended" in out
 

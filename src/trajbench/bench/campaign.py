@@ -219,3 +219,20 @@ def run_campaign(
                     continue
                 finished.append((run, rc))
     return finished
+
+
+WEIGHT_FILES = ("last/state.pt", "best/weights.pt")
+
+
+def differing_weights(a: Path, b: Path) -> list[str]:
+    """The weight files of run folder ``a`` whose tensors are not bitwise those of ``b``
+    (``last/``'s final model and ``best/``), e.g. one executor's run against another's."""
+    import torch
+
+    out = []
+    for name in WEIGHT_FILES:
+        x, y = (torch.load(d / name, weights_only=True) for d in (a, b))
+        x, y = (t["model"] if "model" in t else t for t in (x, y))
+        if x.keys() != y.keys() or not all(torch.equal(x[k], y[k]) for k in x):
+            out.append(name)
+    return out

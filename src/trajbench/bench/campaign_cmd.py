@@ -10,6 +10,7 @@ from trajbench.bench.campaign import (
     ETH_ONLY,
     FULL,
     Run,
+    differing_weights,
     epochs,
     paper_grid,
     run_campaign,
@@ -22,7 +23,7 @@ from trajbench.datasets.scenes import SCENES
 
 def register(sub) -> None:
     p = sub.add_parser("campaign", help="train the paper's grid of runs (resumable)")
-    p.add_argument("action", choices=("run", "status"))
+    p.add_argument("action", choices=("run", "status", "compare"))
     p.add_argument("--reports", default="reports", help="reports folder holding runs/")
     p.add_argument("--seeds", type=int, default=3, help="training seeds 0..N-1")
     p.add_argument("--seed", type=int, default=None, help="only this training seed")
@@ -46,6 +47,7 @@ def register(sub) -> None:
         help="Ray: train in --reports where the workers share it, else ship files back",
     )
     p.add_argument("--device", default=None, help="Ray: cuda[:N] asks each run for a GPU")
+    p.add_argument("--against", default=None, help="compare: the other reports folder")
     p.set_defaults(func=run)
 
 
@@ -76,6 +78,8 @@ def run(args) -> int:
     if args.action == "status":
         print_status(runs, reports, args.jobs, planned=args.epochs or 250)
         return 0
+    if args.action == "compare":
+        return compare(runs, reports, args.against)
     common = dict(jobs=args.jobs, data_root=args.data_root, epochs=args.epochs)
     if args.executor == "ray":
         from trajbench.bench.campaign_ray import run_campaign_ray  # Ray only if asked for
@@ -94,6 +98,24 @@ def run(args) -> int:
             raise SystemExit("--address is a Ray cluster's; add --executor ray")
         finished = run_campaign(runs, reports, retries=args.retries, **common)
     return 1 if any(rc != 0 for _, rc in finished) else 0
+
+
+def compare(runs: list[Run], reports: Path, against: str | None) -> int:
+    """Whether the finished runs of two reports folders have bitwise the same weights
+    (one campaign on Ray, one local, say); 1 if any differ or none could be compared."""
+    if not against:
+        raise SystemExit("campaign compare: --against DIR names the reports folder to compare with")
+    other, compared, differ = Path(against), 0, 0
+    for r in runs:
+        if status(r, reports) != "done" or status(r, other) != "done":
+            continue
+        bad = differing_weights(r.dir(reports), r.dir(other))
+        compared, differ = compared + 1, differ + bool(bad)
+        print(
+            f"{'DIFFERENT ' + ', '.join(bad) if bad else 'same'}: {r.model} {r.scene} seed{r.seed}"
+        )
+    print(f"{compared} runs done in both, {differ} with different weights")
+    return 1 if differ or not compared else 0
 
 
 def _duration(seconds: float | None) -> str:

@@ -93,6 +93,7 @@ def cluster(tmp_path_factory):
     os.environ["TB_TEST_KILL_CONFIG"] = str(root / "kill.json")
     os.environ["TRAJBENCH_CACHE"] = str(root / "cache")
     os.environ["OMP_NUM_THREADS"] = "1"
+    os.environ["RAY_memory_monitor_refresh_ms"] = "0"  # as the CLI's local instance
     try:
         ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     finally:

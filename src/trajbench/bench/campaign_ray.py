@@ -23,12 +23,15 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -43,6 +46,7 @@ RESULTS = ("auto", "shared", "ship")
 COMMIT = f"last/{STATE_FILE}"  # the trainer writes it last in every epoch: the commit point
 NOT_SHIPPED = ("campaign.pid",)
 RETRY_WAIT_S = 30.0
+RAY_MEMORY_MONITOR = "RAY_memory_monitor_refresh_ms"
 # sets the parent-death signal, then becomes the trainer: a worker killed by Ray, the
 # OOM killer or a lost node takes its run with it, instead of leaving it training unseen
 _DIE_WITH_PARENT = (
@@ -115,6 +119,18 @@ class _Changes:
         return out
 
 
+def _scratch() -> Path:
+    """A fresh scratch folder for a shipped run, ``<tmp>/trajbench-scratch/<pid>-xxxx``;
+    those of workers that died (killed tasks skip their clean-up) are removed first."""
+    parent = Path(tempfile.gettempdir()) / "trajbench-scratch"
+    parent.mkdir(exist_ok=True)
+    for old in parent.iterdir():
+        pid = old.name.split("-", 1)[0]
+        if pid.isdigit() and not Path(f"/proc/{pid}").exists():
+            shutil.rmtree(old, ignore_errors=True)
+    return Path(tempfile.mkdtemp(prefix=f"{os.getpid()}-", dir=parent))
+
+
 def _tail(path: Path, lines: int = 5) -> str:
     try:
         return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
@@ -149,7 +165,7 @@ def train_task(
                "tail": f"{host} does not see the driver's reports folder {reports} "
                        "(not a shared filesystem?); use --results ship or auto"}  # fmt: skip
         return
-    scratch = None if shared else Path(tempfile.mkdtemp(prefix="trajbench-run-"))
+    scratch = None if shared else _scratch()
     root = Path(reports) if shared else scratch
     run_dir = run.dir(root)
     try:
@@ -187,10 +203,15 @@ def train_task(
                 yield {"event": "files" if files else "progress", "files": files, "epochs": now}
         files = changes(commits_only=False) if changes else {}
         tail = _tail(run_dir / "stdout.log")
+        _remove(scratch)  # before the last event: the driver may stop Ray once it has it
         yield {"event": "exit", "rc": proc.returncode, "files": files, "tail": tail}
     finally:
-        if scratch is not None:
-            shutil.rmtree(scratch, ignore_errors=True)
+        _remove(scratch)
+
+
+def _remove(scratch: Path | None) -> None:
+    if scratch is not None:
+        shutil.rmtree(scratch, ignore_errors=True)
 
 
 # ----------------------------------------------------------------------- the driver
@@ -261,13 +282,36 @@ def run_campaign_ray(
         if address:
             ray.init(address=address)
         else:
+            # Ray's memory monitor kills workers when the node, other users' processes
+            # included, nears full memory; a run uses well under 1 GB, so on a shared
+            # machine it would only kill runs for others' use (set it to enable it)
+            os.environ.setdefault(RAY_MEMORY_MONITOR, "0")
             ray.init(num_cpus=jobs, include_dashboard=False)
     try:
-        return _drive(ray, runs, reports.resolve(), data_root, epochs, retries, device,
-                      results, poll_s, address)  # fmt: skip
+        with _terminate_as_interrupt():
+            return _drive(ray, runs, reports.resolve(), data_root, epochs, retries, device,
+                          results, poll_s, address)  # fmt: skip
     finally:
         if started_here:
             ray.shutdown()
+
+
+@contextmanager
+def _terminate_as_interrupt() -> Iterator[None]:
+    """SIGTERM (``kill``, Slurm's time limit) stops the driver as Ctrl-C does: its tasks
+    are cancelled and the state file closed, instead of leaving runs training unseen."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _drive(ray, runs, reports, data_root, epochs, retries, device, results, poll_s, address):
@@ -308,6 +352,9 @@ def _drive(ray, runs, reports, data_root, epochs, retries, device, results, poll
         )
         inflight[gen] = run
         state.set(run, state="queued", attempts=attempts, host=None, node=None)
+        if results == "ship":  # known to train elsewhere: claim it now, not once it starts
+            claimed.add(run)
+            _claim(run.dir(reports))
 
     def end(run: Run, rc: int, tail: str) -> None:
         if run in claimed:
@@ -352,7 +399,7 @@ def _drive(ray, runs, reports, data_root, epochs, retries, device, results, poll
                     _write_back(run.dir(reports), event["files"])
                 if kind == "started":
                     state.set(run, state="running", host=event["host"], node=event["node"])
-                    if not event["shared"]:
+                    if not event["shared"] and run not in claimed:
                         claimed.add(run)
                         _claim(run.dir(reports))
                     how = "resume" if event["resume"] else "start"

@@ -185,14 +185,14 @@ def train_task(
             cmd = [sys.executable, "-c", _DIE_WITH_PARENT, str(os.getpid()), *cmd]
         env = {**os.environ, WORKER_ENV: node}
         with open(run_dir / "stdout.log", "ab") as log:
+            changes = None if shared else _Changes(run_dir)
+            if changes:
+                changes(commits_only=False)  # what the driver sent is not sent back
             proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
         if shared:
             (run_dir / "campaign.pid").write_text(str(proc.pid))
         yield {"event": "started", "host": host, "node": node, "pid": os.getpid(),
                "train_pid": proc.pid, "shared": shared, "resume": resume}  # fmt: skip
-        changes = None if shared else _Changes(run_dir)
-        if changes:
-            changes(commits_only=False)  # what the driver sent is not sent back
         progress = epochs(run, root)
         while proc.poll() is None:
             time.sleep(poll_s)
@@ -283,8 +283,8 @@ def run_campaign_ray(
             ray.init(address=address)
         else:
             # Ray's memory monitor kills workers when the node, other users' processes
-            # included, nears full memory; a run uses well under 1 GB, so on a shared
-            # machine it would only kill runs for others' use (set it to enable it)
+            # included, nears full memory; a run's own memory is small and steady, so on
+            # a shared machine it kills runs for others' use (set the variable to keep it)
             os.environ.setdefault(RAY_MEMORY_MONITOR, "0")
             ray.init(num_cpus=jobs, include_dashboard=False)
     try:
@@ -417,7 +417,7 @@ def _drive(ray, runs, reports, data_root, epochs, retries, device, results, poll
         for gen in inflight:  # an interrupted driver: stop its runs, they resume next time
             try:
                 ray.cancel(gen, force=True)
-            except Exception:  # noqa: BLE001 (best effort on the way out)
+            except Exception:  # best effort on the way out
                 pass
         for run in claimed:
             _release(run.dir(reports))

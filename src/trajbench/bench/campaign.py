@@ -154,9 +154,10 @@ def command(
     return cmd + list(extra) + (["--resume"] if resume else [])
 
 
-def train_flags(epochs: int | None = None) -> tuple[str, ...]:
+def train_flags(epochs: int | None = None, device: str | None = None) -> tuple[str, ...]:
     """Flags every run of a campaign passes to ``trajbench train`` besides its cell's."""
-    return ("--epochs", str(epochs)) if epochs is not None else ()
+    flags = ("--epochs", str(epochs)) if epochs is not None else ()
+    return flags + (("--device", device) if device else ())
 
 
 def retryable(run: Run, reports: Path, rc: int) -> bool:

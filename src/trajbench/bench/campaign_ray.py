@@ -331,7 +331,7 @@ def _drive(ray, runs, reports, data_root, epochs, retries, device, results, poll
     if device and device.startswith("cuda"):
         options["num_gpus"] = 1
     task = ray.remote(**options)(train_task)
-    flags = train_flags(epochs)
+    flags = train_flags(epochs, device)  # the trainer's --device, where it has one
     inflight: dict[Any, Run] = {}
     claimed: set[Run] = set()
     finished: list[tuple[Run, int]] = []

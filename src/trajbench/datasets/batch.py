@@ -77,6 +77,92 @@ class TrajBatch:
         }
         return replace(self, **moved)
 
+    def observed(self) -> ObsBatch:
+        """What ``predict`` may see: the observed frames only, as copies (no view of the
+        future frames' storage)."""
+        o = self.obs_len
+        return ObsBatch(
+            positions=self.positions[:, :o].clone(),
+            rel=self.rel[:, :o].clone(),
+            laplacian=self.laplacian[:, :o].clone(),
+            mask=self.mask.clone(),
+            scored=self.scored.clone(),
+            pred_len=self.pred_len,
+            obs_len=o,
+            dt=self.dt,
+        )
+
+
+class FutureAccessError(AttributeError):
+    """A predictor asked an observation-only batch for its future."""
+
+
+@dataclass(frozen=True)
+class ObsBatch:
+    """The observation-only batch ``predict`` gets: B windows padded to V agents.
+
+    positions, rel: (B, T_obs, V, 2); laplacian: (B, T_obs, V, V) (the observed graphs);
+    mask, scored: (B, V); ``pred_len`` frames are to be predicted. Nothing of the future
+    frames is reachable from it; ``fut``/``fut_rel`` raise ``FutureAccessError``.
+    """
+
+    positions: torch.Tensor
+    rel: torch.Tensor
+    laplacian: torch.Tensor
+    mask: torch.Tensor
+    scored: torch.Tensor
+    pred_len: int
+    obs_len: int = OBS_LEN
+    dt: float = DT
+
+    @property
+    def batch_size(self) -> int:
+        return self.positions.shape[0]
+
+    @property
+    def max_agents(self) -> int:
+        return self.positions.shape[2]
+
+    @property
+    def num_agents(self) -> torch.Tensor:
+        return self.mask.sum(-1)
+
+    @property
+    def obs(self) -> torch.Tensor:
+        return self.positions
+
+    @property
+    def obs_rel(self) -> torch.Tensor:
+        return self.rel
+
+    @property
+    def obs_laplacian(self) -> torch.Tensor:
+        return self.laplacian
+
+    @property
+    def last_obs(self) -> torch.Tensor:
+        return self.positions[:, -1]
+
+    def _no_future(self, name: str):
+        raise FutureAccessError(
+            f"predict gets an observation-only batch (ObsBatch): {name} is the future, "
+            "which only training_loss sees (on a TrajBatch)"
+        )
+
+    fut = property(lambda self: self._no_future("fut"))
+    fut_rel = property(lambda self: self._no_future("fut_rel"))
+
+    def observed(self) -> ObsBatch:
+        return self
+
+    def to(self, device: torch.device | str) -> ObsBatch:
+        moved = {
+            f.name: getattr(self, f.name).to(device)
+            for f in fields(self)
+            if isinstance(getattr(self, f.name), torch.Tensor)
+        }
+        return replace(self, **moved)
+
 
 def collate(
     windows: Sequence[Window], kernel: Kernel = "displacement", graph_frames: int | None = None

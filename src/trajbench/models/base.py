@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
 import torch
 
-from trajbench.datasets.batch import TrajBatch
+from trajbench.datasets.batch import ObsBatch
+from trajbench.models.noise import WindowNoise
 
 
 @dataclass(frozen=True)
@@ -59,25 +61,54 @@ class Prediction:
 
 @runtime_checkable
 class Predictor(Protocol):
+    """``predict`` sees an observation-only ``ObsBatch`` and draws from ``noise``, one
+    stream per window (``models.noise``). A predictor written for the older signature
+    ``predict(batch, *, num_samples, generator)`` still works (see ``call_predict``)."""
+
     meta: ModelMeta
 
-    def predict(
-        self, batch: TrajBatch, *, num_samples: int, generator: torch.Generator
-    ) -> Prediction: ...
+    def predict(self, batch: ObsBatch, *, num_samples: int, noise: WindowNoise) -> Prediction: ...
+
+
+_TAKES_NOISE: dict[type, bool] = {}
+
+
+def call_predict(model, batch: ObsBatch, *, num_samples: int, noise: WindowNoise) -> Prediction:
+    """``model.predict`` with ``noise=``, or ``generator=noise`` for a predictor written
+    before the noise argument (a ``WindowNoise`` is a ``torch.Generator``)."""
+    kind = type(model)
+    if kind not in _TAKES_NOISE:
+        try:
+            params = inspect.signature(model.predict).parameters
+            _TAKES_NOISE[kind] = "noise" in params or "generator" not in params
+        except (TypeError, ValueError):
+            _TAKES_NOISE[kind] = True
+    if _TAKES_NOISE[kind]:
+        return model.predict(batch, num_samples=num_samples, noise=noise)
+    return model.predict(batch, num_samples=num_samples, generator=noise)
 
 
 def sample_displacements(
-    g: BivariateGaussian, num_samples: int, generator: torch.Generator
+    g: BivariateGaussian,
+    num_samples: int,
+    noise: WindowNoise | torch.Generator,
+    mask: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Draw S displacement samples (S, B, T, V, 2) from component 0..M-1 in turn.
 
     Sampling is independent per (t, agent) as upstream does; with M components, sample
-    s uses component s mod M.
+    s uses component s mod M. With a ``WindowNoise`` and the batch's ``mask`` (B, V),
+    each window's standard normals come from its own stream (padding-independent); a
+    plain generator draws one padded tensor.
     """
     m = g.mu.shape[0]
     idx = torch.arange(num_samples) % m
     mu, sigma, rho = g.mu[idx], g.sigma[idx], g.rho[idx]
-    eps = torch.randn(mu.shape, generator=generator, dtype=mu.dtype, device=mu.device)
+    if isinstance(noise, WindowNoise) and mask is not None:
+        t = mu.shape[2]  # (B, S, T, 2, V) -> (S, B, T, V, 2)
+        eps = noise.normal((num_samples, t, 2), mask, mu.dtype).permute(1, 0, 2, 4, 3)
+    else:
+        eps = torch.randn(mu.shape, generator=noise, dtype=mu.dtype, device=mu.device)
     x = sigma[..., 0] * eps[..., 0]
     y = sigma[..., 1] * (rho * eps[..., 0] + torch.sqrt(1 - rho * rho) * eps[..., 1])
     return mu + torch.stack([x, y], -1)

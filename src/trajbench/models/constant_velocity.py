@@ -12,8 +12,9 @@ import math
 
 import torch
 
-from trajbench.datasets.batch import TrajBatch
+from trajbench.datasets.batch import ObsBatch
 from trajbench.models.base import ModelMeta, Prediction, to_absolute
+from trajbench.models.noise import WindowNoise, as_window_noise
 from trajbench.models.registry import register_model
 
 
@@ -32,13 +33,12 @@ class ConstantVelocity:
             variant={"heading_std_deg": heading_std_deg},
         )
 
-    def predict(
-        self, batch: TrajBatch, *, num_samples: int, generator: torch.Generator
-    ) -> Prediction:
+    def predict(self, batch: ObsBatch, *, num_samples: int, noise: WindowNoise) -> Prediction:
         vel = batch.obs_rel[:, -1]  # (B, V, 2)
         shape = (num_samples, *vel.shape[:-1])
         if self.heading_std > 0:
-            angle = torch.randn(shape, generator=generator, device=vel.device) * self.heading_std
+            noise = as_window_noise(noise, batch.batch_size)
+            angle = noise.normal((num_samples,), batch.mask).transpose(0, 1) * self.heading_std
         else:
             angle = torch.zeros(shape, device=vel.device)
         cos, sin = torch.cos(angle), torch.sin(angle)

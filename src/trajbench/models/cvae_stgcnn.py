@@ -61,11 +61,12 @@ from typing import Any, Literal
 import torch
 from torch import nn
 
-from trajbench.datasets.batch import TrajBatch
+from trajbench.datasets.batch import ObsBatch, TrajBatch
 from trajbench.models.base import BivariateGaussian, ModelMeta, Prediction, to_absolute
 from trajbench.models.checkpoint import load_state_dict
 from trajbench.models.layers import STGCNBlock, masked
 from trajbench.models.losses import bivariate_nll as bivariate_nll_per_window
+from trajbench.models.noise import WindowNoise
 from trajbench.models.registry import register_model
 
 PAPER = "Liu & Olaverri-Monreal, CVAE on Social-STGCNN (seed paper)"
@@ -398,7 +399,7 @@ class LatentSTGCNBase(nn.Module):
         raise NotImplementedError
 
     # -- latent access (used by trajbench.protocols.latent)
-    def encode_prior(self, batch: TrajBatch) -> LatentGaussian:
+    def encode_prior(self, batch: TrajBatch | ObsBatch) -> LatentGaussian:
         """p(z | past): the prior network on the observed frames."""
         v = batch.obs_rel.permute(0, 3, 1, 2)
         emb = self.prior_encoder(v, batch.obs_laplacian, batch.mask)
@@ -423,7 +424,7 @@ class LatentSTGCNBase(nn.Module):
             q = LatentGaussian(q.mu + self.recog_noise_std * noise, q.logvar, q.mask)
         return q
 
-    def decode(self, batch: TrajBatch, z: torch.Tensor) -> torch.Tensor:
+    def decode(self, batch: TrajBatch | ObsBatch, z: torch.Tensor) -> torch.Tensor:
         """Raw decoder output (M, B, 20, V, 5) for latents z (M, B, *unit_shape, A).
 
         The 5 parameters are upstream's (mu_x, mu_y, log sigma_x, log sigma_y, rho_raw)
@@ -442,7 +443,9 @@ class LatentSTGCNBase(nn.Module):
             out.append(raw.reshape(k, b, *raw.shape[1:]))
         return torch.cat(out) if len(out) > 1 else out[0]
 
-    def sample_latent(self, dist: LatentGaussian, num: int, rng: WindowRandom) -> torch.Tensor:
+    def sample_latent(
+        self, dist: LatentGaussian, num: int, rng: WindowRandom | WindowNoise
+    ) -> torch.Tensor:
         """num reparameterised draws (num, B, *unit_shape, A), zero at padded agents."""
         eps = rng.normal((num, *dist.unit_shape), dist.mask).transpose(0, 1)
         return dist.mu + dist.std * eps  # padded: mu = 0 and eps = 0
@@ -494,11 +497,13 @@ class LatentSTGCNBase(nn.Module):
 
     # -- inference
     @torch.no_grad()
-    def predict(
-        self, batch: TrajBatch, *, num_samples: int, generator: torch.Generator
-    ) -> Prediction:
-        """z ~ prior (M draws), decode, then positions: sampled or the decoded mean."""
-        rng = WindowRandom(generator, batch.batch_size, self.rng)
+    def predict(self, batch: ObsBatch, *, num_samples: int, noise: WindowNoise) -> Prediction:
+        """z ~ prior (M draws), decode, then positions: sampled or the decoded mean.
+
+        Draws come from each window's own stream of ``noise`` (``rng="batch"``: one
+        padded draw from it as a generator)."""
+        per_window = isinstance(noise, WindowNoise) and self.rng == "per_window"
+        rng = noise if per_window else WindowRandom(noise, batch.batch_size, self.rng)
         m = self.num_components or num_samples
         p = self.encode_prior(batch)
         z = self.sample_latent(p, m, rng)

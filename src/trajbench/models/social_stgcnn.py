@@ -14,7 +14,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from trajbench.datasets.batch import TrajBatch
+from trajbench.datasets.batch import ObsBatch, TrajBatch
 from trajbench.models.base import (
     BivariateGaussian,
     ModelMeta,
@@ -25,6 +25,7 @@ from trajbench.models.base import (
 from trajbench.models.checkpoint import load_state_dict
 from trajbench.models.layers import STGCNBlock, masked
 from trajbench.models.losses import bivariate_nll
+from trajbench.models.noise import WindowNoise
 from trajbench.models.registry import register_model
 
 
@@ -78,16 +79,14 @@ class SocialSTGCNN(nn.Module):
         n, t, c, w = v.shape
         return v.reshape(n, c, t, w)
 
-    def gaussian(self, batch: TrajBatch) -> BivariateGaussian:
+    def gaussian(self, batch: TrajBatch | ObsBatch) -> BivariateGaussian:
         """Per-step displacement Gaussians, one component: (1, B, T_pred, V, ...)."""
         raw = self(batch.obs_rel.permute(0, 3, 1, 2), batch.obs_laplacian, batch.mask)
         return BivariateGaussian.from_raw(raw.permute(0, 2, 3, 1).unsqueeze(0))
 
-    def predict(
-        self, batch: TrajBatch, *, num_samples: int, generator: torch.Generator
-    ) -> Prediction:
+    def predict(self, batch: ObsBatch, *, num_samples: int, noise: WindowNoise) -> Prediction:
         g = self.gaussian(batch)
-        disp = sample_displacements(g, num_samples, generator)
+        disp = sample_displacements(g, num_samples, noise, batch.mask)
         return Prediction(samples=to_absolute(disp, batch.last_obs), gaussian=g)
 
     def training_loss(

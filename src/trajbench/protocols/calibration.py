@@ -26,7 +26,6 @@ import torch
 
 from trajbench.protocols.draws import (
     SALT_HDR,
-    derived_generator,
     draw_chunks,
     inv_logdet_2x2,
     option,
@@ -34,6 +33,7 @@ from trajbench.protocols.draws import (
     quad_form,
     sample_major,
     scored_agents,
+    window_normal,
 )
 from trajbench.protocols.kde import DEFAULT_MIN_VAR, kde_logpdf
 from trajbench.protocols.metric_registry import (
@@ -66,7 +66,11 @@ def expected_calibration_error(rows: torch.Tensor) -> float:
 
 
 def mixture_hdr_level(
-    mean: torch.Tensor, cov: torch.Tensor, truth: torch.Tensor, draws: int, gen: torch.Generator
+    mean: torch.Tensor,
+    cov: torch.Tensor,
+    truth: torch.Tensor,
+    draws: int,
+    gen: torch.Generator | torch.Tensor,
 ) -> torch.Tensor:
     """u (G,) of truth (2, G) under equal-weight mixtures: means (M, 2, G), covariances
     (M, 4, G) as (xx, xy, yx, yy). Monte Carlo: ``draws`` points from the mixture, draw h
@@ -86,7 +90,10 @@ def mixture_hdr_level(
         l10 = sxy / l00
         l11 = torch.sqrt(syy - l10 * l10)
         c00, c10, c11 = (v.float()[comp] for v in (l00, l10, l11))  # (H, g)
-        eps = torch.randn((2, draws, mu0.shape[1]), generator=gen, device=mean.device)
+        if isinstance(gen, torch.Tensor):  # per-window normals (2, draws, G), drawn already
+            eps = gen[:, :, e].to(mean.device)
+        else:
+            eps = torch.randn((2, draws, mu0.shape[1]), generator=gen, device=mean.device)
         x0 = torch.addcmul(mu0[comp], c00, eps[0])  # (H, g)
         x1 = torch.addcmul(torch.addcmul(mu1[comp], c10, eps[0]), c11, eps[1])
         # points: the truth (0, 0) then the draws; log density under every component
@@ -120,9 +127,9 @@ def _gaussian_levels(ctx: MetricContext) -> tuple[torch.Tensor, torch.Tensor]:
     mu = sample_major(mean, b_idx, v_idx)  # (M, 2, A * T)
     c = sample_major(cov.flatten(-2), b_idx, v_idx)  # (M, 4, A * T)
     truth = sample_major(batch.fut.double()[None], b_idx, v_idx)[0]  # (2, A * T)
-    gen = derived_generator(ctx, slice(None), SALT_HDR, device=mean.device)
     n = option(ctx, "hdr_samples", DEFAULT_HDR_SAMPLES)
-    return mixture_hdr_level(mu, c, truth, n, gen).reshape(a, t), b_idx
+    eps = window_normal(ctx, b_idx, t, n, SALT_HDR)  # each window's own stream
+    return mixture_hdr_level(mu, c, truth, n, eps).reshape(a, t), b_idx
 
 
 def _sample_levels(ctx: MetricContext) -> tuple[list[torch.Tensor], list[torch.Tensor]]:

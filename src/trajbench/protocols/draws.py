@@ -1,11 +1,11 @@
 """Shared plumbing of the probabilistic metrics.
 
 - Extra sample draws: KDE-NLL wants 1000 samples, far more than the K of best-of-K. A
-  metric asks ``ctx.model`` itself, one chunk of windows at a time (1000 samples of a
-  512-window batch would not fit in memory), with a generator derived from the
-  evaluation seed and the chunk's window indices. The evaluation generator is never
-  advanced, so adding a metric never changes the K samples (or ADE/FDE) of a later batch,
-  and two metrics that draw for the same chunk see the same samples.
+  metric asks ``ctx.model`` itself, one chunk of a prediction group at a time (1000
+  samples of a 512-window batch would not fit in memory), with each window's own stream
+  for the purpose ``SALT_DRAW`` (``models.noise``). Nothing is shared with the K samples,
+  so adding a metric never changes them (or ADE/FDE), and two metrics that draw for the
+  same windows see the same samples.
 - A per-batch memo (``MetricContext.memo``), so metrics that share one expensive pass
   (``kde_nll`` and ``kde_degenerate``; ``amd`` and ``amv``) run it once per batch.
 - The model's Gaussian over *positions*: upstream draws every step's displacement
@@ -20,16 +20,18 @@ from collections.abc import Callable, Iterator
 from dataclasses import fields, replace
 from typing import TypeVar
 
-import numpy as np
 import torch
 
 from trajbench.datasets.batch import TrajBatch
+from trajbench.models import noise as noise_salts
 from trajbench.models.base import (
     BivariateGaussian,
     Prediction,
     sample_displacements,
     to_absolute,
 )
+from trajbench.models.noise import WindowNoise
+from trajbench.protocols.contract import predict_checked
 from trajbench.protocols.metric_registry import MetricContext
 
 T = TypeVar("T")
@@ -115,24 +117,58 @@ def window_chunks(batch: TrajBatch, num_samples: int, budget: int) -> Iterator[s
         yield slice(start, len(counts))
 
 
+def context_noise(ctx: MetricContext) -> WindowNoise:
+    """The per-window streams of the context's windows (``ctx.generator`` in evaluation;
+    for a context built around a plain generator, windows keyed by their index)."""
+    g = ctx.generator
+    if isinstance(g, WindowNoise) and g.batch_size == ctx.batch.batch_size:
+        return g
+    keys = [("", float(i)) for i in ctx.window_index.tolist()]
+    return WindowNoise(g.initial_seed(), keys, device=g.device)
+
+
 def derived_generator(
     ctx: MetricContext, sl: slice, *salt: int, device: torch.device | str | None = None
 ) -> torch.Generator:
-    """A generator for one chunk: from the evaluation seed, the chunk's windows and a salt.
-
-    Never advances ``ctx.generator``, so the K samples of later batches stay the same
-    whichever metrics run.
+    """One generator for the windows ``sl``, seeded by the evaluation seed, ``salt`` and
+    their keys. It depends on which windows share ``sl``: in evaluation a chunk of one
+    prediction group (``protocols.evaluate``), which the data fixes. Per-window draws:
+    ``window_normal``. Never advances ``ctx.generator``.
     """
-    ids = ctx.window_index[sl].tolist()
-    words = [ctx.generator.initial_seed() & 0xFFFFFFFF, *salt, len(ids), *ids]
-    seed = int(np.random.SeedSequence(words).generate_state(2, np.uint32).view(np.uint64)[0])
-    dev = ctx.generator.device if device is None else device
-    return torch.Generator(device=dev).manual_seed(seed >> 1)
+    noise = context_noise(ctx).subset(sl).derive(*salt)
+    if device is None or torch.device(device) == noise.device:
+        return noise
+    return torch.Generator(device=device).manual_seed(noise.initial_seed())
 
 
-SALT_DRAW = 1  # the shared extra draw (kde_nll, sample-based coverage, amd with more samples)
-SALT_HDR = 2  # draws from a Gaussian mixture for its highest-density region
-SALT_GMM = 3  # k-means++ seeding of the GMM fits
+def window_normal(
+    ctx: MetricContext, b_idx: torch.Tensor, steps: int, draws: int, *salt: int
+) -> torch.Tensor:
+    """Standard normals (2, draws, A * steps) for the (agent, step) groups of the agents
+    (b_idx, .) of ``sample_major``, each window's from its own stream."""
+    noise = context_noise(ctx).derive(*salt)
+    counts = torch.bincount(b_idx.cpu(), minlength=ctx.batch.batch_size).tolist()
+    parts = [
+        torch.randn((2, draws, n * steps), generator=g, device=noise.device)
+        for g, n in zip(noise.generators(), counts, strict=True)
+        if n
+    ]
+    if not parts:
+        return torch.zeros(2, draws, 0)
+    return torch.cat(parts, -1)
+
+
+SALT_DRAW = noise_salts.SALT_DRAW  # the shared extra draw (kde_nll, coverage, amd_samples)
+SALT_HDR = noise_salts.SALT_HDR  # draws from a Gaussian mixture for its highest-density region
+SALT_GMM = noise_salts.SALT_GMM  # k-means++ seeding of the GMM fits
+
+
+def _chunks(ctx: MetricContext, num_samples: int) -> Iterator[tuple[slice, TrajBatch]]:
+    """(windows, sub-batch) per chunk of the batch small enough for a ``num_samples``
+    draw; a function of the batch alone."""
+    budget = option(ctx, "draw_budget", DEFAULT_DRAW_BUDGET)
+    for sl in window_chunks(ctx.batch, num_samples, budget):
+        yield sl, sub_batch(ctx.batch, sl)
 
 
 def predict_chunks(
@@ -144,11 +180,11 @@ def predict_chunks(
             f"this metric needs {num_samples} samples but the context has "
             f"{ctx.prediction.samples.shape[0]} and no model to draw more from"
         )
-    budget = option(ctx, "draw_budget", DEFAULT_DRAW_BUDGET)
-    for sl in window_chunks(ctx.batch, num_samples, budget):
-        sub = sub_batch(ctx.batch, sl)
-        gen = derived_generator(ctx, sl, SALT_DRAW)
-        yield sl, ctx.model.predict(sub, num_samples=num_samples, generator=gen), sub
+    noise = context_noise(ctx).derive(SALT_DRAW)
+    for sl, sub in _chunks(ctx, num_samples):
+        obs = sub.observed()
+        pred = predict_checked(ctx.model, obs, num_samples=num_samples, noise=noise.subset(sl))
+        yield sl, pred, sub
 
 
 def draw_chunks(
@@ -162,6 +198,7 @@ def draw_chunks(
     prediction's own mixture instead (``sample_displacements``, as Social-STGCNN's
     ``predict`` does): the same distribution for a single Gaussian, and for a CVAE the
     mixture of the evaluation's K latent draws, far cheaper than decoding 1000 latents.
+    Every fresh draw comes from the windows' own streams (salt ``SALT_DRAW``).
     """
     have = ctx.prediction.samples
     if num_samples <= have.shape[0]:
@@ -169,12 +206,11 @@ def draw_chunks(
         return
     g = ctx.prediction.gaussian
     if option(ctx, "draw_source", "model") == "gaussian" and g is not None:
-        budget = option(ctx, "draw_budget", DEFAULT_DRAW_BUDGET)
-        for sl in window_chunks(ctx.batch, num_samples, budget):
-            sub = sub_batch(ctx.batch, sl)
+        noise = context_noise(ctx).derive(SALT_DRAW)
+        for sl, sub in _chunks(ctx, num_samples):
             v = sub.max_agents
             part = BivariateGaussian(g.mu[:, sl, :, :v], g.sigma[:, sl, :, :v], g.rho[:, sl, :, :v])
-            disp = sample_displacements(part, num_samples, derived_generator(ctx, sl, SALT_DRAW))
+            disp = sample_displacements(part, num_samples, noise.subset(sl), sub.mask)
             yield sl, to_absolute(disp, sub.last_obs), sub
         return
     for sl, pred, sub in predict_chunks(ctx, num_samples):

@@ -1,4 +1,20 @@
-"""Evaluate a predictor on a list of windows: batched, seeded, metric by metric."""
+"""Evaluate a predictor on a list of windows: grouped, seeded, metric by metric.
+
+Every number is a function of (model, weights, windows, seed, K) only:
+
+- Windows are put in a canonical order (agent count, source file, start frame) and cut
+  into *prediction groups*: runs of windows with the same agent count, at most
+  ``GROUP_AGENTS`` agents each. ``predict`` runs once per group, unpadded, so the
+  composition of every forward pass is fixed by the data; float32 kernels change their
+  rounding with the tensor shape, so this is what makes a window's outputs bitwise the
+  same at any ``batch_size`` and in any input order.
+- Each window's noise comes from its own stream (``models.noise.WindowNoise``), keyed by
+  the seed, the purpose and the window's source file and start frame.
+- The metrics run on the same groups: their reductions, too, round differently with
+  the padding, so a padded multi-group batch would move the last digits. Hence
+  ``batch_size`` no longer changes anything; memory is bounded by the group size and, for
+  the metrics' extra draws, by the option ``draw_budget``.
+"""
 
 from __future__ import annotations
 
@@ -11,7 +27,15 @@ from trajbench.datasets.batch import collate
 from trajbench.datasets.graph import Kernel
 from trajbench.datasets.window import Window
 from trajbench.models.base import Predictor
+from trajbench.models.noise import SALT_SAMPLES, WindowNoise, window_key
+from trajbench.protocols.contract import (  # noqa: F401  (re-exported)
+    NonFinitePredictionError,
+    PredictionContractError,
+    predict_checked,
+)
 from trajbench.protocols.metric_registry import MetricContext, MetricStats, get_metric
+
+GROUP_AGENTS = 1024  # agents per prediction group: part of the protocol (see module doc)
 
 
 @dataclass
@@ -23,31 +47,27 @@ class SceneEvaluation:
 
 
 def padding_order(windows: Sequence[Window]) -> list[int]:
-    """Window indices sorted by agent count (stable), so batches carry little padding."""
-    return sorted(range(len(windows)), key=lambda i: windows[i].num_agents)
-
-
-class NonFinitePredictionError(ValueError):
-    """A model predicted inf/NaN positions for real agents: no metric can score that."""
-
-
-def _check_finite(samples: torch.Tensor, mask: torch.Tensor, chunk, model) -> None:
-    """samples (S, B, T, V, 2); mask (B, V). Names the first windows that diverged."""
-    bad = (~torch.isfinite(samples)).any(-1).any(2).any(0) & mask.bool()  # (B, V)
-    if not bad.any():
-        return
-    rows = bad.any(1).nonzero().flatten().tolist()
-    where = "; ".join(
-        f"{chunk[i].source} frame {chunk[i].start_frame:g} ({int(bad[i].sum())} agents)"
-        for i in rows[:5]
+    """Window indices in the canonical order: agent count, source, start frame (then the
+    input position, for exact duplicates), so batches carry little padding and the order
+    does not depend on the order of the input."""
+    return sorted(
+        range(len(windows)),
+        key=lambda i: (windows[i].num_agents, str(windows[i].source), windows[i].start_frame, i),
     )
-    more = f" and {len(rows) - 5} more in this batch" if len(rows) > 5 else ""
-    name = getattr(getattr(model, "meta", None), "name", type(model).__name__)
-    raise NonFinitePredictionError(
-        f"{name} predicted non-finite positions for {len(rows)} window(s) in a batch of "
-        f"{len(chunk)}: {where}{more}. The model diverges on these inputs (e.g. an "
-        "unbounded variance far outside the training data); no metric can score them."
-    )
+
+
+def prediction_groups(windows: Sequence[Window]) -> list[list[int]]:
+    """Canonical prediction groups: runs of equal agent count in ``padding_order``, at
+    most ``GROUP_AGENTS`` agents (at least one window) each."""
+    groups: list[list[int]] = []
+    for i in padding_order(windows):
+        n = windows[i].num_agents
+        last = groups[-1] if groups else None
+        if last and windows[last[0]].num_agents == n and (len(last) + 1) * n <= GROUP_AGENTS:
+            last.append(i)
+        else:
+            groups.append([i])
+    return groups
 
 
 def evaluate_windows(
@@ -61,26 +81,37 @@ def evaluate_windows(
     kernel: Kernel = "displacement",
     options: dict | None = None,
     on_batch: Callable[[int], None] | None = None,
+    sampler: str = "mc",
 ) -> SceneEvaluation:
-    """Metrics of ``model`` on ``windows`` with K samples from a generator seeded by seed."""
+    """Metrics of ``model`` on ``windows`` with K samples; every draw from per-window
+    streams keyed by ``seed`` (``sampler``: "mc" pseudo-random, "qmc" scrambled Sobol).
+
+    ``batch_size`` is accepted for compatibility and changes nothing: predict and the
+    metrics run on the canonical prediction groups (see the module docstring).
+    """
+    del batch_size
     if not windows:
         raise ValueError("no windows to evaluate")
-    generator = torch.Generator().manual_seed(seed)
-    order = padding_order(windows)
+    root = WindowNoise(seed, [window_key(w) for w in windows], sampler=sampler)
     parts: dict[str, list[MetricStats]] = {m: [] for m in metrics}
     undefined: set[str] = set()
     with torch.inference_mode():
-        for start in range(0, len(order), batch_size):
-            idx = order[start : start + batch_size]
+        for idx in prediction_groups(windows):
             chunk = [windows[i] for i in idx]
             batch = collate(chunk, kernel, graph_frames=chunk[0].obs_len)
-            pred = model.predict(batch, num_samples=k, generator=generator)
-            _check_finite(pred.samples, batch.mask, chunk, model)
+            noise = root.subset(idx)
+            pred = predict_checked(
+                model,
+                batch.observed(),
+                num_samples=k,
+                noise=noise.derive(SALT_SAMPLES),
+                windows=chunk,
+            )
             ctx = MetricContext(
                 prediction=pred,
                 batch=batch,
                 window_index=torch.tensor(idx),
-                generator=generator,
+                generator=noise,
                 model=model,
                 options=options or {},
             )

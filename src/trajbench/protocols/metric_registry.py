@@ -24,7 +24,7 @@ class MetricContext:
     prediction: Prediction
     batch: TrajBatch
     window_index: torch.Tensor  # (B,) global index of each window of the batch in its scene
-    generator: torch.Generator
+    generator: torch.Generator  # a models.noise.WindowNoise in evaluation: per-window streams
     model: Any = None
     options: dict[str, Any] = field(default_factory=dict)
     cache: dict[str, Any] = field(default_factory=dict)  # shared work between metrics

@@ -1,0 +1,202 @@
+"""Per-window noise: what a predictor or a metric draws for a window depends on the seed,
+the purpose of the draw and the window's identity, never on the batch around it.
+
+A ``WindowNoise`` holds one random stream per window of a batch, each seeded by
+(evaluation seed, purpose salt, window key), the key being the window's source file and
+start frame. ``normal`` and ``uniform`` draw each window's numbers from its own stream,
+for its real agents only, and place them into the padded tensor, so padding, batch size
+and batch order change nothing. Purposes (the K samples, KDE-NLL's extra draws, the
+coverage Monte Carlo, the bootstrap) are separate salts, hence independent streams.
+
+A ``WindowNoise`` is also a ``torch.Generator``, seeded from all of its windows' keys, so
+a predictor written against the old ``generator`` argument still runs; its draws are then
+a function of the group of windows evaluation hands it (a fixed function of the data, see
+``protocols.evaluate``), not of each window alone.
+
+``sampler="qmc"`` replaces the pseudo-random normals of each draw by a scrambled Sobol
+sequence through the normal inverse CDF: per window and call, the ``pre[0]`` samples are
+the first points of one sequence of dimension prod(pre[1:]) x agents, scrambled by a seed
+from the window's stream.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+WindowKey = tuple[str, float]
+SAMPLERS = ("mc", "qmc")
+SOBOL_MAX_DIM = 21201  # torch.quasirandom.SobolEngine.MAXDIM
+
+# purpose salts: one independent stream per use of randomness
+SALT_SAMPLES = 1  # the K samples of predict
+SALT_DRAW = 2  # the extra draws of the probabilistic metrics (KDE-NLL's 1000, coverage)
+SALT_HDR = 3  # draws from a Gaussian mixture for its highest-density region
+SALT_GMM = 4  # k-means++ seeding of AMD's GMM fits
+SALT_BOOTSTRAP = 5  # paired-bootstrap window resamples
+
+
+def window_key(window) -> WindowKey:
+    """A window's identity: its source file and start frame."""
+    return (str(window.source), float(window.start_frame))
+
+
+def _key_words(key: WindowKey) -> tuple[int, ...]:
+    digest = hashlib.sha256(f"{key[0]}\0{key[1]!r}".encode()).digest()
+    return tuple(np.frombuffer(digest[:16], dtype=np.uint32).tolist())
+
+
+def _seed_words(seed: int) -> tuple[int, int]:
+    seed = int(seed) & 0xFFFFFFFFFFFFFFFF
+    return (seed & 0xFFFFFFFF, seed >> 32)
+
+
+def stream_seed(seed: int, salt: Sequence[int], *words: Sequence[int]) -> int:
+    """A 63-bit seed from (seed, salt, key words): numpy's SeedSequence hash."""
+    flat = [*_seed_words(seed), len(salt), *(int(s) & 0xFFFFFFFF for s in salt)]
+    for w in words:
+        flat += w
+    state = np.random.SeedSequence(flat).generate_state(2, np.uint32)
+    return int(state.view(np.uint64)[0]) >> 1
+
+
+class WindowNoise(torch.Generator):
+    """One random stream per window (see the module docstring).
+
+    keys: the windows' ``window_key``s in batch order. ``subset`` and ``derive`` return
+    new objects whose streams start afresh: subset(sl) keeps the streams of the windows
+    ``sl`` (unchanged by where they sit), derive(*salt) makes independent ones.
+    """
+
+    def __new__(cls, seed: int, keys: Sequence[WindowKey], **kwargs):
+        return super().__new__(cls, torch.device(kwargs.get("device", "cpu")))
+
+    def __init__(
+        self,
+        seed: int,
+        keys: Sequence[WindowKey],
+        *,
+        salt: Sequence[int] = (),
+        sampler: str = "mc",
+        device: torch.device | str = "cpu",
+        _words: Sequence[tuple[int, ...]] | None = None,
+    ) -> None:
+        if sampler not in SAMPLERS:
+            raise ValueError(f"sampler must be one of {', '.join(SAMPLERS)}, got {sampler!r}")
+        self.seed, self.keys = int(seed), list(keys)
+        self.salt, self.sampler = tuple(int(s) for s in salt), sampler
+        self._words = list(_words) if _words is not None else [_key_words(k) for k in self.keys]
+        self._gens: list[torch.Generator] | None = None
+        self.manual_seed(stream_seed(self.seed, self.salt, *self._words))
+
+    @classmethod
+    def anonymous(cls, seed: int, batch_size: int, **kwargs) -> WindowNoise:
+        """For a batch without window identities (timing, tests): window i is key ("", i)."""
+        return cls(seed, [("", float(i)) for i in range(batch_size)], **kwargs)
+
+    @property
+    def batch_size(self) -> int:
+        return len(self.keys)
+
+    def window_seed(self, i: int) -> int:
+        return stream_seed(self.seed, self.salt, self._words[i])
+
+    def generators(self) -> list[torch.Generator]:
+        """The windows' streams (created on first use, then advanced by every draw)."""
+        if self._gens is None:
+            self._gens = [
+                torch.Generator(self.device).manual_seed(self.window_seed(i))
+                for i in range(self.batch_size)
+            ]
+        return self._gens
+
+    def subset(self, index: slice | Sequence[int]) -> WindowNoise:
+        idx = range(self.batch_size)[index] if isinstance(index, slice) else list(index)
+        return WindowNoise(
+            self.seed,
+            [self.keys[i] for i in idx],
+            salt=self.salt,
+            sampler=self.sampler,
+            device=self.device,
+            _words=[self._words[i] for i in idx],
+        )
+
+    def derive(self, *salt: int) -> WindowNoise:
+        return WindowNoise(
+            self.seed,
+            self.keys,
+            salt=self.salt + tuple(salt),
+            sampler=self.sampler,
+            device=self.device,
+            _words=self._words,
+        )
+
+    # -- draws
+    def normal(
+        self, pre: tuple[int, ...], mask: torch.Tensor, dtype: torch.dtype | None = None
+    ) -> torch.Tensor:
+        """Standard normal (B, *pre, A), zero at padded agents (mask (B, A)).
+
+        pre[0] is the sample axis under ``sampler="qmc"``. Drawn in float32 whatever
+        ``dtype``, so a float64 evaluation sees the same noise.
+        """
+        return self._draw("normal", tuple(pre), mask, dtype)
+
+    def uniform(
+        self, pre: tuple[int, ...], mask: torch.Tensor, dtype: torch.dtype | None = None
+    ) -> torch.Tensor:
+        """U[0, 1) (B, *pre, A), zero at padded agents (always pseudo-random)."""
+        return self._draw("uniform", tuple(pre), mask, dtype)
+
+    def _draw(
+        self, kind: str, pre: tuple[int, ...], mask: torch.Tensor, dtype: torch.dtype | None
+    ) -> torch.Tensor:
+        b, a = mask.shape
+        if b != self.batch_size:
+            raise ValueError(f"noise for {self.batch_size} windows asked for a batch of {b}")
+        counts = mask.sum(-1).tolist()
+        parts = []  # (n_i, *pre) per window: fills the window's real agents
+        for g, n in zip(self.generators(), counts, strict=True):
+            if n:
+                parts.append(self._window_draw(kind, g, pre, int(n)).movedim(-1, 0))
+        out = torch.zeros((b, a, *pre), device=mask.device)
+        if parts:
+            out[mask.bool()] = torch.cat(parts).to(out.device)
+        out = out.movedim(1, -1)
+        return out if dtype is None else out.to(dtype)
+
+    def _window_draw(
+        self, kind: str, g: torch.Generator, pre: tuple[int, ...], n: int
+    ) -> torch.Tensor:
+        if kind == "uniform":
+            return torch.rand((*pre, n), generator=g, device=self.device)
+        if self.sampler == "mc" or not pre:
+            return torch.randn((*pre, n), generator=g, device=self.device)
+        return _sobol_normal(g, pre, n)
+
+
+def _sobol_normal(g: torch.Generator, pre: tuple[int, ...], n: int) -> torch.Tensor:
+    """pre[0] points of a scrambled Sobol sequence of dimension prod(pre[1:]) * n, through
+    the normal inverse CDF, as (*pre, n) float32."""
+    dim = math.prod(pre[1:]) * n
+    if dim > SOBOL_MAX_DIM:
+        raise ValueError(
+            f"sampler 'qmc': a window needs {dim} Sobol dimensions ({n} agents x "
+            f"{math.prod(pre[1:])} per sample), above the {SOBOL_MAX_DIM} Sobol supports"
+        )
+    seed = int(torch.randint(0, 2**62, (1,), generator=g, device=g.device))
+    engine = torch.quasirandom.SobolEngine(dim, scramble=True, seed=seed)
+    u = engine.draw(pre[0], dtype=torch.float64).clamp(1e-12, 1 - 1e-12)
+    return torch.special.ndtri(u).float().reshape(*pre, n).to(g.device)
+
+
+def as_window_noise(generator: torch.Generator, batch_size: int) -> WindowNoise:
+    """``generator`` itself if it is a WindowNoise; else windows keyed by batch position,
+    seeded from the generator's initial seed (for callers of the old API)."""
+    if isinstance(generator, WindowNoise):
+        return generator
+    return WindowNoise.anonymous(generator.initial_seed(), batch_size, device=generator.device)

@@ -1,0 +1,115 @@
+"""What a prediction must be before any metric scores it, and the errors that say why not.
+
+``predict`` gets an ``ObsBatch`` of B windows padded to V agents and ``num_samples`` = S,
+and must return a ``Prediction`` whose ``samples`` are (S, B, T_pred, V, 2) in the
+batch's dtype, finite on every real agent, and whose optional ``gaussian`` has mu and
+sigma (M, B, T_pred, V, 2) and rho (M, B, T_pred, V), M >= 1 components, in that dtype.
+A violation raises ``PredictionContractError`` (a ``ValueError``: the CLI prints it as one
+line) naming the model, the field, and the expected and actual shapes.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from trajbench.datasets.batch import FutureAccessError, ObsBatch
+from trajbench.models.base import BivariateGaussian, Prediction, call_predict
+from trajbench.models.noise import WindowNoise
+
+
+class PredictionContractError(ValueError):
+    """A predictor returned something the metrics cannot score, or read the future."""
+
+
+class NonFinitePredictionError(PredictionContractError):
+    """A model predicted inf/NaN positions for real agents: no metric can score that."""
+
+
+def model_name(model) -> str:
+    return getattr(getattr(model, "meta", None), "name", type(model).__name__)
+
+
+def predict_checked(
+    model, batch: ObsBatch, *, num_samples: int, noise: WindowNoise, windows=None
+) -> Prediction:
+    """``model.predict`` on an observation-only batch, its output checked (see module)."""
+    try:
+        pred = call_predict(model, batch, num_samples=num_samples, noise=noise)
+    except FutureAccessError as e:
+        raise PredictionContractError(f"{model_name(model)}.predict: {e}") from None
+    check_prediction(pred, batch, num_samples, model, windows)
+    return pred
+
+
+def _shape(x) -> str:
+    return str(tuple(x.shape)) if isinstance(x, torch.Tensor) else type(x).__name__
+
+
+def _fail(model, field: str, expected: str, got) -> None:
+    raise PredictionContractError(
+        f"{model_name(model)}.predict returned {field} of shape {_shape(got)}, "
+        f"expected {expected}"
+    )
+
+
+def check_prediction(
+    pred: Prediction, batch: ObsBatch, num_samples: int, model, windows=None
+) -> None:
+    name = model_name(model)
+    if not isinstance(pred, Prediction):
+        raise PredictionContractError(
+            f"{name}.predict returned a {type(pred).__name__}, expected a Prediction"
+        )
+    b, t, v = batch.batch_size, batch.pred_len, batch.max_agents
+    dtype = batch.positions.dtype
+    want = (num_samples, b, t, v, 2)
+    s = pred.samples
+    if not isinstance(s, torch.Tensor) or tuple(s.shape) != want:
+        hint = ""
+        if isinstance(s, torch.Tensor) and tuple(s.shape) == (b, num_samples, t, v, 2) != want:
+            hint = " (samples and windows swapped?)"
+        _fail(model, "samples", f"(S, B, T_pred, V, 2) = {want}{hint}", s)
+    if s.dtype != dtype:
+        raise PredictionContractError(
+            f"{name}.predict returned samples of dtype {s.dtype}, expected the batch's {dtype}"
+        )
+    g = pred.gaussian
+    if g is not None:
+        if not isinstance(g, BivariateGaussian):
+            raise PredictionContractError(
+                f"{name}.predict returned gaussian of type {type(g).__name__}, expected a "
+                "BivariateGaussian"
+            )
+        m = g.mu.shape[0] if isinstance(g.mu, torch.Tensor) and g.mu.ndim == 5 else None
+        for field, x, tail in (("mu", g.mu, (2,)), ("sigma", g.sigma, (2,)), ("rho", g.rho, ())):
+            exp = (m if m is not None else "M", b, t, v, *tail)
+            if not isinstance(x, torch.Tensor) or m is None or tuple(x.shape) != exp:
+                dims = "(M, B, T_pred, V" + (", 2)" if tail else ")")
+                _fail(model, f"gaussian.{field}", f"{dims} = {exp}, M the components", x)
+            if x.dtype != dtype:
+                raise PredictionContractError(
+                    f"{name}.predict returned gaussian.{field} of dtype {x.dtype}, expected "
+                    f"the batch's {dtype}"
+                )
+    check_finite(s, batch.mask, windows, model)
+
+
+def check_finite(samples: torch.Tensor, mask: torch.Tensor, windows, model) -> None:
+    """samples (S, B, T, V, 2); mask (B, V). Names the first windows that diverged."""
+    bad = (~torch.isfinite(samples)).any(-1).any(2).any(0) & mask.bool()  # (B, V)
+    if not bad.any():
+        return
+    rows = bad.any(1).nonzero().flatten().tolist()
+    if windows is not None:
+        where = "; ".join(
+            f"{windows[i].source} frame {windows[i].start_frame:g} ({int(bad[i].sum())} agents)"
+            for i in rows[:5]
+        )
+    else:
+        where = "; ".join(f"window {i} of the batch" for i in rows[:5])
+    more = f" and {len(rows) - 5} more in this batch" if len(rows) > 5 else ""
+    raise NonFinitePredictionError(
+        f"{model_name(model)} predicted non-finite positions for {len(rows)} window(s) in a "
+        f"batch of {mask.shape[0]}: {where}{more}. The model diverges on these inputs (e.g. "
+        "an unbounded variance far outside the training data); no metric can score them."
+    )

@@ -27,7 +27,7 @@ def test_constant_velocity_is_exact_on_linear_motion():
 def test_sampled_heading_noise_has_the_stated_spread():
     batch = collate([linear_window(3)])
     model = create_model("constant_velocity_sampled")
-    pred = model.predict(batch, num_samples=4000, generator=torch.Generator().manual_seed(0))
+    pred = model.predict(batch, num_samples=4000, noise=torch.Generator().manual_seed(0))
     step = pred.samples[:, 0, 0] - batch.last_obs[0]  # (S, V, 2) first predicted step
     base = batch.obs_rel[0, -1]
     angle = torch.atan2(step[..., 1], step[..., 0]) - torch.atan2(base[:, 1], base[:, 0])
@@ -60,8 +60,8 @@ class _Diverging:
         self.inner, self.n, self.padded_only = create_model("constant_velocity"), n, padded_only
         self.meta = self.inner.meta
 
-    def predict(self, batch, *, num_samples, generator):
-        pred = self.inner.predict(batch, num_samples=num_samples, generator=generator)
+    def predict(self, batch, *, num_samples, noise):
+        pred = self.inner.predict(batch, num_samples=num_samples, noise=noise)
         counts = batch.mask.sum(1)
         for b in range(batch.batch_size):
             if self.padded_only:

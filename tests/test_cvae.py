@@ -63,7 +63,7 @@ def test_parameter_counts_near_paper_and_trend():
 def test_shapes(name, agents):
     model = _model(name).eval()
     batch = collate(random_windows([agents]))
-    pred = model.predict(batch, num_samples=20, generator=_gen())
+    pred = model.predict(batch, num_samples=20, noise=_gen())
     assert pred.samples.shape == (20, 1, 12, agents, 2)
     assert pred.gaussian.mu.shape == (20, 1, 12, agents, 2)
     assert pred.gaussian.rho.shape == (20, 1, 12, agents)
@@ -85,10 +85,10 @@ def test_shapes(name, agents):
 def test_batched_equals_one_by_one_eval(name, decode):
     windows = random_windows([3, 1, 6, 2], seed=5)
     model = _model(name, decode=decode).eval()
-    full = model.predict(collate(windows), num_samples=20, generator=_gen(7))
+    full = model.predict(collate(windows), num_samples=20, noise=_gen(7))
     g = _gen(7)
     for i, w in enumerate(windows):
-        one = model.predict(collate([w]), num_samples=20, generator=g)
+        one = model.predict(collate([w]), num_samples=20, noise=g)
         n = w.num_agents
         torch.testing.assert_close(
             one.samples, full.samples[:, i : i + 1, :, :n], atol=1e-5, rtol=0
@@ -217,10 +217,10 @@ def test_deterministic_under_seed(name):
     a, b = _model(name, seed=1), _model(name, seed=1)
     for m in (a, b):
         m.eval()
-    pa = a.predict(batch, num_samples=5, generator=_gen(9))
-    pb = b.predict(batch, num_samples=5, generator=_gen(9))
+    pa = a.predict(batch, num_samples=5, noise=_gen(9))
+    pb = b.predict(batch, num_samples=5, noise=_gen(9))
     assert torch.equal(pa.samples, pb.samples)
-    pc = a.predict(batch, num_samples=5, generator=_gen(10))
+    pc = a.predict(batch, num_samples=5, noise=_gen(10))
     assert not torch.equal(pa.samples, pc.samples)
     a.train(), b.train()
     la, _ = a.training_loss(batch, epoch=1, generator=_gen(4))
@@ -231,7 +231,7 @@ def test_deterministic_under_seed(name):
 def test_decode_modes_and_components():
     batch = collate(random_windows([3]))
     model = _model("cvae_z20", decode="mean", num_components=4).eval()
-    pred = model.predict(batch, num_samples=10, generator=_gen())
+    pred = model.predict(batch, num_samples=10, noise=_gen())
     assert pred.gaussian.mu.shape[0] == 4 and pred.samples.shape[0] == 10
     idx = torch.arange(10) % 4
     want = pred.gaussian.mu[idx].cumsum(2) + batch.last_obs[None, :, None]
@@ -276,8 +276,8 @@ def test_registry_and_checkpoint_round_trip(name, tmp_path):
     save_checkpoint(tmp_path, model.state_dict(), {"model": name})
     loaded = create_model(name, weights=str(tmp_path))
     batch = collate(random_windows([2, 3]))
-    a = model.predict(batch, num_samples=3, generator=_gen())
-    b = loaded.predict(batch, num_samples=3, generator=_gen())
+    a = model.predict(batch, num_samples=3, noise=_gen())
+    b = loaded.predict(batch, num_samples=3, noise=_gen())
     assert torch.equal(a.samples, b.samples)
 
 

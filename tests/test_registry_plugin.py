@@ -35,7 +35,8 @@ def plugin_dist(tmp_path, monkeypatch):
                 meta = ModelMeta(name="tiny_still", description="stands still")
 
                 def predict(self, batch, *, num_samples, generator):
-                    disp = torch.zeros(num_samples, *batch.fut.shape)
+                    shape = (batch.batch_size, batch.pred_len, batch.max_agents, 2)
+                    disp = torch.zeros(num_samples, *shape)
                     return Prediction(samples=to_absolute(disp, batch.last_obs))
 
             def make(weights=None):

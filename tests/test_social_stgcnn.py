@@ -72,9 +72,9 @@ def test_predict_is_seeded_and_absolute():
     model.load_state_dict(_random_state(1))
     batch = collate(random_windows([2, 4]))
     with torch.no_grad():
-        a = model.predict(batch, num_samples=20, generator=torch.Generator().manual_seed(3))
-        b = model.predict(batch, num_samples=20, generator=torch.Generator().manual_seed(3))
-        many = model.predict(batch, num_samples=4000, generator=torch.Generator().manual_seed(4))
+        a = model.predict(batch, num_samples=20, noise=torch.Generator().manual_seed(3))
+        b = model.predict(batch, num_samples=20, noise=torch.Generator().manual_seed(3))
+        many = model.predict(batch, num_samples=4000, noise=torch.Generator().manual_seed(4))
     assert a.samples.shape == (20, 2, 12, 4, 2)
     assert torch.equal(a.samples, b.samples)
     assert a.gaussian.mu.shape == (1, 2, 12, 4, 2)

@@ -88,9 +88,10 @@ def test_seed_summary_mean_std_and_na():
 class Jitter:
     meta = ModelMeta(name="jitter", description="test")
 
-    def predict(self, batch, *, num_samples, generator) -> Prediction:
-        noise = torch.randn(num_samples, *batch.fut.shape, generator=generator)
-        return Prediction(batch.fut + noise)
+    def predict(self, batch, *, num_samples, noise) -> Prediction:
+        shape = (num_samples, batch.pred_len, 2)
+        eps = noise.normal(shape, batch.mask).permute(1, 0, 2, 4, 3)  # (S, B, T, V, 2)
+        return Prediction(batch.last_obs[None, :, None] + eps)
 
 
 def test_evaluate_seeds_varies_only_with_the_seed():

@@ -30,7 +30,19 @@ def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seeds", type=int, default=1, help="number of sampling seeds")
     p.add_argument("--metrics", default="core", help="'core', 'all', or comma-separated names")
     p.add_argument("--data-root", default=None, help="data folder (default $TRAJBENCH_DATA)")
-    p.add_argument("--batch-size", type=int, default=512)
+    p.add_argument(
+        "--batch-size",
+        type=int,
+        default=512,
+        help="kept for compatibility: evaluation runs on fixed prediction groups, so it "
+        "changes no number",
+    )
+    p.add_argument(
+        "--sampler",
+        choices=("mc", "qmc"),
+        default="mc",
+        help="per-window normals: pseudo-random (mc) or scrambled Sobol (qmc)",
+    )
     p.add_argument("--strict", action="store_true", help="windows may not span frame gaps")
     p.add_argument(
         "--metric-option",
@@ -68,6 +80,7 @@ def spec_from_args(args) -> EvalSpec:
         seeds=list(range(args.seed, args.seed + args.seeds)),
         metrics=resolve_metrics(args.metrics),
         batch_size=args.batch_size,
+        sampler=getattr(args, "sampler", "mc"),
         strict=args.strict,
         options=dict(parse_assignment(a) for a in args.metric_option),
         overrides=dict(parse_assignment(a) for a in args.model_option),

@@ -23,6 +23,8 @@ from trajbench.atomic import atomic_write_json
 from trajbench.bench.weights import resolve_weights
 from trajbench.datasets.batch import collate
 from trajbench.datasets.scenes import load_split
+from trajbench.models.base import call_predict
+from trajbench.models.noise import WindowNoise
 from trajbench.models.registry import create_model
 from trajbench.protocols.evaluate import evaluate_windows
 
@@ -96,16 +98,17 @@ def _latencies(models: dict, batch, repeats: int) -> dict[str, float]:
     Taking turns exposes every model to the same background load, and the minimum is
     the call's own cost: load from other processes only ever adds time to a call.
     """
-    gens = {name: torch.Generator().manual_seed(0) for name in models}
+    noise = {name: WindowNoise.anonymous(0, batch.batch_size) for name in models}
+    obs = batch.observed()
     best = dict.fromkeys(models, float("inf"))
     with torch.inference_mode():
         for name, model in models.items():
             for _ in range(3):
-                model.predict(batch, num_samples=20, generator=gens[name])
+                call_predict(model, obs, num_samples=20, noise=noise[name])
         for _ in range(repeats):
             for name, model in models.items():
                 t = time.perf_counter()
-                model.predict(batch, num_samples=20, generator=gens[name])
+                call_predict(model, obs, num_samples=20, noise=noise[name])
                 best[name] = min(best[name], time.perf_counter() - t)
     return best
 

@@ -38,6 +38,8 @@ from trajbench.bench.weights import OFFICIAL, resolve_weights
 from trajbench.datasets.batch import collate
 from trajbench.datasets.scenes import load_split
 from trajbench.datasets.window import DT, Window
+from trajbench.models.base import call_predict
+from trajbench.models.noise import SALT_SAMPLES, WindowNoise, window_key
 from trajbench.models.registry import create_model
 from trajbench.reports import figures
 from trajbench.reports.cells import scene_label
@@ -111,10 +113,10 @@ def _cvae_run(runs: Sequence[Run]) -> Run | None:
 
 
 def _samples(model: Any, window: Window) -> np.ndarray:
-    batch = collate([window], graph_frames=window.obs_len)
-    gen = torch.Generator().manual_seed(QUALITATIVE_SEED)
+    batch = collate([window], graph_frames=window.obs_len).observed()
+    noise = WindowNoise(QUALITATIVE_SEED, [window_key(window)]).derive(SALT_SAMPLES)
     with torch.inference_mode():
-        pred = model.predict(batch, num_samples=QUALITATIVE_SAMPLES, generator=gen)
+        pred = call_predict(model, batch, num_samples=QUALITATIVE_SAMPLES, noise=noise)
     return pred.samples[:, 0].numpy()
 
 

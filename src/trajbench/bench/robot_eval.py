@@ -68,6 +68,7 @@ def run_robot(
                         k=spec.k,
                         seed=s,
                         batch_size=spec.batch_size,
+                        sampler=spec.sampler,
                         on_batch=progress,
                     ).values
                     for s in spec.seeds

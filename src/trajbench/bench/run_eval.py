@@ -31,6 +31,7 @@ class EvalSpec:
     seeds: Sequence[int] = (0,)
     metrics: Sequence[str] = ("ade", "fde", "ade_joint", "fde_joint")
     batch_size: int = 512
+    sampler: str = "mc"  # per-window normals: "mc" or "qmc" (models.noise)
     strict: bool = False
     overrides: dict = field(default_factory=dict)
     options: dict = field(default_factory=dict)  # metric options (see protocols.probabilistic)
@@ -44,6 +45,7 @@ class EvalSpec:
             "k": self.k,
             "seeds": list(self.seeds),
             "metrics": list(self.metrics),
+            "sampler": self.sampler,
             "strict": self.strict,
             "overrides": dict(self.overrides),
             "options": dict(self.options),
@@ -128,6 +130,7 @@ def run_eval(
                 k=spec.k,
                 seed=seed,
                 batch_size=spec.batch_size,
+                sampler=spec.sampler,
                 options=spec.options,
                 on_batch=progress,
             )

@@ -42,6 +42,8 @@ from trajbench.bench.weights import resolve_weights
 from trajbench.datasets.batch import TrajBatch, collate
 from trajbench.datasets.scenes import load_split, resolve_data_root
 from trajbench.datasets.window import Window
+from trajbench.models.base import call_predict
+from trajbench.models.noise import WindowNoise
 from trajbench.models.registry import create_model, list_models
 from trajbench.protocols.evaluate import padding_order
 from trajbench.reports import paper_numbers
@@ -109,8 +111,8 @@ def eval_batches(windows: Sequence[Window], device: torch.device | str = "cpu") 
 
 @torch.inference_mode()
 def predict_once(model: Any, batch: TrajBatch, num_samples: int = 1, seed: int = 0) -> None:
-    gen = torch.Generator(batch.positions.device).manual_seed(seed)
-    model.predict(batch, num_samples=num_samples, generator=gen)
+    noise = WindowNoise.anonymous(seed, batch.batch_size, device=batch.positions.device)
+    call_predict(model, batch.observed(), num_samples=num_samples, noise=noise)
 
 
 def measure_latency(

@@ -41,8 +41,14 @@ SALT_BOOTSTRAP = 5  # paired-bootstrap window resamples
 
 
 def window_key(window) -> WindowKey:
-    """A window's identity: its source file and start frame."""
-    return (str(window.source), float(window.start_frame))
+    """A window's identity: its source file and start frame. A window without a source
+    (built in code) is named by a digest of its positions and agent ids instead."""
+    source = str(window.source)
+    if not source:
+        pos = window.positions.detach().cpu().contiguous().numpy().tobytes()
+        ids = repr(tuple(window.agent_ids)).encode()
+        source = "sha256:" + hashlib.sha256(pos + ids).hexdigest()[:32]
+    return (source, float(window.start_frame))
 
 
 def _key_words(key: WindowKey) -> tuple[int, ...]:

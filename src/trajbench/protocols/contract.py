@@ -47,8 +47,7 @@ def _shape(x) -> str:
 
 def _fail(model, field: str, expected: str, got) -> None:
     raise PredictionContractError(
-        f"{model_name(model)}.predict returned {field} of shape {_shape(got)}, "
-        f"expected {expected}"
+        f"{model_name(model)}.predict returned {field} of shape {_shape(got)}, expected {expected}"
     )
 
 

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from trajbench.models.noise import SALT_BOOTSTRAP
 from trajbench.protocols.calibration import LEVELS, expected_calibration_error
 from trajbench.protocols.evaluate import SceneEvaluation, evaluate_windows
 from trajbench.protocols.metric_registry import MetricStats, mean_of_first, ratio_of_sums
@@ -130,7 +131,8 @@ def paired_bootstrap(
     diff = aggregate(stats_a.rows) - aggregate(stats_b.rows)
     if wa.numel() == 0:
         return math.nan, math.nan, math.nan
-    rng = np.random.default_rng(seed)
+    # its own stream: the windows' noise streams are keyed by this seed too (models.noise)
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), SALT_BOOTSTRAP]))
     m = wa.numel()
     draws = rng.integers(0, m, size=(n, m)) + m * np.arange(n)[:, None]
     counts = torch.from_numpy(np.bincount(draws.ravel(), minlength=n * m).reshape(n, m))

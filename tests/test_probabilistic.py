@@ -262,7 +262,8 @@ def test_kde_degenerate_samples_are_counted_not_dropped():
         nll.rows, torch.full((1, 13), 20.0).double()
     )
     assert torch.equal(deg.rows, torch.ones(1, 13, dtype=torch.float64))
-    hit = get_metric("kde_nll").compute(context(fut[None, None].expand(30, 1, 12, 1, 2), [window]))
+    on_truth = fut[None, None].expand(30, 1, 12, 1, 2)
+    hit = get_metric("kde_nll").compute(context(on_truth, [window], kde_samples=30))
     bound = -math.log(1 / (2 * math.pi * 1e-4))  # a 1 cm kernel centred on the truth
     assert hit.rows[0, 0] == pytest.approx(bound, rel=1e-4)
 

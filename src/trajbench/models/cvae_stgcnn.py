@@ -72,7 +72,7 @@ from trajbench.models.registry import register_model
 PAPER = "Liu & Olaverri-Monreal, CVAE on Social-STGCNN (seed paper)"
 EMBED = 5  # P^: upstream's output_feat; also the 5 bivariate parameters of the output
 PAPER_PARAMS = {10: 18_500, 20: 24_600, 30: 30_800}
-DECODE_ROWS = 1 << 16  # (latent draw, window, agent) rows per decoder pass in ``decode``
+DECODE_ROWS = 1 << 14  # (latent draw, window, agent) rows per decoder pass: cache-sized
 
 NllFrames = Literal["all", "future", "all_but_first"]
 Reshape = Literal["view", "transpose"]
@@ -434,12 +434,15 @@ class LatentSTGCNBase(nn.Module):
         # decode a few latent draws at a time so memory stays bounded on big scenes
         step = max(1, DECODE_ROWS // (b * batch.max_agents))
         obs = batch.obs_rel.permute(0, 3, 1, 2)
+        # no padded agent (evaluation's groups): masking multiplies by 1, so skip it
+        full = bool(batch.mask.all())
         out = []
         for s in range(0, m, step):
             k = min(step, m - s)
             mask = batch.mask.repeat(k, 1)
             zk = z[s : s + k].reshape(k * b, *z.shape[2:])
-            raw = self.decoder(obs.repeat(k, 1, 1, 1), self._decoder_latent(zk, mask), mask)
+            lat = self._decoder_latent(zk, mask)
+            raw = self.decoder(obs.repeat(k, 1, 1, 1), lat, None if full else mask)
             out.append(raw.reshape(k, b, *raw.shape[1:]))
         return torch.cat(out) if len(out) > 1 else out[0]
 
@@ -508,14 +511,17 @@ class LatentSTGCNBase(nn.Module):
         p = self.encode_prior(batch)
         z = self.sample_latent(p, m, rng)
         raw = self.decode(batch, z)[:, :, self.obs_len :]  # (M, B, 12, V, 5)
-        g = _mask_gaussian(BivariateGaussian.from_raw(raw), batch.mask)
+        full = bool(batch.mask.all())  # no padded agent: the masks below multiply by 1
+        g = BivariateGaussian.from_raw(raw)
+        g = g if full else _mask_gaussian(g, batch.mask)
         idx = torch.arange(num_samples, device=raw.device) % m
         if self.decode_mode == "mean":
             disp = g.mu[idx]
         else:
             eps = rng.normal((num_samples, self.pred_len, 2), batch.mask)  # (B, S, T, 2, V)
             disp = _draw_bivariate(g, idx, eps.permute(1, 0, 2, 4, 3))
-        disp = disp * batch.mask[None, :, None, :, None].to(disp.dtype)
+        if not full:
+            disp = disp * batch.mask[None, :, None, :, None].to(disp.dtype)
         return Prediction(samples=to_absolute(disp, batch.last_obs), gaussian=g)
 
     # -- metadata
@@ -558,7 +564,12 @@ def _mask_gaussian(g: BivariateGaussian, mask: torch.Tensor) -> BivariateGaussia
 def _draw_bivariate(g: BivariateGaussian, idx: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
     """Samples of components idx with standard-normal eps (S, B, T, V, 2), as
     ``base.sample_displacements`` computes them (which draws its own eps)."""
-    mu, sigma, rho = g.mu[idx], g.sigma[idx], g.rho[idx]
+    if idx.numel() == g.mu.shape[0] and bool(
+        (idx == torch.arange(idx.numel(), device=idx.device)).all()
+    ):
+        mu, sigma, rho = g.mu, g.sigma, g.rho  # one sample per component: no gather
+    else:
+        mu, sigma, rho = g.mu[idx], g.sigma[idx], g.rho[idx]
     x = sigma[..., 0] * eps[..., 0]
     y = sigma[..., 1] * (rho * eps[..., 0] + torch.sqrt(1 - rho * rho) * eps[..., 1])
     return mu + torch.stack([x, y], -1)

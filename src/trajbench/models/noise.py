@@ -165,8 +165,13 @@ class WindowNoise(torch.Generator):
         if b != self.batch_size:
             raise ValueError(f"noise for {self.batch_size} windows asked for a batch of {b}")
         counts = mask.sum(-1).tolist()
+        gens = self.generators()
+        if a and all(n == a for n in counts):  # no padding (evaluation's groups): no scatter
+            out = torch.stack([self._window_draw(kind, g, pre, a) for g in gens])
+            out = out.to(mask.device)
+            return out if dtype is None else out.to(dtype)
         parts = []  # (n_i, *pre) per window: fills the window's real agents
-        for g, n in zip(self.generators(), counts, strict=True):
+        for g, n in zip(gens, counts, strict=True):
             if n:
                 parts.append(self._window_draw(kind, g, pre, int(n)).movedim(-1, 0))
         out = torch.zeros((b, a, *pre), device=mask.device)

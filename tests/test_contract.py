@@ -177,3 +177,13 @@ def test_builtin_models_meet_the_contract():
 
     a, b = _eval(Old()), evaluate_windows(Old(), WINDOWS[::-1], metrics=["ade"], batch_size=1)
     assert a.values == b.values
+
+
+def test_builtin_predict_still_takes_the_old_generator_keyword():
+    obs = collate(WINDOWS).observed()
+    model = create_model("constant_velocity_sampled")
+    a = model.predict(obs, num_samples=3, generator=torch.Generator().manual_seed(1))
+    b = model.predict(obs, num_samples=3, noise=torch.Generator().manual_seed(1))
+    assert torch.equal(a.samples, b.samples)
+    with pytest.raises(TypeError, match="noise="):
+        model.predict(obs, num_samples=3)

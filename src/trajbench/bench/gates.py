@@ -139,10 +139,11 @@ def _timing_ratios(data_root: Path, repeats: int) -> dict[str, float]:
     loop = batched = float("inf")
     for _ in range(3):  # taking turns, fastest of each (see ``_latencies``)
         t = time.perf_counter()
-        evaluate_windows(stgcnn, subset, metrics=GATE_METRICS, batch_size=1)
+        for w in subset:  # one window per call: batch_size no longer changes the grouping
+            evaluate_windows(stgcnn, [w], metrics=GATE_METRICS)
         loop = min(loop, time.perf_counter() - t)
         t = time.perf_counter()
-        evaluate_windows(stgcnn, subset, metrics=GATE_METRICS, batch_size=256)
+        evaluate_windows(stgcnn, subset, metrics=GATE_METRICS)
         batched = min(batched, time.perf_counter() - t)
     return {"cvae_over_stgcnn_latency": ratio, "batched_speedup": loop / batched}
 

@@ -88,6 +88,15 @@ def call_predict(model, batch: ObsBatch, *, num_samples: int, noise: WindowNoise
     return model.predict(batch, num_samples=num_samples, generator=noise)
 
 
+def noise_argument(noise, generator):
+    """``noise``, or the deprecated ``generator=`` a caller of the old API passed."""
+    if noise is None:
+        noise = generator
+    if noise is None:
+        raise TypeError("predict needs noise= (a models.noise.WindowNoise or torch.Generator)")
+    return noise
+
+
 def sample_displacements(
     g: BivariateGaussian,
     num_samples: int,

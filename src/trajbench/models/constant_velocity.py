@@ -13,7 +13,7 @@ import math
 import torch
 
 from trajbench.datasets.batch import ObsBatch
-from trajbench.models.base import ModelMeta, Prediction, to_absolute
+from trajbench.models.base import ModelMeta, Prediction, noise_argument, to_absolute
 from trajbench.models.noise import WindowNoise, as_window_noise
 from trajbench.models.registry import register_model
 
@@ -33,7 +33,10 @@ class ConstantVelocity:
             variant={"heading_std_deg": heading_std_deg},
         )
 
-    def predict(self, batch: ObsBatch, *, num_samples: int, noise: WindowNoise) -> Prediction:
+    def predict(
+        self, batch: ObsBatch, *, num_samples: int, noise: WindowNoise | None = None, generator=None
+    ) -> Prediction:
+        noise = noise_argument(noise, generator)
         vel = batch.obs_rel[:, -1]  # (B, V, 2)
         shape = (num_samples, *vel.shape[:-1])
         if self.heading_std > 0:

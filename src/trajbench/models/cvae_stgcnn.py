@@ -62,7 +62,13 @@ import torch
 from torch import nn
 
 from trajbench.datasets.batch import ObsBatch, TrajBatch
-from trajbench.models.base import BivariateGaussian, ModelMeta, Prediction, to_absolute
+from trajbench.models.base import (
+    BivariateGaussian,
+    ModelMeta,
+    Prediction,
+    noise_argument,
+    to_absolute,
+)
 from trajbench.models.checkpoint import load_state_dict
 from trajbench.models.layers import STGCNBlock, masked
 from trajbench.models.losses import bivariate_nll as bivariate_nll_per_window
@@ -500,11 +506,14 @@ class LatentSTGCNBase(nn.Module):
 
     # -- inference
     @torch.no_grad()
-    def predict(self, batch: ObsBatch, *, num_samples: int, noise: WindowNoise) -> Prediction:
+    def predict(
+        self, batch: ObsBatch, *, num_samples: int, noise: WindowNoise | None = None, generator=None
+    ) -> Prediction:
         """z ~ prior (M draws), decode, then positions: sampled or the decoded mean.
 
         Draws come from each window's own stream of ``noise`` (``rng="batch"``: one
-        padded draw from it as a generator)."""
+        padded draw from it as a generator). ``generator=`` is the old name of ``noise``."""
+        noise = noise_argument(noise, generator)
         per_window = isinstance(noise, WindowNoise) and self.rng == "per_window"
         rng = noise if per_window else WindowRandom(noise, batch.batch_size, self.rng)
         m = self.num_components or num_samples

@@ -19,6 +19,7 @@ from trajbench.models.base import (
     BivariateGaussian,
     ModelMeta,
     Prediction,
+    noise_argument,
     sample_displacements,
     to_absolute,
 )
@@ -84,7 +85,10 @@ class SocialSTGCNN(nn.Module):
         raw = self(batch.obs_rel.permute(0, 3, 1, 2), batch.obs_laplacian, batch.mask)
         return BivariateGaussian.from_raw(raw.permute(0, 2, 3, 1).unsqueeze(0))
 
-    def predict(self, batch: ObsBatch, *, num_samples: int, noise: WindowNoise) -> Prediction:
+    def predict(
+        self, batch: ObsBatch, *, num_samples: int, noise: WindowNoise | None = None, generator=None
+    ) -> Prediction:
+        noise = noise_argument(noise, generator)
         g = self.gaussian(batch)
         disp = sample_displacements(g, num_samples, noise, batch.mask)
         return Prediction(samples=to_absolute(disp, batch.last_obs), gaussian=g)

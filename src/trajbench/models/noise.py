@@ -62,12 +62,12 @@ def _seed_words(seed: int) -> tuple[int, int]:
 
 
 def stream_seed(seed: int, salt: Sequence[int], *words: Sequence[int]) -> int:
-    """A 63-bit seed from (seed, salt, key words): numpy's SeedSequence hash."""
+    """A 63-bit seed from (seed, salt, key words): BLAKE2b of their little-endian words."""
     flat = [*_seed_words(seed), len(salt), *(int(s) & 0xFFFFFFFF for s in salt)]
     for w in words:
         flat += w
-    state = np.random.SeedSequence(flat).generate_state(2, np.uint32)
-    return int(state.view(np.uint64)[0]) >> 1
+    digest = hashlib.blake2b(np.asarray(flat, dtype="<u4").tobytes(), digest_size=8).digest()
+    return int.from_bytes(digest, "little") >> 1
 
 
 class WindowNoise(torch.Generator):

@@ -42,7 +42,9 @@ def register(sub) -> None:
     p.add_argument("--split", choices=("val", "test"), default="val")
     p.add_argument("--samples", type=int, default=20, help="latent draws per window")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--batch-size", type=int, default=128)
+    p.add_argument(
+        "--batch-size", type=int, default=128, help="kept for old command lines; no effect"
+    )
     p.add_argument("--model-option", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--data-root", default=None, help="data folder (default $TRAJBENCH_DATA)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (1: reproducible sums)")
@@ -65,19 +67,22 @@ def measure(
     """``LatentDiagnostics.to_dict()`` of one checkpoint on one scene's split."""
     import torch
 
-    from trajbench.datasets.batch import iter_batches
+    from trajbench.datasets.batch import collate
     from trajbench.models.registry import create_model
-    from trajbench.protocols.evaluate import padding_order
+    from trajbench.protocols.evaluate import prediction_groups
     from trajbench.protocols.latent import latent_diagnostics
 
     model = create_model(model_name, weights=weights, **(overrides or {}))
     if not hasattr(model, "encode_posterior"):
         raise SystemExit(f"{model_name} has no latent (encode_prior/encode_posterior/decode)")
     windows = load_split(data_root, scene, split)
-    ordered = [windows[i] for i in padding_order(windows)]
+    # evaluation's fixed prediction groups (all 20 frames' graphs: the posterior needs
+    # them), so the numbers do not depend on batch_size (kept for old command lines)
+    del batch_size
+    groups = (collate([windows[i] for i in g]) for g in prediction_groups(windows))
     diag = latent_diagnostics(
         model,
-        iter_batches(ordered, batch_size),
+        groups,
         generator=torch.Generator().manual_seed(seed),
         num_samples=num_samples,
     )

@@ -25,6 +25,8 @@ from trajbench.atomic import atomic_write_json
 from trajbench.bench.weights import resolve_weights
 from trajbench.datasets.batch import collate
 from trajbench.datasets.scenes import load_split
+from trajbench.models.base import call_predict
+from trajbench.models.noise import WindowNoise
 from trajbench.models.registry import create_model
 from trajbench.protocols.evaluate import evaluate_windows
 
@@ -186,16 +188,17 @@ def _latencies(models: dict, batch, repeats: int) -> dict[str, float]:
     Taking turns exposes every model to the same background load, and the minimum is
     the call's own cost: load from other processes only ever adds time to a call.
     """
-    gens = {name: torch.Generator().manual_seed(0) for name in models}
+    noise = {name: WindowNoise.anonymous(0, batch.batch_size) for name in models}
+    obs = batch.observed()
     best = dict.fromkeys(models, float("inf"))
     with torch.inference_mode():
         for name, model in models.items():
             for _ in range(3):
-                model.predict(batch, num_samples=20, generator=gens[name])
+                call_predict(model, obs, num_samples=20, noise=noise[name])
         for _ in range(repeats):
             for name, model in models.items():
                 t = time.perf_counter()
-                model.predict(batch, num_samples=20, generator=gens[name])
+                call_predict(model, obs, num_samples=20, noise=noise[name])
                 best[name] = min(best[name], time.perf_counter() - t)
     return best
 
@@ -226,10 +229,11 @@ def _timing_ratios(data_root: Path, repeats: int) -> dict[str, float]:
     loop = batched = float("inf")
     for _ in range(3):  # taking turns, fastest of each (see ``_latencies``)
         t = time.perf_counter()
-        evaluate_windows(stgcnn, subset, metrics=GATE_METRICS, batch_size=1)
+        for w in subset:  # one window per call: batch_size no longer changes the grouping
+            evaluate_windows(stgcnn, [w], metrics=GATE_METRICS)
         loop = min(loop, time.perf_counter() - t)
         t = time.perf_counter()
-        evaluate_windows(stgcnn, subset, metrics=GATE_METRICS, batch_size=256)
+        evaluate_windows(stgcnn, subset, metrics=GATE_METRICS)
         batched = min(batched, time.perf_counter() - t)
     return {"cvae_over_stgcnn_latency": ratio, "batched_speedup": loop / batched}
 

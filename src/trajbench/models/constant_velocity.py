@@ -12,8 +12,9 @@ import math
 
 import torch
 
-from trajbench.datasets.batch import TrajBatch
-from trajbench.models.base import ModelMeta, Prediction, to_absolute
+from trajbench.datasets.batch import ObsBatch
+from trajbench.models.base import ModelMeta, Prediction, noise_argument, to_absolute
+from trajbench.models.noise import WindowNoise, as_window_noise
 from trajbench.models.registry import register_model
 
 
@@ -33,12 +34,14 @@ class ConstantVelocity:
         )
 
     def predict(
-        self, batch: TrajBatch, *, num_samples: int, generator: torch.Generator
+        self, batch: ObsBatch, *, num_samples: int, noise: WindowNoise | None = None, generator=None
     ) -> Prediction:
+        noise = noise_argument(noise, generator)
         vel = batch.obs_rel[:, -1]  # (B, V, 2)
         shape = (num_samples, *vel.shape[:-1])
         if self.heading_std > 0:
-            angle = torch.randn(shape, generator=generator, device=vel.device) * self.heading_std
+            noise = as_window_noise(noise, batch.batch_size)
+            angle = noise.normal((num_samples,), batch.mask).transpose(0, 1) * self.heading_std
         else:
             angle = torch.zeros(shape, device=vel.device)
         cos, sin = torch.cos(angle), torch.sin(angle)

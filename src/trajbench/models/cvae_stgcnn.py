@@ -62,17 +62,24 @@ from typing import Any, Literal
 import torch
 from torch import nn
 
-from trajbench.datasets.batch import TrajBatch
-from trajbench.models.base import BivariateGaussian, ModelMeta, Prediction, to_absolute
+from trajbench.datasets.batch import ObsBatch, TrajBatch
+from trajbench.models.base import (
+    BivariateGaussian,
+    ModelMeta,
+    Prediction,
+    noise_argument,
+    to_absolute,
+)
 from trajbench.models.checkpoint import load_state_dict
 from trajbench.models.layers import STGCNBlock, masked
 from trajbench.models.losses import bivariate_nll as bivariate_nll_per_window
+from trajbench.models.noise import WindowNoise
 from trajbench.models.registry import register_model
 
 PAPER = "Liu & Olaverri-Monreal, CVAE on Social-STGCNN (seed paper)"
 EMBED = 5  # P^: upstream's output_feat; also the 5 bivariate parameters of the output
 PAPER_PARAMS = {10: 18_500, 20: 24_600, 30: 30_800}
-DECODE_ROWS = 1 << 16  # (latent draw, window, agent) rows per decoder pass in ``decode``
+DECODE_ROWS = 1 << 14  # (latent draw, window, agent) rows per decoder pass: cache-sized
 
 NllFrames = Literal["all", "future", "all_but_first"]
 Reshape = Literal["view", "transpose"]
@@ -410,7 +417,7 @@ class LatentSTGCNBase(nn.Module):
         raise NotImplementedError
 
     # -- latent access (used by trajbench.protocols.latent)
-    def encode_prior(self, batch: TrajBatch) -> LatentGaussian:
+    def encode_prior(self, batch: TrajBatch | ObsBatch) -> LatentGaussian:
         """p(z | past): the prior network on the observed frames."""
         v = batch.obs_rel.permute(0, 3, 1, 2)
         emb = self.prior_encoder(v, batch.obs_laplacian, batch.mask)
@@ -435,7 +442,7 @@ class LatentSTGCNBase(nn.Module):
             q = LatentGaussian(q.mu + self.recog_noise_std * noise, q.logvar, q.mask)
         return q
 
-    def decode(self, batch: TrajBatch, z: torch.Tensor) -> torch.Tensor:
+    def decode(self, batch: TrajBatch | ObsBatch, z: torch.Tensor) -> torch.Tensor:
         """Raw decoder output (M, B, 20, V, 5) for latents z (M, B, *unit_shape, A).
 
         The 5 parameters are upstream's (mu_x, mu_y, log sigma_x, log sigma_y, rho_raw)
@@ -445,16 +452,21 @@ class LatentSTGCNBase(nn.Module):
         # decode a few latent draws at a time so memory stays bounded on big scenes
         step = max(1, DECODE_ROWS // (b * batch.max_agents))
         obs = batch.obs_rel.permute(0, 3, 1, 2)
+        # no padded agent (evaluation's groups): masking multiplies by 1, so skip it
+        full = bool(batch.mask.all())
         out = []
         for s in range(0, m, step):
             k = min(step, m - s)
             mask = batch.mask.repeat(k, 1)
             zk = z[s : s + k].reshape(k * b, *z.shape[2:])
-            raw = self.decoder(obs.repeat(k, 1, 1, 1), self._decoder_latent(zk, mask), mask)
+            lat = self._decoder_latent(zk, mask)
+            raw = self.decoder(obs.repeat(k, 1, 1, 1), lat, None if full else mask)
             out.append(raw.reshape(k, b, *raw.shape[1:]))
         return torch.cat(out) if len(out) > 1 else out[0]
 
-    def sample_latent(self, dist: LatentGaussian, num: int, rng: WindowRandom) -> torch.Tensor:
+    def sample_latent(
+        self, dist: LatentGaussian, num: int, rng: WindowRandom | WindowNoise
+    ) -> torch.Tensor:
         """num reparameterised draws (num, B, *unit_shape, A), zero at padded agents."""
         eps = rng.normal((num, *dist.unit_shape), dist.mask).transpose(0, 1)
         return dist.mu + dist.std * eps  # padded: mu = 0 and eps = 0
@@ -523,10 +535,15 @@ class LatentSTGCNBase(nn.Module):
     # -- inference
     @torch.no_grad()
     def predict(
-        self, batch: TrajBatch, *, num_samples: int, generator: torch.Generator
+        self, batch: ObsBatch, *, num_samples: int, noise: WindowNoise | None = None, generator=None
     ) -> Prediction:
-        """z ~ prior (M draws), decode, then positions: sampled or the decoded mean."""
-        rng = WindowRandom(generator, batch.batch_size, self.rng)
+        """z ~ prior (M draws), decode, then positions: sampled or the decoded mean.
+
+        Draws come from each window's own stream of ``noise`` (``rng="batch"``: one
+        padded draw from it as a generator). ``generator=`` is the old name of ``noise``."""
+        noise = noise_argument(noise, generator)
+        per_window = isinstance(noise, WindowNoise) and self.rng == "per_window"
+        rng = noise if per_window else WindowRandom(noise, batch.batch_size, self.rng)
         m = self.num_components or num_samples
         p = self.encode_prior(batch)
         if self.prior_std_scale != 1.0:  # the sampling temperature
@@ -534,14 +551,17 @@ class LatentSTGCNBase(nn.Module):
             p = LatentGaussian(p.mu, logvar, p.mask)
         z = self.sample_latent(p, m, rng)
         raw = self.decode(batch, z)[:, :, self.obs_len :]  # (M, B, 12, V, 5)
-        g = _mask_gaussian(BivariateGaussian.from_raw(raw), batch.mask)
+        full = bool(batch.mask.all())  # no padded agent: the masks below multiply by 1
+        g = BivariateGaussian.from_raw(raw)
+        g = g if full else _mask_gaussian(g, batch.mask)
         idx = torch.arange(num_samples, device=raw.device) % m
         if self.decode_mode == "mean":
             disp = g.mu[idx]
         else:
             eps = rng.normal((num_samples, self.pred_len, 2), batch.mask)  # (B, S, T, 2, V)
             disp = _draw_bivariate(g, idx, eps.permute(1, 0, 2, 4, 3))
-        disp = disp * batch.mask[None, :, None, :, None].to(disp.dtype)
+        if not full:
+            disp = disp * batch.mask[None, :, None, :, None].to(disp.dtype)
         return Prediction(samples=to_absolute(disp, batch.last_obs), gaussian=g)
 
     # -- metadata
@@ -584,7 +604,12 @@ def _mask_gaussian(g: BivariateGaussian, mask: torch.Tensor) -> BivariateGaussia
 def _draw_bivariate(g: BivariateGaussian, idx: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
     """Samples of components idx with standard-normal eps (S, B, T, V, 2), as
     ``base.sample_displacements`` computes them (which draws its own eps)."""
-    mu, sigma, rho = g.mu[idx], g.sigma[idx], g.rho[idx]
+    if idx.numel() == g.mu.shape[0] and bool(
+        (idx == torch.arange(idx.numel(), device=idx.device)).all()
+    ):
+        mu, sigma, rho = g.mu, g.sigma, g.rho  # one sample per component: no gather
+    else:
+        mu, sigma, rho = g.mu[idx], g.sigma[idx], g.rho[idx]
     x = sigma[..., 0] * eps[..., 0]
     y = sigma[..., 1] * (rho * eps[..., 0] + torch.sqrt(1 - rho * rho) * eps[..., 1])
     return mu + torch.stack([x, y], -1)

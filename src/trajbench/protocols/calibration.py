@@ -36,7 +36,6 @@ import torch
 
 from trajbench.protocols.draws import (
     SALT_HDR,
-    derived_generator,
     draw_chunks,
     inv_logdet_2x2,
     option,
@@ -44,6 +43,7 @@ from trajbench.protocols.draws import (
     quad_form,
     sample_major,
     scored_agents,
+    window_normal,
 )
 from trajbench.protocols.kde import DEFAULT_MIN_VAR, kde_logpdf
 from trajbench.protocols.metric_registry import (
@@ -88,7 +88,7 @@ def mixture_hdr_level(
     cov: torch.Tensor,
     truth: torch.Tensor,
     draws: int,
-    gen: torch.Generator,
+    gen: torch.Generator | torch.Tensor,
     rank_gen: torch.Generator | torch.Tensor | None = None,
 ) -> torch.Tensor:
     """u (G,) of truth (2, G) under equal-weight mixtures: means (M, 2, G), covariances
@@ -112,7 +112,10 @@ def mixture_hdr_level(
         l10 = sxy / l00
         l11 = torch.sqrt(syy - l10 * l10)
         c00, c10, c11 = (v.float()[comp] for v in (l00, l10, l11))  # (H, g)
-        eps = torch.randn((2, draws, mu0.shape[1]), generator=gen, device=mean.device)
+        if isinstance(gen, torch.Tensor):  # per-window normals (2, draws, G), drawn already
+            eps = gen[:, :, e].to(mean.device)
+        else:
+            eps = torch.randn((2, draws, mu0.shape[1]), generator=gen, device=mean.device)
         x0 = torch.addcmul(mu0[comp], c00, eps[0])  # (H, g)
         x1 = torch.addcmul(torch.addcmul(mu1[comp], c10, eps[0]), c11, eps[1])
         # points: the truth (0, 0) then the draws; log density under every component
@@ -152,10 +155,10 @@ def _gaussian_levels(ctx: MetricContext) -> tuple[torch.Tensor, torch.Tensor]:
     mu = sample_major(mean, b_idx, v_idx)  # (M, 2, A * T)
     c = sample_major(cov.flatten(-2), b_idx, v_idx)  # (M, 4, A * T)
     truth = sample_major(batch.fut.double()[None], b_idx, v_idx)[0]  # (2, A * T)
-    gen = derived_generator(ctx, slice(None), SALT_HDR, device=mean.device)
-    rank_gen = derived_generator(ctx, slice(None), SALT_RANK)
     n = option(ctx, "hdr_samples", DEFAULT_HDR_SAMPLES)
-    return mixture_hdr_level(mu, c, truth, n, gen, rank_gen).reshape(a, t), b_idx
+    eps = window_normal(ctx, b_idx, t, n, SALT_HDR)  # each window's own stream
+    rank_gen = derived_generator(ctx, slice(None), SALT_RANK)
+    return mixture_hdr_level(mu, c, truth, n, eps, rank_gen).reshape(a, t), b_idx
 
 
 def _sample_levels(ctx: MetricContext) -> tuple[list[torch.Tensor], list[torch.Tensor]]:

@@ -19,8 +19,8 @@ from trajbench.protocols.results import tidy_columns
 class StandStill:
     meta = ModelMeta(name="stand_still", description="nobody moves")
 
-    def predict(self, batch, *, num_samples, generator):
-        disp = torch.zeros(num_samples, *batch.fut.shape)
+    def predict(self, batch, *, num_samples, noise):
+        disp = torch.zeros(num_samples, batch.batch_size, batch.pred_len, batch.max_agents, 2)
         return Prediction(samples=to_absolute(disp, batch.last_obs))
 
 

@@ -44,6 +44,7 @@ from trajbench.protocols.draws import (
     sample_major,
     scored_agents,
     window_normal,
+    window_uniform,
 )
 from trajbench.protocols.kde import DEFAULT_MIN_VAR, kde_logpdf
 from trajbench.protocols.metric_registry import (
@@ -157,8 +158,8 @@ def _gaussian_levels(ctx: MetricContext) -> tuple[torch.Tensor, torch.Tensor]:
     truth = sample_major(batch.fut.double()[None], b_idx, v_idx)[0]  # (2, A * T)
     n = option(ctx, "hdr_samples", DEFAULT_HDR_SAMPLES)
     eps = window_normal(ctx, b_idx, t, n, SALT_HDR)  # each window's own stream
-    rank_gen = derived_generator(ctx, slice(None), SALT_RANK)
-    return mixture_hdr_level(mu, c, truth, n, eps, rank_gen).reshape(a, t), b_idx
+    u = window_uniform(ctx, b_idx, t, SALT_RANK)  # the rank's tie-break, per window
+    return mixture_hdr_level(mu, c, truth, n, eps, u).reshape(a, t), b_idx
 
 
 def _sample_levels(ctx: MetricContext) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
@@ -176,8 +177,8 @@ def _sample_levels(ctx: MetricContext) -> tuple[list[torch.Tensor], list[torch.T
         query = torch.cat([truth, pts[n_kde:]], 0)
         logp, _ = kde_logpdf(pts[:n_kde], query, min_var=min_var)  # (1 + n_eval, A * T)
         denser = (logp[1:] > logp[:1]).double().sum(0).cpu()
-        gen = derived_generator(ctx, sl, SALT_RANK)
-        u = randomised_level(denser, n - n_kde, torch.rand(denser.shape, generator=gen))
+        rank_u = window_uniform(ctx, b_idx, t, SALT_RANK, sl=sl)
+        u = randomised_level(denser, n - n_kde, rank_u)
         levels.append(u.reshape(a, t))
         wins.append(ctx.window_index[sl][b_idx.cpu()])
     return levels, wins

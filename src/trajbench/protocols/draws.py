@@ -158,6 +158,21 @@ def window_normal(
     return torch.cat(parts, -1)
 
 
+def window_uniform(
+    ctx: MetricContext, b_idx: torch.Tensor, steps: int, *salt: int, sl: slice = slice(None)
+) -> torch.Tensor:
+    """Uniforms (A * steps,) in float64 for the (agent, step) groups of the agents (b_idx, .)
+    of ``sample_major`` on the windows ``sl``, each window's from its own stream."""
+    noise = context_noise(ctx).subset(sl).derive(*salt)
+    counts = torch.bincount(b_idx.cpu(), minlength=noise.batch_size).tolist()
+    parts = [
+        torch.rand(n * steps, generator=g, dtype=torch.float64, device=noise.device)
+        for g, n in zip(noise.generators(), counts, strict=True)
+        if n
+    ]
+    return torch.cat(parts) if parts else torch.zeros(0, dtype=torch.float64)
+
+
 SALT_DRAW = noise_salts.SALT_DRAW  # the shared extra draw (kde_nll, coverage, amd_samples)
 SALT_HDR = noise_salts.SALT_HDR  # draws from a Gaussian mixture for its highest-density region
 SALT_GMM = noise_salts.SALT_GMM  # k-means++ seeding of the GMM fits

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import pytest
@@ -11,6 +10,7 @@ import pytest
 from trajbench.bench import campaign
 from trajbench.bench.campaign import Run, epochs, paper_grid, status
 from trajbench.bench.cli import main
+from trajbench.bench.runlock import run_lock
 
 
 def _state(reports: Path, run: Run, done: int, planned: int = 250) -> None:
@@ -37,18 +37,18 @@ def test_states_follow_the_run_folder(tmp_path: Path, capsys) -> None:
     _state(tmp_path, partial, 3)
     _state(tmp_path, done, 250)
     _state(tmp_path, live, 7)
-    (live.dir(tmp_path) / "campaign.pid").write_text(str(os.getpid()))  # a live process
-    assert [status(r, tmp_path) for r in (new, partial, done, live)] == [
-        "new",
-        "partial",
-        "done",
-        "running",
-    ]
+    with run_lock(live.dir(tmp_path)):  # a live process holds it
+        assert [status(r, tmp_path) for r in (new, partial, done, live)] == [
+            "new",
+            "partial",
+            "done",
+            "running",
+        ]
+        args = ["campaign", "status", "--reports", str(tmp_path), "--seeds", "1"]
+        assert main([*args, "--models", "social_stgcnn"]) == 0
     assert epochs(new, tmp_path) is None and epochs(partial, tmp_path) == (3, 250)
     (partial.dir(tmp_path) / "campaign.pid").write_text("not a pid")
     assert status(partial, tmp_path) == "partial"
-    args = ["campaign", "status", "--reports", str(tmp_path), "--seeds", "1"]
-    assert main([*args, "--models", "social_stgcnn"]) == 0
     out = capsys.readouterr().out
     assert "| social_stgcnn | hotel   |      0 | partial  | 3/250    | ?      |" in out
     assert "1 done, 2 new, 1 partial, 1 running" in out
@@ -83,18 +83,23 @@ def test_a_run_another_campaign_took_meanwhile_is_not_started_twice(tmp_path: Pa
     import sys
 
     eth, hotel = Run("social_stgcnn", "eth", 0), Run("social_stgcnn", "hotel", 0)
-    hotel_pid = hotel.dir(tmp_path) / "campaign.pid"
-    hotel_pid.parent.mkdir(parents=True)
-    # eth's stand-in command plays the other campaign: it starts "training" hotel
+    hotel_lock = hotel.dir(tmp_path) / "run.lock"
+    hotel_lock.parent.mkdir(parents=True)
+    # eth's stand-in command plays the other campaign: it starts "training" hotel (a
+    # process that holds hotel's run lock for 2 s)
+    holder = (
+        "import fcntl, os, sys, time; fd = os.open(sys.argv[1], os.O_RDWR | os.O_CREAT); "
+        "fcntl.flock(fd, fcntl.LOCK_EX); print(1, flush=True); time.sleep(2)"
+    )
     other = (
-        "import subprocess, sys; p = subprocess.Popen(['sleep', '2']); "
-        "open(sys.argv[1], 'w').write(str(p.pid))"
+        "import subprocess, sys; p = subprocess.Popen([sys.executable, '-c', sys.argv[2], "
+        "sys.argv[1]], stdout=subprocess.PIPE); p.stdout.readline()"
     )
     started = []
 
     def fake_command(run, reports, data_root, resume):
         started.append(run)
-        return [sys.executable, "-c", other, str(hotel_pid)]
+        return [sys.executable, "-c", other, str(hotel_lock), holder]
 
     monkeypatch.setattr(campaign, "command", fake_command)
     pause = campaign.time.sleep

@@ -17,6 +17,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from trajbench.bench.runlock import is_locked
 from trajbench.datasets.scenes import SCENES
 
 FULL = ("social_stgcnn", "cvae_stgcnn.z20", "spp_cvae")
@@ -48,13 +49,10 @@ def paper_grid(seeds: int = 3) -> list[Run]:
 
 
 def running(run: Run, reports: Path) -> bool:
-    """Whether a campaign process is training this run now (its pid file is live)."""
-    pid_file = run.dir(reports) / "campaign.pid"
-    try:
-        pid = int(pid_file.read_text())
-    except (OSError, ValueError):
-        return False
-    return Path(f"/proc/{pid}").exists()
+    """Whether a live process holds this run's directory (``runlock``): the kernel drops
+    the lock when the process ends, so a finished run is never "running" (a pid file's
+    pid may have been reused)."""
+    return is_locked(run.dir(reports))
 
 
 def status(run: Run, reports: Path) -> str:

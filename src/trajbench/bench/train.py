@@ -43,6 +43,7 @@ from tqdm import tqdm
 from trajbench.atomic import atomic_write_bytes, atomic_write_text
 from trajbench.bench.config import ConfigError, TrainConfig
 from trajbench.bench.provenance import provenance
+from trajbench.bench.runlock import run_lock
 from trajbench.datasets.batch import TrajBatch, collate
 from trajbench.datasets.window import Window
 from trajbench.models.checkpoint import load_meta, save_checkpoint
@@ -562,6 +563,15 @@ def train(
     """
     if config.model not in list_models():
         create_model(config.model)  # raises, naming the registered models
+    # one process per run directory for the whole run (issue 16): a second run into the
+    # same --out fails here instead of mixing its checkpoints and log with this one's
+    with run_lock(config.run_dir):
+        return _train_locked(config, resume=resume, data=data, progress=progress)
+
+
+def _train_locked(
+    config: TrainConfig, *, resume: bool, data: TrainData | None, progress: bool
+) -> Path:
     run_dir = config.run_dir
     state_path = run_dir / "last" / STATE_FILE
     if state_path.is_file() and not resume:

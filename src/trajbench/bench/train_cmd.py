@@ -65,12 +65,13 @@ def resolve_config(args: argparse.Namespace) -> TrainConfig:
 
 
 def run(args: argparse.Namespace) -> int:
+    from trajbench.bench.runlock import RunLocked
     from trajbench.bench.train import TrainingDiverged, train
 
     config = resolve_config(args)
     try:
         run_dir = train(config, resume=args.resume, progress=not args.no_progress)
-    except FileExistsError as e:
+    except (FileExistsError, RunLocked) as e:
         print(f"trajbench train: error: {e}", file=sys.stderr)
         return 2
     except TrainingDiverged as e:

@@ -130,7 +130,10 @@ def _result(
              "miss_rate": 0.1}  # fmt: skip
         curve = {f"{p:g}": min(1.0, p * (0.8 + 0.05 * i)) for p in (0.1, 0.3, 0.5, 0.7, 0.9)}
         out.append(SceneResult(s, m, 50 + i, 120 + i, {}, {"calibration_curve": curve}))
-    cfg = {"paper_job": {"name": model, "train_seed": train_seed}}
+    # the job name paper_jobs gives it: <model>.official, <model>.seed<k> or <model>
+    name = model + (".official" if weights == "official" else "")
+    name += f".seed{train_seed}" if train_seed is not None else ""
+    cfg = {"paper_job": {"name": name, "train_seed": train_seed}}
     return EvalResult(model, weights, protocol, 20, [0], out, cfg, _prov())
 
 
@@ -157,9 +160,15 @@ def _write_fixture(reports: Path) -> None:
     robot = _result("social_stgcnn", "official", 0.9, protocol="robot",
                     scenes=("S2-S4", "S2", "S3", "S4", "S1"))  # fmt: skip
     robot.save(reports / "results" / "robot" / "social_stgcnn.official.json")
+    # paper reads only the results of finished runs: the runs behind the trained rows
+    for seed in (0, 1):
+        for scene in SCENES:
+            _checkpoint(reports, "cvae_stgcnn.z20", scene, seed)
+    _checkpoint(reports, "spp_cvae", "eth", 0)
     latent = reports / "results" / "latent"
-    atomic_write_json(latent / "cvae_stgcnn.z20.seed0.json", _latent("cvae_stgcnn.z20", 0, 100, 1))
-    atomic_write_json(latent / "spp_cvae.seed0.json", _latent("spp_cvae", 0, 20, 1e-3))
+    z20 = _latent("cvae_stgcnn.z20", 0, 100, 1)
+    atomic_write_json(latent / "cvae_stgcnn.z20.seed0.eth.json", z20)
+    atomic_write_json(latent / "spp_cvae.seed0.eth.json", _latent("spp_cvae", 0, 20, 1e-3))
     hotel = _latent("cvae_stgcnn.z20", 0, 100, 2, scene="hotel")
     atomic_write_json(latent / "cvae_stgcnn.z20.seed0.hotel.json", hotel)
     timing = {
@@ -239,7 +248,7 @@ def test_paper_pipeline_end_to_end(tmp_path: Path) -> None:
         (reports / "figures" / "index.json").read_bytes()
     )
     _render(reports, again, "--only", "tables,readme")
-    inputs = ("results/", "timing/timing.json", "comparison.md", "figures/")
+    inputs = ("results/", "runs/", "timing/timing.json", "comparison.md", "figures/")
     first = {k: v for k, v in _files(reports).items() if not k.startswith(inputs)}
     assert first == {k: v for k, v in _files(again).items() if not k.startswith(inputs)}
 

@@ -53,10 +53,17 @@ def _verify(args: argparse.Namespace) -> int:
     print(tabulate(rows, headers=["file", "status"]))
     counts = Counter(status for _, status in rows)
     print(f"\n{root}: " + ", ".join(f"{n} {status}" for status, n in sorted(counts.items())))
-    bad = counts["missing"] + counts["mismatch"]
+    bad = counts["missing"] + counts["mismatch"] + counts["unreadable"]
     if bad:
         print(
-            f"{bad} file(s) missing or changed; run `trajbench data fetch --data-root {root}`",
+            f"{bad} file(s) missing, changed or unreadable; "
+            f"run `trajbench data fetch --data-root {root}` (and check file permissions)",
             file=sys.stderr,
         )
-    return 1 if bad else 0
+    if counts["extra"]:
+        print(
+            f"{counts['extra']} extra file(s) not in the manifest; the loaders refuse them: "
+            "move them out of the data root",
+            file=sys.stderr,
+        )
+    return 1 if bad or counts["extra"] else 0

@@ -16,6 +16,7 @@ input gives a note in the table and in the README, never a crash.
 from __future__ import annotations
 
 import json
+import math
 import statistics
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -27,7 +28,9 @@ from trajbench.bench.list_cmd import parameter_count
 from trajbench.bench.paper_jobs import (
     LATENT_MODELS,
     TRAINED_MODELS,
+    Expected,
     Run,
+    expected_results,
     find_runs,
     train_seed_of,
 )
@@ -174,47 +177,153 @@ def build_rows(results: Sequence[EvalResult]) -> list[Row]:
     return sorted(rows, key=_row_order)
 
 
-def load_results(folder: Path, notes: list[str]) -> list[EvalResult]:
-    """Every readable ``EvalResult`` in ``folder``, sorted by file name."""
+class ResultError(ValueError):
+    """A planned result that cannot be read or holds what its job cannot have written."""
+
+
+# Metrics whose range is known; any other metric value need only be a finite number.
+_NONNEGATIVE = ("ade", "fde", "ade_joint", "fde_joint", "amd", "amv", "apd", "fpd")
+_FRACTIONS = ("collision", "miss_rate", "ece", "kde_degenerate")
+METRIC_RANGES: Mapping[str, tuple[float, float]] = {
+    **{m: (0.0, math.inf) for m in _NONNEGATIVE},
+    **{m: (0.0, 1.0) for m in _FRACTIONS},
+}
+_FIX = "fix or delete it, or run `trajbench paper --recompute` to evaluate it again"
+
+
+def _range_text(lo: float, hi: float) -> str:
+    if math.isinf(lo) and math.isinf(hi):
+        return "a finite number or null"
+    if math.isinf(hi):
+        return f"a number >= {lo:g} or null"
+    return f"a number in [{lo:g}, {hi:g}] or null"
+
+
+def _check_number(path: Path, where: str, value: Any, lo: float, hi: float) -> None:
+    ok = value is None or (
+        isinstance(value, (int, float))
+        and not isinstance(value, bool)
+        and math.isfinite(value)
+        and lo <= value <= hi
+    )
+    if not ok:
+        raise ResultError(f"{path}: {where} is {value!r}; expected {_range_text(lo, hi)}")
+
+
+def _read_doc(path: Path) -> dict[str, Any]:
+    try:
+        doc = json.loads(path.read_bytes().decode("utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ResultError(f"{path}: unreadable result ({e}); {_FIX}") from None
+    if not isinstance(doc, dict):
+        raise ResultError(
+            f"{path}: holds a JSON {type(doc).__name__}; expected a result object; {_FIX}"
+        )
+    return doc
+
+
+def check_result(path: Path, result: EvalResult, protocol: str, name: str, exp: Expected) -> None:
+    """Reject a result its job cannot have written: other protocol, model, job, seed, or a
+    metric value outside its range."""
+    job = result.config.get("paper_job") if isinstance(result.config, dict) else None
+    made_by = job.get("name") if isinstance(job, dict) else None
+    wrong = [
+        (f"protocol {result.protocol!r}", repr(protocol)) if result.protocol != protocol else None,
+        (f"model {result.model!r}", repr(exp.model)) if result.model != exp.model else None,
+        (f"made by job {made_by!r}", repr(name)) if made_by not in (None, name) else None,
+    ]
+    if exp.train_seed is not None and train_seed_of(result) != exp.train_seed:
+        wrong.append((f"training seed {train_seed_of(result)}", str(exp.train_seed)))
+    for got, want in filter(None, wrong):
+        raise ResultError(f"{path}: {got}; expected {want} for job {name}")
+    for scene in result.scenes:
+        if not isinstance(scene.metrics, dict) or not isinstance(scene.metrics_std, dict):
+            raise ResultError(f"{path}: {scene.scene}: metrics are not a JSON object")
+        for metric, value in scene.metrics.items():
+            lo, hi = METRIC_RANGES.get(metric, (-math.inf, math.inf))
+            _check_number(path, f"{scene.scene} {metric}", value, lo, hi)
+        for metric, value in scene.metrics_std.items():
+            _check_number(path, f"{scene.scene} {metric} std", value, 0.0, math.inf)
+        _check_number(path, f"{scene.scene} num_windows", scene.num_windows, 0, math.inf)
+
+
+def load_result(path: Path, protocol: str, name: str, exp: Expected) -> EvalResult:
+    """The planned result of job ``name``, or a ``ResultError`` naming ``path``."""
+    doc = _read_doc(path)
+    try:
+        result = EvalResult.from_dict(doc)
+    except (ValueError, KeyError, TypeError, AttributeError) as e:
+        raise ResultError(f"{path}: not a result ({type(e).__name__}: {e}); {_FIX}") from None
+    if not isinstance(result.scenes, list) or not isinstance(result.config, dict):
+        raise ResultError(f"{path}: not a result (scenes or config malformed); {_FIX}")
+    check_result(path, result, protocol, name, exp)
+    return result
+
+
+def _planned_paths(folder: Path, expected: Mapping[str, Expected], unplanned: list[Path]):
+    """(name, path, expected) of each planned file present, by file name; other ``*.json``
+    files go to ``unplanned``."""
+    files = sorted(folder.glob("*.json")) if folder.is_dir() else []
+    unplanned += [p for p in files if p.stem not in expected]
+    for name in sorted(expected, key=lambda n: f"{n}.json"):
+        path = folder / f"{name}.json"
+        if path.exists() or path.is_symlink():
+            yield name, path, expected[name]
+
+
+def load_results(
+    folder: Path, expected: Mapping[str, Expected], unplanned: list[Path]
+) -> list[EvalResult]:
+    """The planned ``EvalResult`` files in ``folder`` (a missing one: no row, its table says
+    so); an unreadable or impossible one raises ``ResultError``."""
+    protocol = folder.name
+    return [
+        load_result(p, protocol, n, e) for n, p, e in _planned_paths(folder, expected, unplanned)
+    ]
+
+
+def _doc_error(path: Path, what: str, exp_text: str) -> ResultError:
+    return ResultError(f"{path}: {what}; expected {exp_text}; {_FIX}")
+
+
+def load_latent(
+    folder: Path, expected: Mapping[str, Expected], unplanned: list[Path]
+) -> list[dict[str, Any]]:
+    """Planned latent diagnostics documents (``paper_jobs.run_latent_job``)."""
     out = []
-    for path in sorted(folder.glob("*.json")) if folder.is_dir() else []:
-        try:
-            out.append(EvalResult.load(path))
-        except (ValueError, KeyError, TypeError, json.JSONDecodeError) as e:
-            notes.append(f"skipped unreadable result {path.name}: {e}")
+    for name, path, exp in _planned_paths(folder, expected, unplanned):
+        doc = _read_doc(path)
+        cfg, diag = doc.get("config"), doc.get("diagnostics")
+        if not isinstance(cfg, dict) or not isinstance(diag, dict) or "kl_per_unit" not in diag:
+            raise _doc_error(path, "no config or diagnostics", "latent diagnostics")
+        got = (cfg.get("model"), cfg.get("train_seed"), latent_scene(doc))
+        if got != (exp.model, exp.train_seed, exp.scene):
+            want = f"model {exp.model}, seed {exp.train_seed}, scene {exp.scene} (job {name})"
+            raise _doc_error(path, f"model {got[0]}, seed {got[1]}, scene {got[2]}", want)
+        out.append(doc)
     return out
 
 
-def load_latent(folder: Path, notes: list[str]) -> list[dict[str, Any]]:
-    """Latent diagnostics documents (``paper_jobs.run_latent_job``), sorted by file name."""
+def load_paired(
+    folder: Path, expected: Mapping[str, Expected], unplanned: list[Path]
+) -> list[dict[str, Any]]:
+    """Planned paired-bootstrap documents (``paper_jobs.run_paired_job``)."""
     out = []
-    for path in sorted(folder.glob("*.json")) if folder.is_dir() else []:
-        try:
-            with open(path) as f:
-                doc = json.load(f)
-            if "model" not in doc["config"] or "kl_per_unit" not in doc["diagnostics"]:
-                raise KeyError("model or kl_per_unit")
-            out.append(doc)
-        except (KeyError, TypeError, json.JSONDecodeError) as e:
-            notes.append(f"skipped unreadable latent diagnostics {path.name}: {e}")
-    return out
-
-
-def load_paired(folder: Path, notes: list[str]) -> list[dict[str, Any]]:
-    """Paired-bootstrap documents (``paper_jobs.run_paired_job``), sorted by file name."""
-    out = []
-    for path in sorted(folder.glob("*.json")) if folder.is_dir() else []:
-        try:
-            with open(path) as f:
-                doc = json.load(f)
-            cfg = doc["config"]
-            if not {"model_a", "model_b", "train_seed", "scenes", "metrics"} <= set(cfg):
-                raise KeyError("model_a, model_b, train_seed, scenes or metrics")
-            if not isinstance(doc["rows"], list):
-                raise TypeError("rows is not a list")
-            out.append(doc)
-        except (KeyError, TypeError, json.JSONDecodeError) as e:
-            notes.append(f"skipped unreadable paired result {path.name}: {e}")
+    for name, path, exp in _planned_paths(folder, expected, unplanned):
+        doc = _read_doc(path)
+        cfg = doc.get("config")
+        keys = {"model_a", "model_b", "train_seed", "scenes", "metrics"}
+        if (
+            not isinstance(cfg, dict)
+            or not keys <= set(cfg)
+            or not isinstance(doc.get("rows"), list)
+        ):
+            raise _doc_error(path, "no config or rows", f"a paired result with {sorted(keys)}")
+        got = (cfg["model_a"], cfg["model_b"], cfg["train_seed"])
+        if got != (exp.model, exp.model_b, exp.train_seed):
+            want = f"{exp.model} vs {exp.model_b}, seed {exp.train_seed} (job {name})"
+            raise _doc_error(path, f"{got[0]} vs {got[1]}, seed {got[2]}", want)
+        out.append(doc)
     return out
 
 
@@ -230,6 +339,7 @@ class Inputs:
     runs: list[Run]
     paired: list[dict[str, Any]] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    unplanned: list[Path] = field(default_factory=list)
 
     @property
     def all_results(self) -> list[EvalResult]:
@@ -240,12 +350,22 @@ class Inputs:
 
 
 def read_inputs(reports: Path) -> Inputs:
+    """What the report is made from: only the result files the plan names
+    (``paper_jobs.expected_results``); every other file is listed in ``unplanned``."""
     notes: list[str] = []
-    eth = build_rows(load_results(reports / "results" / "eth_ucy", notes))
-    robot = build_rows(load_results(reports / "results" / "robot", notes))
-    latent = load_latent(reports / "results" / "latent", notes)
+    unplanned: list[Path] = []
+    expected = expected_results(reports)
+    results = reports / "results"
+    eth = build_rows(load_results(results / "eth_ucy", expected["eth_ucy"], unplanned))
+    robot = build_rows(load_results(results / "robot", expected["robot"], unplanned))
+    latent = load_latent(results / "latent", expected["latent"], unplanned)
     timing = load_timing(reports / "timing" / "timing.json")
-    paired = load_paired(reports / "results" / "paired", notes)
+    paired = load_paired(results / "paired", expected["paired"], unplanned)
+    for path in unplanned:
+        notes.append(
+            f"unplanned result {path.relative_to(reports).as_posix()} is not used: no job "
+            "of the plan writes it (a copy, an ad-hoc `eval --output`, or an unfinished run)"
+        )
     for path in sorted((reports / "runs").glob("*/*/seed*/diverged.json")):
         run = "/".join(path.parent.parts[-3:])
         try:
@@ -264,7 +384,8 @@ def read_inputs(reports: Path) -> Inputs:
             notes.append(f"evaluation {doc['protocol']}/{doc['job']} failed: {doc['error']}")
         except (OSError, KeyError, TypeError, json.JSONDecodeError) as e:
             notes.append(f"skipped unreadable failure record {path.name}: {e}")
-    return Inputs(reports, eth, robot, latent, timing, find_runs(reports), paired, notes)
+    runs = find_runs(reports)
+    return Inputs(reports, eth, robot, latent, timing, runs, paired, notes, unplanned)
 
 
 # ---------------------------------------------------------------------------- tables

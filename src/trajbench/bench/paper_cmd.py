@@ -81,7 +81,8 @@ def parse_steps(only: str | None, recompute: bool, reports: Path, force: bool) -
 def dry_run(plan: paper_jobs.Plan, reports: Path, data_root: Path) -> None:
     for job in plan.jobs:
         try:
-            key = paper_jobs.job_key(job, paper_jobs.checkpoint_digests(job, data_root))
+            digests = paper_jobs.checkpoint_digests(job, data_root)
+            key = paper_jobs.job_key(job, digests, paper_jobs.data_digests(job, data_root))
             state = "current" if paper_jobs.is_current(job.path(reports), key) else "to run"
         except FileNotFoundError as e:
             state = f"cannot run: {e}"
@@ -91,10 +92,10 @@ def dry_run(plan: paper_jobs.Plan, reports: Path, data_root: Path) -> None:
             f"seeds {list(cfg.seeds)}, {len(cfg.metrics)} metrics)"
         )
     for job in plan.latent:
-        state = "current" if paper_jobs.latent_is_current(job, reports) else "to run"
+        state = "current" if paper_jobs.latent_is_current(job, reports, data_root) else "to run"
         print(f"latent/{job.name}: {state}")
     for job in plan.paired:
-        state = "current" if paper_jobs.paired_is_current(job, reports) else "to run"
+        state = "current" if paper_jobs.paired_is_current(job, reports, data_root) else "to run"
         print(f"paired/{job.name}: {state}  ({', '.join(job.scenes)})")
     for note in plan.notes:
         print(f"note: {note}")
@@ -144,6 +145,8 @@ def run(args) -> int:
 
         run_timing(reports / "timing", data_root=data_root)
     inp = paper.read_inputs(reports)
+    for path in inp.unplanned:
+        print(f"warning: unplanned result {path} is not used", file=sys.stderr)
     built = paper.build_tables(inp)
     if "tables" in steps:
         paths = paper.write_tables(built, out) + paper.write_timing(inp, out)

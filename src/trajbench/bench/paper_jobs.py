@@ -377,6 +377,42 @@ def paired_jobs(runs: Sequence[Run], rows: Sequence[str] = ()) -> list[PairedJob
     return jobs
 
 
+@dataclass(frozen=True)
+class Expected:
+    """What a planned result file must hold: its model (and B's, for a paired job), the
+    training seed behind it and, for latent diagnostics, the scene."""
+
+    model: str
+    train_seed: int | None = None
+    scene: str | None = None
+    model_b: str | None = None
+
+
+def expected_results(reports: Path) -> dict[str, dict[str, Expected]]:
+    """Every result file ``paper`` may read, by folder (protocol, latent, paired) and job
+    name: the union of what ``plan_jobs`` can write for the finished runs under
+    ``reports`` (whatever the data root). Any other file there is unplanned."""
+    runs = find_runs(reports)
+    out: dict[str, dict[str, Expected]] = {p: {} for p in (*PROTOCOLS, "latent", "paired")}
+    for protocol in PROTOCOLS:
+        names = out[protocol]
+        names["social_stgcnn.official"] = Expected("social_stgcnn")
+        names["constant_velocity"] = Expected("constant_velocity")
+        names["constant_velocity_sampled"] = Expected("constant_velocity_sampled")
+        if protocol == "eth_ucy":
+            names["constant_velocity_sampled" + PROB_SUFFIX] = Expected("constant_velocity_sampled")
+        for run in runs:
+            if protocol != "robot" or list(run.checkpoints) == list(SCENES):
+                names[run.name] = Expected(run.model, run.seed)
+    for run in runs:
+        if run.model in LATENT_MODELS:
+            for scene in run.checkpoints:
+                out["latent"][f"{run.name}.{scene}"] = Expected(run.model, run.seed, scene)
+    for job in paired_jobs(runs):
+        out["paired"][job.name] = Expected(job.a.model, job.a.seed, model_b=job.b.model)
+    return out
+
+
 # ---------------------------------------------------------------------------- matching
 
 
@@ -396,18 +432,53 @@ def _canonical(obj: Any) -> str:
     return json.dumps(obj, sort_keys=True, default=str)
 
 
-def _key(cfg: dict[str, Any], protocol: str, digests: dict[str, str]) -> str:
+def job_data_files(job: Job, data_root: Path) -> list[Path]:
+    """The data files a job reads: its scenes' split files, or the PAMELA runs."""
+    if job.protocol == "robot":
+        from trajbench.datasets.pamela import pamela_files
+
+        return pamela_files(data_root / "pamela")
+    return [f for s in job.spec.scenes for f in split_files(data_root, s, job.spec.split)]
+
+
+def data_digests(job: Job, data_root: Path) -> dict[str, str]:
+    """sha256 per data file of the job, keyed as its result's ``provenance.data_sha256``."""
+    return data_checksums(job_data_files(job, data_root), root=data_root)
+
+
+def _key(
+    cfg: dict[str, Any], protocol: str, digests: dict[str, str], data: dict[str, str] | None
+) -> str:
     key = {k: cfg.get(k) for k in MATCH_KEYS}
     key["metrics"] = sorted(key["metrics"] or [])  # registration order is import order
-    return _canonical({**key, "protocol": protocol, "checkpoint_sha256": digests})
+    # the data files' bytes decide a result as much as the checkpoint's (issue 16)
+    return _canonical(
+        {**key, "protocol": protocol, "checkpoint_sha256": digests, "data_sha256": data}
+    )
 
 
-def job_key(job: Job, digests: dict[str, str]) -> str:
-    return _key(job.spec.config(), job.protocol, digests)
+def job_key(job: Job, digests: dict[str, str], data: dict[str, str]) -> str:
+    return _key(job.spec.config(), job.protocol, digests, data)
 
 
 def stored_key(result: EvalResult) -> str:
-    return _key(result.config, result.protocol, result.config.get("checkpoint_sha256", {}))
+    return _key(
+        result.config,
+        result.protocol,
+        result.config.get("checkpoint_sha256", {}),
+        result.provenance.get("data_sha256"),
+    )
+
+
+def unreadable_reason(path: Path) -> str | None:
+    """Why a stored result cannot be read, or None when it can (or is absent)."""
+    if not (path.exists() or path.is_symlink()):
+        return None
+    try:
+        EvalResult.load(path)
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
+        return f"{type(e).__name__}: {e}"
+    return None
 
 
 def is_current(path: Path, key: str) -> bool:
@@ -416,7 +487,7 @@ def is_current(path: Path, key: str) -> bool:
         return False
     try:
         return stored_key(EvalResult.load(path)) == key
-    except (ValueError, KeyError, TypeError, json.JSONDecodeError):
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return False
 
 
@@ -538,22 +609,47 @@ def run_paired_job(
     atomic_write_json(job.path(reports), doc)
 
 
-def paired_is_current(job: PairedJob, reports: Path) -> bool:
-    return _config_matches(job.path(reports), job.config())
+def paired_is_current(job: PairedJob, reports: Path, data_root: Path | None = None) -> bool:
+    """Same config and, given ``data_root``, the same test files' bytes."""
+    files = None
+    if data_root is not None:
+        try:
+            files = [f for s in job.scenes for f in split_files(data_root, s, "test")]
+        except (OSError, ValueError):
+            return False  # running it reports the data problem
+    return _config_matches(job.path(reports), job.config(), files, data_root)
 
 
-def _config_matches(path: Path, config: dict[str, Any]) -> bool:
+def _config_matches(
+    path: Path,
+    config: dict[str, Any],
+    files: list[Path] | None = None,
+    data_root: Path | None = None,
+) -> bool:
     if not path.is_file():
         return False
     try:
         with open(path) as f:
-            return _canonical(json.load(f).get("config")) == _canonical(config)
-    except (OSError, json.JSONDecodeError):
+            doc = json.load(f)
+        if _canonical(doc.get("config")) != _canonical(config):
+            return False
+        if files is None:
+            return True
+        stored = (doc.get("provenance") or {}).get("data_sha256")
+        return stored == data_checksums(files, root=data_root)
+    except (OSError, ValueError, AttributeError):
         return False
 
 
-def latent_is_current(job: LatentJob, reports: Path) -> bool:
-    return _config_matches(job.path(reports), job.config())
+def latent_is_current(job: LatentJob, reports: Path, data_root: Path | None = None) -> bool:
+    """Same config and, given ``data_root``, the same split files' bytes."""
+    files = None
+    if data_root is not None:
+        try:
+            files = split_files(data_root, job.scene, job.split)
+        except (OSError, ValueError):
+            return False  # running it reports the data problem
+    return _config_matches(job.path(reports), job.config(), files, data_root)
 
 
 def failure_path(reports: Path, protocol: str, name: str) -> Path:
@@ -580,12 +676,17 @@ def recompute(
     for job in plan.jobs:
         try:
             digests = checkpoint_digests(job, data_root)
+            data = data_digests(job, data_root)
         except FileNotFoundError as e:
             summary.failed.append((job.name, str(e)))
             continue
-        if not force and is_current(job.path(reports), job_key(job, digests)):
+        path = job.path(reports)
+        if not force and is_current(path, job_key(job, digests, data)):
             summary.skipped.append(f"{job.protocol}/{job.name}")
         else:
+            reason = unreadable_reason(path)
+            if reason is not None:
+                log(f"recomputing {path}: the stored result cannot be read ({reason})")
             todo.append((job, digests))
     counts: dict = {}
     total = sum(_window_count(j, data_root, counts) for j, _ in todo)
@@ -610,7 +711,7 @@ def recompute(
         doc_jobs += [("paired", j, paired_is_current, run_paired_job) for j in plan.paired]
         for kind, job, is_current_doc, run_doc in doc_jobs:
             name = f"{kind}/{job.name}"
-            if not force and is_current_doc(job, reports):
+            if not force and is_current_doc(job, reports, data_root):
                 summary.skipped.append(name)
                 continue
             bar.set_description(name)

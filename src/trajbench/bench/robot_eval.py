@@ -15,7 +15,7 @@ from tqdm import tqdm
 
 from trajbench.bench.provenance import provenance
 from trajbench.bench.run_eval import EvalSpec, build_model
-from trajbench.datasets.pamela import SCENARIOS, load_pamela
+from trajbench.datasets.pamela import SCENARIOS, load_pamela, pamela_files
 from trajbench.datasets.scenes import SCENES, data_checksums
 from trajbench.protocols.evaluate import NonFinitePredictionError, evaluate_windows
 from trajbench.protocols.results import EvalResult, SceneResult
@@ -99,7 +99,7 @@ def run_robot(
                 },
             )
         )
-    files = sorted(pamela_root.glob("S*/run*/traj.txt"))
+    files = pamela_files(pamela_root)  # exactly what load_pamela read
     config = {**spec.config(), "include_robot": include_robot, "checkpoints": weights_used}
     return EvalResult(
         model=spec.model,

@@ -47,17 +47,69 @@ def load_manifest(only: Iterable[str] | None = None) -> list[ManifestEntry]:
     return [e for e in entries if e.group in groups]
 
 
+def manifest_paths() -> frozenset[str]:
+    """Every manifest path (relative to the data root, POSIX)."""
+    return frozenset(e.path for e in load_manifest())
+
+
+def unlisted(folder: Path, prefix: str, names: Iterable[str]) -> list[str]:
+    """The ``names`` under ``folder`` (data-root path ``prefix``) that the manifest does not
+    list, when it lists any of them; [] for a folder of none (a custom data set)."""
+    listed = manifest_paths()
+    rel = [f"{prefix}/{n}" for n in names]
+    if not any(r in listed for r in rel):
+        return []
+    return [n for n, r in zip(names, rel, strict=True) if r not in listed]
+
+
 def _status(root: Path, entry: ManifestEntry) -> str:
     path = root / entry.path
     if not path.is_file():
         return "missing"
-    return "ok" if file_sha256(path) == entry.sha256 else "mismatch"
+    try:
+        digest = file_sha256(path)
+    except OSError:  # e.g. PermissionError: the loaders could not read it either
+        return "unreadable"
+    return "ok" if digest == entry.sha256 else "mismatch"
+
+
+def _extra(root: Path, groups: Iterable[str]) -> list[tuple[str, str]]:
+    """(path, "extra" | "ignored") of each entry under the groups' folders that the
+    manifest does not list, sorted."""
+    listed = manifest_paths()
+    dirs = {str(Path(p).parent.as_posix()) for p in listed}
+    dirs |= {Path(d).parents[i].as_posix() for d in list(dirs) for i in range(len(Path(d).parts))}
+    out = []
+    for group in groups:
+        folder = root / group
+        if not folder.is_dir():
+            continue
+        for path in folder.rglob("*"):
+            rel = path.relative_to(root).as_posix()
+            if rel in listed or (path.is_dir() and not path.is_symlink() and rel in dirs):
+                continue
+            out.append((rel, "extra" if _loader_visible(rel) else "ignored"))
+    return sorted(out)
+
+
+def _loader_visible(rel: str) -> bool:
+    """Whether a loader would read (or refuse) this path: a split's ``*.txt`` or a PAMELA
+    run; anything else (a licence file) is only listed."""
+    parts = rel.split("/")
+    if parts[0] == "eth_ucy":
+        return len(parts) == 4 and parts[3].endswith(".txt")
+    return parts[0] == "pamela" and len(parts) >= 3 and parts[2].startswith("run")
 
 
 def verify(root: str | os.PathLike, *, only: Iterable[str] | None = None) -> list[tuple[str, str]]:
-    """(path, "ok" | "missing" | "mismatch") for every manifest file under ``root``."""
+    """(path, "ok" | "missing" | "mismatch" | "unreadable") for every manifest file under
+    ``root``, then every other entry in the groups' folders: "extra" where a loader would
+    meet it (it refuses a split folder with unlisted files, so verify names them),
+    "ignored" for the rest (a licence file)."""
     root = Path(root)
-    return [(e.path, _status(root, e)) for e in load_manifest(only)]
+    entries = load_manifest(only)
+    groups = sorted({e.group for e in entries})
+    return [(e.path, _status(root, e)) for e in entries] + _extra(root, groups)
 
 
 def _download(url: str, timeout: float) -> bytes:

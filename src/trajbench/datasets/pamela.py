@@ -21,6 +21,7 @@ from typing import Literal
 import numpy as np
 
 from trajbench.datasets.errors import DataFormatError
+from trajbench.datasets.fetch import unlisted
 from trajbench.datasets.resample import (
     DEFAULT_MAX_GAP,
     Segment,
@@ -247,10 +248,25 @@ class PamelaSet:
 
 def _runs(root: Path, scenario: str) -> list[Path]:
     folder = root / scenario
-    runs = [p for p in folder.glob("run*") if (p / "traj.txt").is_file()]
+    runs = sorted(folder.glob("run*"), key=lambda p: (len(p.name), p.name))
     if not runs:
         raise FileNotFoundError(f"no {scenario}/run*/traj.txt under {root}")
-    return sorted(runs, key=lambda p: (len(p.name), p.name))
+    for run in runs:
+        if not (run / "traj.txt").is_file():  # never skipped: a run is data or an error
+            raise ValueError(f"{run} has no regular traj.txt; expected {scenario}/run<r>/traj.txt")
+    # a manifest data root holds exactly the manifest's runs: a copied run9 is an error
+    extra = unlisted(folder, f"pamela/{scenario}", [f"{r.name}/traj.txt" for r in runs])
+    if extra:
+        raise ValueError(
+            f"{folder} holds {', '.join(extra)}, not in the data manifest; expected only the "
+            "manifest's runs (`trajbench data verify` lists extra files); move them out"
+        )
+    return runs
+
+
+def pamela_files(root: str | os.PathLike, scenarios: Sequence[str] = SCENARIOS) -> list[Path]:
+    """The ``traj.txt`` files ``load_pamela`` reads, in its order (for provenance)."""
+    return [run / "traj.txt" for s in scenarios for run in _runs(Path(root), s)]
 
 
 def load_pamela(

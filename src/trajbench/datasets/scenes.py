@@ -12,6 +12,7 @@ from collections.abc import Iterable
 from pathlib import Path
 
 from trajbench.datasets.cache import cached_window_table, file_sha256
+from trajbench.datasets.fetch import unlisted
 from trajbench.datasets.window import OBS_LEN, PRED_LEN, Window
 from trajbench.datasets.windows import WindowParams
 
@@ -48,7 +49,10 @@ def _check_name(value: str, allowed: tuple[str, ...], what: str) -> None:
 
 
 def split_files(root: str | os.PathLike, scene: str, split: str) -> list[Path]:
-    """The sorted ``.txt`` files of one scene's split; a missing or empty folder is an error."""
+    """The sorted ``.txt`` files of one scene's split; a missing or empty folder is an error,
+    and so is an entry that is not a regular file. Where the folder holds manifest files,
+    a ``.txt`` the manifest does not list is an error too (a custom data set, with none of
+    the manifest's files, is read as it is)."""
     _check_name(scene, SCENES, "scene")
     _check_name(split, SPLITS, "split")
     folder = Path(root) / ETH_UCY_DIR / scene / split
@@ -58,7 +62,22 @@ def split_files(root: str | os.PathLike, scene: str, split: str) -> list[Path]:
             f"<root>/{ETH_UCY_DIR}/<scene>/{{train,val,test}}/*.txt under {root}: "
             f"{_HOW_TO_GET_DATA}, and check it with `trajbench data verify`"
         )
-    files = sorted(p for p in folder.glob("*.txt") if p.is_file())
+    files = sorted(folder.glob("*.txt"))
+    for p in files:
+        if not p.is_file():  # a directory, FIFO, dangling or looping link: never skipped
+            raise ValueError(
+                f"{p} is not a regular file; expected only trajectory files in {folder}"
+            )
+    # a manifest data root's split is exactly the manifest's files: a stray copy next to
+    # them would otherwise be read as more data (issue 16)
+    rel = Path(ETH_UCY_DIR, scene, split).as_posix()
+    extra = unlisted(folder, rel, [p.name for p in files])
+    if extra:
+        raise ValueError(
+            f"{folder} holds {', '.join(extra)}, not in the data manifest; expected only the "
+            f"manifest's files of {scene}/{split} (`trajbench data verify` lists extra files); "
+            "move the extra file(s) out of the data root"
+        )
     if not files:
         raise FileNotFoundError(
             f"split folder {folder} has no .txt files; expected the trajectory files of "

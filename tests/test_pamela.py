@@ -99,7 +99,7 @@ def test_interpolate_matches_decimate(root: Path) -> None:
         ("# ids = 1\n# Robot id = -1\n1 0 0 0 0\n1 1 0 0\n", 4, "4 fields"),
         ("# ids = 1\n# Robot id = -1\n1 0 0 0 0\n1 1 nan 0 0\n", 4, "x = 'nan'"),
         ("# ids = 1\n# Robot id = -1\n1 0 0 0 0\n1 1 a 0 0\n", 4, "x = 'a'"),
-        ("# ids = 1\n# Robot id = -1\n1 0.5 0 0 0\n", 3, "not an integer"),
+        ("# ids = 1\n# Robot id = -1\n1 0.5 0 0 0\n", 3, "frame is '0.5'; expected a whole number"),
         ("# ids = 1\n# Robot id = -1\n1 0 0 0 0\n\n1 0 1 1 0\n", 5, "second row for frame 0"),
         ("# ids = 1\n# ids = 1\n", 2, "second 'ids' header"),
         ("# ids = 1\n# Robot id = -1\n", None, "no data rows"),

@@ -12,7 +12,8 @@ from hypothesis import strategies as st
 from trajbench.datasets.errors import DataFormatError
 from trajbench.datasets.parse import read_trajectory_file
 
-finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
+# positions beyond ±MAX_COORD (1e6 m) are rejected: float32 distances would overflow
+finite = st.floats(-1e6, 1e6, allow_nan=False, allow_infinity=False, width=64)
 key = st.tuples(st.integers(0, 10**6), st.integers(0, 10**4))
 
 
@@ -99,15 +100,16 @@ def test_every_bad_line_is_named(tmp_path_factory, table, kind, data):
     [
         ("1\t2\t3.0\n", 1, ["3 columns", "4 tab- or space-separated"]),
         ("1\t2\t3\t4\n\n1\t2\t3\t4\t5\n", 3, ["5 columns"]),
-        ("1\t2\tx1\t4\n", 1, ["non-numeric x", "'x1'"]),
-        ("1\t2\t3\tNaN\n", 1, ["y is 'NaN'", "finite"]),
-        ("1\t2\tinf\t4\n", 1, ["x is 'inf'", "finite"]),
+        ("1\t2\tx1\t4\n", 1, ["x = 'x1' is not a plain number"]),
+        ("1\t2\t3\tNaN\n", 1, ["y = 'NaN' is not a plain number"]),
+        ("1\t2\tinf\t4\n", 1, ["x = 'inf' is not a plain number"]),
+        ("1\t2\t1e999\t4\n", 1, ["x is '1e999'", "finite"]),
         (
             "# h\n10\t1\t0\t0\n10\t2\t0\t0\n10\t1\t5\t5\n",
             4,
             ["duplicate (frame 10, id 1)", "line 2"],
         ),
-        ("10\t1.5\t0\t0\n", 1, ["id 1.5", "integer"]),
+        ("10\t1.5\t0\t0\n", 1, ["id is '1.5'", "whole number"]),
     ],
 )
 def test_messages(tmp_path, text, line, words):

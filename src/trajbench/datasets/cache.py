@@ -22,7 +22,7 @@ from trajbench.datasets.parse import parse_trajectory
 from trajbench.datasets.windows import DEFAULT_PARAMS, WindowParams, WindowTable, window_table
 
 # Bump whenever parsing or windowing changes what a file produces.
-CODE_VERSION = 1
+CODE_VERSION = 2  # 2: strict numbers, whole in-range frames/ids, bounded positions (issue 16)
 _TENSORS = ("positions", "agent_ids", "counts", "start_frames")
 
 

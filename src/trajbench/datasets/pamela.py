@@ -22,6 +22,15 @@ import numpy as np
 
 from trajbench.datasets.errors import DataFormatError
 from trajbench.datasets.fetch import unlisted
+from trajbench.datasets.parse import (
+    BLANK,
+    FIELD_SEP,
+    INT_MAX,
+    INT_MIN,
+    check_numbers,
+    check_values,
+    decode,
+)
 from trajbench.datasets.resample import (
     DEFAULT_MAX_GAP,
     Segment,
@@ -70,12 +79,12 @@ class PamelaTraj:
 
 def _header_int(path: str, line: int, text: str, key: str) -> int:
     value = _HEADER[key].match(text).group(1)  # type: ignore[union-attr]
-    try:
-        return int(value)
-    except ValueError:
+    # int() would also take "1_0" and full-width digits
+    if not re.fullmatch(r"[+-]?[0-9]{1,10}", value) or not INT_MIN <= int(value) <= INT_MAX:
         raise DataFormatError(
-            path, line, f"header value {value!r} is not an integer", "an integer"
-        ) from None
+            path, line, f"header value {value!r} is not an integer", "an integer (ASCII digits)"
+        )
+    return int(value)
 
 
 def read_traj(path: str | os.PathLike) -> PamelaTraj:
@@ -83,25 +92,26 @@ def read_traj(path: str | os.PathLike) -> PamelaTraj:
     path = str(path)
     header: dict[str, tuple[int, int]] = {}  # key -> (value, line)
     rows, lines = [], []
-    with open(path) as f:
-        for n, raw in enumerate(f, start=1):
-            text = raw.strip()
-            if not text:
-                continue
-            if text.startswith("#"):
-                for key, pattern in _HEADER.items():
-                    if pattern.match(text):
-                        if key in header:
-                            raise DataFormatError(
-                                path,
-                                n,
-                                f"second '{key}' header line",
-                                "one '# ids = N' and one '# Robot id = R'",
-                            )
-                        header[key] = (_header_int(path, n, text, key), n)
-                continue
-            rows.append(text.split())
-            lines.append(n)
+    with open(path, "rb") as f:
+        text_all = decode(f.read(), path)  # UTF-8 (a BOM is fine), else names path:line
+    for n, raw in enumerate(text_all.split("\n"), start=1):
+        text = raw.strip(BLANK)
+        if not text:
+            continue
+        if text.startswith("#"):
+            for key, pattern in _HEADER.items():
+                if pattern.match(text):
+                    if key in header:
+                        raise DataFormatError(
+                            path,
+                            n,
+                            f"second '{key}' header line",
+                            "one '# ids = N' and one '# Robot id = R'",
+                        )
+                    header[key] = (_header_int(path, n, text, key), n)
+            continue
+        rows.append(FIELD_SEP.split(text))
+        lines.append(n)
     for key, example in (("ids", "# ids = N"), ("robot", "# Robot id = R")):
         if key not in header:
             raise DataFormatError(
@@ -112,12 +122,9 @@ def read_traj(path: str | os.PathLike) -> PamelaTraj:
             )
     if not rows:
         raise DataFormatError(path, None, "no data rows", "rows 'id frame x y z'")
-    data, line_no = numeric_rows(path, rows, lines, _COLUMNS)[:, :4], np.array(lines)
-    whole = np.flatnonzero((data[:, :2] != np.round(data[:, :2])).any(1))
-    if whole.size:
-        raise DataFormatError(
-            path, lines[whole[0]], "id or frame is not an integer", "integer id and frame"
-        )
+    table, line_no = numeric_rows(path, rows, lines, _COLUMNS), np.array(lines)
+    check_values(table, rows, line_no, path, _COLUMNS, ints=(0, 1), coords=(2, 3, 4))
+    data = table[:, :4]
     order = np.lexsort((data[:, 1], data[:, 0]))
     data, line_no = data[order], line_no[order]
     ids, frames = data[:, 0].astype(np.int64), data[:, 1].astype(np.int64)
@@ -145,6 +152,7 @@ def numeric_rows(
             raise DataFormatError(
                 path, n, f"{len(parts)} fields", f"{len(names)} fields {' '.join(names)}"
             )
+    check_numbers(fields, line_no, path, names)
     try:
         data = np.array(fields, dtype=np.float64).reshape(len(fields), len(names))
         if np.isfinite(data).all():

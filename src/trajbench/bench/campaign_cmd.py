@@ -6,6 +6,7 @@ from pathlib import Path
 
 from tabulate import tabulate
 
+from trajbench.bench.args import positive_int
 from trajbench.bench.campaign import (
     ETH_ONLY,
     FULL,
@@ -23,9 +24,9 @@ def register(sub) -> None:
     p = sub.add_parser("campaign", help="train the paper's grid of runs (resumable)")
     p.add_argument("action", choices=("run", "status"))
     p.add_argument("--reports", default="reports", help="reports folder holding runs/")
-    p.add_argument("--seeds", type=int, default=3, help="training seeds 0..N-1")
+    p.add_argument("--seeds", type=positive_int, default=3, help="training seeds 0..N-1")
     p.add_argument("--seed", type=int, default=None, help="only this training seed")
-    p.add_argument("--jobs", type=int, default=2, help="runs at a time (one thread each)")
+    p.add_argument("--jobs", type=positive_int, default=2, help="runs at a time (one thread each)")
     p.add_argument("--models", default=None, help="comma-separated subset of models")
     p.add_argument("--scenes", default=None, help="comma-separated subset of scenes")
     p.add_argument("--data-root", default=None)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 # command -> module with ``register(subparsers)``; only the invoked one is imported, so
@@ -21,8 +22,15 @@ COMMANDS = {
 }
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """argparse's errors in one line, without the usage block (sub-parsers inherit it)."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="trajbench", description="Benchmark harness for pedestrian trajectory predictors."
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -37,12 +45,21 @@ def main(argv: list[str] | None = None) -> int:
     only = argv[0] if argv and argv[0] in COMMANDS else None
     args = build_parser(only).parse_args(argv)
     try:
-        return int(args.func(args) or 0)
+        status = int(args.func(args) or 0)
+        sys.stdout.flush()  # a closed pipe shows here, inside the handlers below
+        return status
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
-    except (FileNotFoundError, ValueError, KeyError) as e:
-        print(f"trajbench {args.command}: error: {e}", file=sys.stderr)
+    except BrokenPipeError:
+        # `trajbench list | head`: the reader has gone; nothing is wrong with the command.
+        # Point stdout at /dev/null so the interpreter's final flush cannot fail again.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141  # 128 + SIGPIPE, as a shell reports a command killed by a closed pipe
+    except (OSError, ValueError, KeyError) as e:
+        # bad input (a file, a value): one line naming it, never a traceback
+        message = " ".join(str(e).split("\n"))
+        print(f"trajbench {args.command}: error: {message}", file=sys.stderr)
         return 2
 
 

@@ -18,6 +18,7 @@ from tabulate import tabulate
 from tqdm import tqdm
 
 from trajbench.atomic import atomic_write_json
+from trajbench.bench.args import check_output, check_sample_memory, open_unit, positive_int
 from trajbench.bench.run_eval import EvalSpec, parse_scenes, run_eval
 from trajbench.datasets.scenes import load_split, resolve_data_root
 from trajbench.datasets.window import Window
@@ -32,13 +33,13 @@ def register(sub) -> None:
     p.add_argument("--weights-a", default=None, help="A's checkpoint file/dir, or 'official'")
     p.add_argument("--weights-b", default=None, help="B's checkpoint file/dir, or 'official'")
     p.add_argument("--scenes", default="all", help="'all' or comma-separated scene names")
-    p.add_argument("--k", type=int, default=20, help="samples per agent")
+    p.add_argument("--k", type=positive_int, default=20, help="samples per agent")
     p.add_argument("--seed", type=int, default=0, help="sampling seed (same for both)")
     p.add_argument("--metrics", default="core", help="'core', 'all', or comma-separated names")
-    p.add_argument("--bootstrap", type=int, default=2000, help="bootstrap resamples")
-    p.add_argument("--level", type=float, default=0.95, help="confidence level")
+    p.add_argument("--bootstrap", type=positive_int, default=2000, help="bootstrap resamples")
+    p.add_argument("--level", type=open_unit, default=0.95, help="confidence level, in (0, 1)")
     p.add_argument("--data-root", default=None, help="data folder (default $TRAJBENCH_DATA)")
-    p.add_argument("--batch-size", type=int, default=512)
+    p.add_argument("--batch-size", type=positive_int, default=512)
     p.add_argument("--strict", action="store_true", help="windows may not span frame gaps")
     p.add_argument("--output", default=None, help="write the comparison as JSON here")
     p.add_argument("--no-progress", action="store_true")
@@ -133,6 +134,8 @@ def _fmt(x: float | None) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_sample_memory(args.k, args.batch_size)
+    check_output(args.output)  # before the work, not after it
     data_root = resolve_data_root(args.data_root)
     scenes = parse_scenes(args.scenes)
     windows = {s: load_split(data_root, s, "test", strict=args.strict) for s in scenes}

@@ -8,6 +8,12 @@ import sys
 from tabulate import tabulate
 from tqdm import tqdm
 
+from trajbench.bench.args import (
+    check_metric_options,
+    check_output,
+    check_sample_memory,
+    positive_int,
+)
 from trajbench.bench.config import parse_assignment
 from trajbench.bench.run_eval import EvalSpec, average_row, parse_scenes, run_eval
 from trajbench.datasets.scenes import load_split, resolve_data_root
@@ -25,12 +31,12 @@ def add_common(p: argparse.ArgumentParser) -> None:
         default="test",
         help="split to score; use val to choose between models or options",
     )
-    p.add_argument("--k", type=int, default=20, help="samples per agent for best-of-K")
+    p.add_argument("--k", type=positive_int, default=20, help="samples per agent for best-of-K")
     p.add_argument("--seed", type=int, default=0, help="first sampling seed")
-    p.add_argument("--seeds", type=int, default=1, help="number of sampling seeds")
+    p.add_argument("--seeds", type=positive_int, default=1, help="number of sampling seeds")
     p.add_argument("--metrics", default="core", help="'core', 'all', or comma-separated names")
     p.add_argument("--data-root", default=None, help="data folder (default $TRAJBENCH_DATA)")
-    p.add_argument("--batch-size", type=int, default=512)
+    p.add_argument("--batch-size", type=positive_int, default=512)
     p.add_argument("--strict", action="store_true", help="windows may not span frame gaps")
     p.add_argument(
         "--metric-option",
@@ -59,6 +65,9 @@ def register(sub) -> None:
 
 
 def spec_from_args(args) -> EvalSpec:
+    check_sample_memory(args.k, args.batch_size)
+    options = dict(parse_assignment(a) for a in args.metric_option)
+    check_metric_options(options)
     return EvalSpec(
         model=args.model,
         weights=args.weights,
@@ -69,7 +78,7 @@ def spec_from_args(args) -> EvalSpec:
         metrics=resolve_metrics(args.metrics),
         batch_size=args.batch_size,
         strict=args.strict,
-        options=dict(parse_assignment(a) for a in args.metric_option),
+        options=options,
         overrides=dict(parse_assignment(a) for a in args.model_option),
     )
 
@@ -94,6 +103,7 @@ def result_table(result: EvalResult, average: bool = True) -> str:
 
 
 def run(args) -> int:
+    check_output(args.output)  # before the work, not after it
     if args.protocol == "robot":
         if args.split != "test":
             raise SystemExit("--split applies to ETH/UCY; the robot protocol scores every window")

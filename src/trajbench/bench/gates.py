@@ -58,9 +58,31 @@ def evaluate_case(case: MetricCase, data_root: Path, model=None) -> dict[str, fl
 
 
 def load_cases(path: Path) -> tuple[list[MetricCase], float]:
-    with open(path) as f:
-        spec = json.load(f)
-    return [MetricCase(**c) for c in spec["cases"]], float(spec["tolerance"])
+    """The metric cases and tolerance; a malformed file is a ValueError naming it."""
+    try:
+        with open(path) as f:
+            spec = json.load(f)
+        cases = [MetricCase(**c) for c in spec["cases"]]
+        tolerance = spec["tolerance"]
+    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as e:
+        raise ValueError(
+            f"{path}: not a metric gate file ({type(e).__name__}: {e}); expected "
+            '{"tolerance": <number>, "cases": [{"model", "weights", "scene", "expected"}]}'
+        ) from None
+    _check_number(path, "tolerance", tolerance)
+    for c in cases:
+        if not isinstance(c.expected, dict):
+            raise ValueError(f"{path}: {c.model}:{c.scene} expected is not an object")
+        for m, v in c.expected.items():
+            _check_number(path, f"{c.model}:{c.scene} expected {m}", v)
+    return cases, float(tolerance)
+
+
+def _check_number(path: Path, what: str, value) -> None:
+    import math
+
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ValueError(f"{path}: {what} is {value!r}; expected a finite number")
 
 
 def save_cases(path: Path, cases: list[MetricCase], tolerance: float) -> None:

@@ -15,10 +15,11 @@ from typing import Any
 from tabulate import tabulate
 
 from trajbench.atomic import atomic_write_json
+from trajbench.bench.args import check_output, positive_int
 from trajbench.bench.config import parse_assignment
 from trajbench.bench.provenance import provenance
 from trajbench.bench.run_eval import parse_scenes
-from trajbench.bench.weights import resolve_weights
+from trajbench.bench.weights import load_model, resolve_weights
 from trajbench.datasets.scenes import data_checksums, load_split, resolve_data_root, split_files
 
 # what the printed table shows: (key in LatentDiagnostics, header, digits)
@@ -40,12 +41,14 @@ def register(sub) -> None:
     p.add_argument("--weights", required=True, help="checkpoint dir/file; {scene} is replaced")
     p.add_argument("--scenes", default="eth", help="'all' or comma-separated scene names")
     p.add_argument("--split", choices=("val", "test"), default="val")
-    p.add_argument("--samples", type=int, default=20, help="latent draws per window")
+    p.add_argument("--samples", type=positive_int, default=20, help="latent draws per window")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--batch-size", type=int, default=128)
+    p.add_argument("--batch-size", type=positive_int, default=128)
     p.add_argument("--model-option", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--data-root", default=None, help="data folder (default $TRAJBENCH_DATA)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (1: reproducible sums)")
+    p.add_argument(
+        "--threads", type=positive_int, default=1, help="torch threads (1: reproducible sums)"
+    )
     p.add_argument("--output", default=None, help="write the diagnostics as JSON here")
     p.set_defaults(func=run)
 
@@ -66,11 +69,10 @@ def measure(
     import torch
 
     from trajbench.datasets.batch import iter_batches
-    from trajbench.models.registry import create_model
     from trajbench.protocols.evaluate import padding_order
     from trajbench.protocols.latent import latent_diagnostics
 
-    model = create_model(model_name, weights=weights, **(overrides or {}))
+    model = load_model(model_name, weights, overrides)  # one-line errors (issue 16)
     if not hasattr(model, "encode_posterior"):
         raise SystemExit(f"{model_name} has no latent (encode_prior/encode_posterior/decode)")
     windows = load_split(data_root, scene, split)
@@ -91,6 +93,7 @@ def _fmt(value: Any, digits: int) -> str:
 def run(args: argparse.Namespace) -> int:
     import torch
 
+    check_output(args.output)  # before the work, not after it
     torch.set_num_threads(args.threads)
     data_root = resolve_data_root(args.data_root)
     scenes = parse_scenes(args.scenes)

@@ -20,6 +20,7 @@ from pathlib import Path
 
 from trajbench.atomic import atomic_write_text
 from trajbench.bench import paper, paper_figures, paper_jobs
+from trajbench.bench.args import positive_int
 from trajbench.datasets.scenes import resolve_data_root
 
 STEPS = ("results", "latent", "timing", "tables", "figures", "readme")
@@ -54,7 +55,7 @@ def register(sub) -> None:
     p.add_argument("--dry-run", action="store_true", help="list the jobs and their state")
     p.add_argument(
         "--threads",
-        type=int,
+        type=positive_int,
         default=1,
         help="torch threads (default 1: results and figures then do not depend on the "
         "thread count's summation order, and small kernels run fastest on a shared machine)",

@@ -7,8 +7,9 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from trajbench.bench.args import unique
 from trajbench.bench.provenance import provenance
-from trajbench.bench.weights import resolve_weights
+from trajbench.bench.weights import load_model, resolve_weights
 from trajbench.datasets.scenes import SCENES, data_checksums, load_split, split_files
 from trajbench.datasets.window import Window
 from trajbench.models.registry import create_model
@@ -54,6 +55,10 @@ def parse_scenes(value: str) -> list[str]:
     if value == "all":
         return list(SCENES)
     scenes = [s.strip().lower() for s in value.split(",") if s.strip()]
+    if not scenes:
+        raise ValueError(f"--scenes {value!r} names no scene; expected 'all' or some of "
+                         f"{', '.join(SCENES)}")  # fmt: skip
+    scenes = unique(scenes, "--scenes")  # a repeated scene would count twice in AVG
     for s in scenes:
         if s not in SCENES:
             raise ValueError(f"unknown scene {s!r}; expected 'all' or some of {', '.join(SCENES)}")
@@ -68,7 +73,7 @@ def default_weights(model_name: str) -> str | None:
 def build_model(spec: EvalSpec, scene: str, data_root: Path):
     weights_spec = spec.weights if spec.weights is not None else default_weights(spec.model)
     path = resolve_weights(weights_spec, scene, data_root)
-    model = create_model(spec.model, weights=path, **spec.overrides)
+    model = load_model(spec.model, path, spec.overrides)  # one-line errors (issue 16)
     if getattr(model.meta, "trainable", False) and path is None:
         raise ValueError(f"{spec.model} is trainable but no --weights were given")
     if hasattr(model, "eval"):

@@ -596,7 +596,7 @@ def _train_locked(
             log.info("run %s: %d train / %d val windows", run_dir, len(data.train), len(data.val))
             trainer = Trainer(config, data, progress=progress)
             if state_path.is_file():
-                trainer.load_state_dict(torch.load(state_path, weights_only=True))
+                trainer.load_state_dict(_load_state(state_path))
                 trainer.note_resume(load_meta(run_dir / "last"))
                 log.info("resumed after epoch %d", trainer.epoch - 1)
                 trainer.check_not_diverged()
@@ -655,6 +655,20 @@ def _finite(obj: Any) -> Any:
 
 def _jsonl(records: list[dict[str, Any]]) -> str:
     return "".join(json.dumps(_finite(r), allow_nan=False) + "\n" for r in records)
+
+
+def _load_state(path: Path) -> dict[str, Any]:
+    """``last/state.pt``, or a one-line ValueError saying it cannot be resumed from."""
+    import pickle
+
+    try:
+        return torch.load(path, weights_only=True)
+    except (RuntimeError, EOFError, pickle.UnpicklingError, ValueError) as e:
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
+        raise ValueError(
+            f"{path}: cannot resume from it, it is truncated or corrupt ({first}); expected "
+            f"the trainer state torch.save wrote; delete {path.parent} to start the run again"
+        ) from None
 
 
 def _atomic_torch_save(path: Path, obj: Any) -> None:

@@ -12,7 +12,9 @@ import argparse
 import sys
 from pathlib import Path
 
+from trajbench.bench.args import positive_int
 from trajbench.bench.config import TrainConfig, parse_assignment
+from trajbench.bench.weights import load_model
 from trajbench.models.checkpoint import load_meta
 
 
@@ -26,12 +28,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--model", help="registered model name (e.g. social_stgcnn)")
     p.add_argument("--scene", help="ETH/UCY scene left out: its train/val splits are used")
     p.add_argument("--config", type=Path, help="TOML file with TrainConfig keys")
-    p.add_argument("--epochs", type=int)
+    p.add_argument("--epochs", type=positive_int)
     p.add_argument("--seed", type=int)
     p.add_argument("--out", help="run directory (default runs/<model>-<scene>-seed<seed>)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument("--data-root", help="folder holding eth_ucy/ (default $TRAJBENCH_DATA)")
-    p.add_argument("--threads", type=int, help="torch CPU threads")
+    p.add_argument("--threads", type=positive_int, help="torch CPU threads")
     p.add_argument(
         "--set",
         action="append",
@@ -69,6 +71,7 @@ def run(args: argparse.Namespace) -> int:
     from trajbench.bench.train import TrainingDiverged, train
 
     config = resolve_config(args)
+    load_model(config.model, None, config.model_kwargs)  # bad model_kwargs: one line, now
     try:
         run_dir = train(config, resume=args.resume, progress=not args.no_progress)
     except (FileExistsError, RunLocked) as e:

@@ -42,3 +42,46 @@ def resolve_weights(spec: str | None, scene: str, data_root: Path) -> str | None
                 return str(cand)
         raise FileNotFoundError(f"no checkpoint for scene {scene!r} in {path}")
     raise FileNotFoundError(f"weights {spec!r} not found (a file, a directory, or 'official')")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be loaded into the model it was given for."""
+
+
+def load_model(name: str, weights: str | None, overrides: dict | None = None):
+    """``create_model(name, weights=..., **overrides)``, with one-line errors: bad
+    overrides name the model; a checkpoint that is not a torch file, or holds another
+    model's or shape's tensors, names the file and the state dict that was expected."""
+    import pickle
+
+    from trajbench.models.registry import create_model
+
+    overrides = dict(overrides or {})
+    try:
+        bare = create_model(name, **overrides)
+    except TypeError as e:
+        raise ValueError(f"model options {overrides} do not fit {name}: {e}") from None
+    if weights is None:
+        return bare
+    try:
+        return create_model(name, weights=weights, **overrides)
+    except (RuntimeError, pickle.UnpicklingError, EOFError, ValueError, KeyError, OSError) as e:
+        if isinstance(e, (FileNotFoundError, PermissionError)):
+            raise  # their messages name the file already
+        raise CheckpointError(_describe(weights, name, bare, e)) from None
+
+
+def _describe(weights: str, name: str, bare, error: Exception) -> str:
+    state = bare.state_dict() if hasattr(bare, "state_dict") else {}
+    keys = list(state)
+    shown = ", ".join(f"{k} {tuple(state[k].shape)}" for k in keys[:3])
+    more = f", … ({len(keys)} tensors)" if len(keys) > 3 else ""
+    first = str(error).strip().splitlines()[0][:200] if str(error).strip() else type(error).__name__
+    if "size mismatch" in str(error):
+        what = "tensor shapes differ (" + first.rstrip(".:") + ")"
+    elif "Missing key" in str(error) or "Unexpected key" in str(error):
+        what = "its tensors are another model's (" + first.rstrip(".:") + ")"
+    else:
+        what = f"not a readable torch checkpoint, truncated or corrupt ({first})"
+    expected = f"a state dict for {name} with keys {shown}{more}"
+    return f"{weights}: cannot load it into {name}: {what}; expected {expected}"

@@ -19,8 +19,9 @@ import sys
 from pathlib import Path
 
 from trajbench.atomic import atomic_write_text
-from trajbench.bench import paper, paper_figures, paper_jobs
+from trajbench.bench import paper, paper_figures, paper_jobs, staging
 from trajbench.bench.args import positive_int
+from trajbench.bench.runlock import run_lock
 from trajbench.datasets.scenes import resolve_data_root
 
 STEPS = ("results", "latent", "timing", "tables", "figures", "readme")
@@ -149,11 +150,27 @@ def run(args) -> int:
     for path in inp.unplanned:
         print(f"warning: unplanned result {path} is not used", file=sys.stderr)
     built = paper.build_tables(inp)
+    if not set(RENDER) & set(steps):
+        return status
+    # the renderings go to a stage and are swapped in whole (see bench.staging); one
+    # render at a time per folder
+    with run_lock(out):
+        stage = staging.new_stage(out)
+        try:
+            _render(inp, built, steps, reports, out, stage, data)
+            staging.swap_in(stage, out)
+        finally:
+            staging.discard(stage)
+    return status
+
+
+def _render(inp, built, steps, reports: Path, out: Path, stage: Path, data) -> None:
+    """Tables, figures and the README of ``steps`` into ``stage`` (named as in ``out``)."""
     if "tables" in steps:
-        paths = paper.write_tables(built, out) + paper.write_timing(inp, out)
+        paths = paper.write_tables(built, stage) + paper.write_timing(inp, stage)
         print(f"tables: {len(paths)} files in {out / 'tables'}")
     if "figures" in steps:
-        entries = paper_figures.draw_figures(inp, data, out)
+        entries = paper_figures.draw_figures(inp, data, stage)
         drawn = [e.stem for e in entries if e.written]
         print(f"figures: {len(drawn)} drawn in {out / 'figures'}")
         for e in entries:
@@ -162,9 +179,9 @@ def run(args) -> int:
     if "readme" in steps:
         comparison = reports / COMPARISON
         text = comparison.read_text(encoding="utf-8") if comparison.is_file() else None
-        entries = paper_figures.figure_entries(out)
+        # this render's figure index, else the one already published
+        entries = paper_figures.figure_entries(stage if "figures" in steps else out)
         readme = paper.readme_text(inp, built, entries, text)
-        atomic_write_text(out / "README.md", readme)
-        atomic_write_text(out / "provenance.md", paper.provenance_text(inp))
+        atomic_write_text(stage / "README.md", readme)
+        atomic_write_text(stage / "provenance.md", paper.provenance_text(inp))
         print(f"wrote {out / 'README.md'} and {out / 'provenance.md'}")
-    return status

@@ -40,7 +40,7 @@ from trajbench.datasets.resample import (
     interpolate,
     stack,
 )
-from trajbench.datasets.window import DT, Window
+from trajbench.datasets.window import DT, SEQ_LEN, Window
 
 SCENARIOS = ("S1", "S2", "S3", "S4")
 FPS = 12.5
@@ -221,15 +221,44 @@ def traj_windows(
             segments += interpolate(agent, frames / fps, xy, t0=origin / fps, max_gap=max_gap)
         else:
             raise ValueError(f"unknown method {method!r}; expected 'decimate' or 'interpolate'")
-    times = origin + step * np.arange(int((last - origin) // step) + 1)
+    num_steps = int((last - origin) // step) + 1
     unscored = () if traj.robot_id is None else (traj.robot_id,)
-    return grid_windows(
-        stack(segments, times),
-        source=traj.path,
-        unscored_ids=unscored,
-        min_scored=min_agents,
-        stride=stride,
-    )
+    windows: list[Window] = []
+    counts = WindowCounts()
+    aligned_starts = 0
+    # one dense grid per stretch with data: memory follows the data, not the largest
+    # frame number (a frame of 1e9 would otherwise allocate a grid of 2e8 steps)
+    for a, b in _blocks(segments, num_steps, stride):
+        block = [
+            replace(seg, start=seg.start - a) for seg in segments if a <= max(seg.start, 0) < b
+        ]
+        w, c = grid_windows(
+            stack(block, origin + step * np.arange(a, b)),
+            source=traj.path,
+            unscored_ids=unscored,
+            min_scored=min_agents,
+            stride=stride,
+        )
+        windows += w
+        counts += c
+        aligned_starts += -(-max(b - a - SEQ_LEN + 1, 0) // stride)
+    # the window starts between stretches meet no agent: too few agents, as one grid says
+    skipped = -(-max(num_steps - SEQ_LEN + 1, 0) // stride) - aligned_starts
+    return windows, replace(counts, windows_too_few_agents=counts.windows_too_few_agents + skipped)
+
+
+def _blocks(segments: Sequence[Segment], num_steps: int, stride: int) -> list[tuple[int, int]]:
+    """Grid index ranges [a, b) covering every segment, split where no agent is present
+    for more than a window plus a stride (no window can reach across), each ``a`` a
+    multiple of ``stride`` so window starts stay where one grid would put them."""
+    spans = sorted((max(s.start, 0), min(s.start + len(s.xy), num_steps)) for s in segments)
+    blocks: list[list[int]] = []
+    for lo, hi in spans:
+        if blocks and lo < blocks[-1][1] + SEQ_LEN + stride:
+            blocks[-1][1] = max(blocks[-1][1], hi)
+        else:
+            blocks.append([lo - lo % stride, hi])
+    return [(a, b) for a, b in blocks if b > a]
 
 
 @dataclass(frozen=True)

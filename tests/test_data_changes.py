@@ -86,3 +86,23 @@ def test_verify_names_extra_files(tmp_path: Path, capsys):
     assert ("pamela/S4/run9/traj.txt", "extra") in lines
     assert ("eth_ucy/LICENSE", "ignored") in lines  # listed, but no loader reads it
     assert "not in the manifest" in out.err
+
+
+def test_verify_reports_an_unreadable_file_in_one_line(tmp_path: Path, capsys, monkeypatch):
+    from trajbench.datasets import fetch
+
+    _eth_file(tmp_path / "eth_ucy" / "hotel" / "test" / "biwi_hotel.txt")
+    real = fetch.file_sha256
+
+    def refuse(path):
+        if Path(path).name == "biwi_hotel.txt":
+            raise PermissionError(13, "Permission denied", str(path))
+        return real(path)
+
+    monkeypatch.setattr(fetch, "file_sha256", refuse)
+    assert main(["data", "verify", "--data-root", str(tmp_path), "--only", "eth_ucy"]) == 1
+    out = capsys.readouterr()
+    assert ("eth_ucy/hotel/test/biwi_hotel.txt", "unreadable") in {
+        tuple(line.split()) for line in out.out.splitlines()
+    }
+    assert "Traceback" not in out.err

@@ -112,3 +112,18 @@ def test_recompute_replaces_an_unreadable_result_and_says_so(
     out = capsys.readouterr().out
     assert f"recomputing {path}: the stored result cannot be read" in out
     assert json.loads(path.read_text())["model"] == "constant_velocity"
+
+
+def test_a_preview_renders_the_runs_still_training(tmp_path: Path, capsys) -> None:
+    reports = _reports(tmp_path)
+    for scene in ("eth", "hotel", "univ", "zara1", "zara2"):
+        _checkpoint(reports, "cvae_stgcnn.z20", scene, 2, done=False)  # still training
+    r = _result("cvae_stgcnn.z20", SPEC % 2, 0.90, train_seed=2)
+    r.config["paper_job"]["name"] = "cvae_stgcnn.z20.seed2"
+    r.save(reports / "results" / "eth_ucy" / "cvae_stgcnn.z20.seed2.json")
+    rc, err = _render(reports, tmp_path / "final", capsys)
+    assert rc == 0 and "cvae_stgcnn.z20.seed2.json is not used" in err
+    assert "trained (2 seeds)" in _table1(tmp_path / "final")
+    args = ["paper", "--reports", str(reports), "--out", str(tmp_path / "preview")]
+    assert main([*args, "--only", "tables", "--unfinished", "--data-root", "x"]) == 0
+    assert "trained (3 seeds)" in _table1(tmp_path / "preview")

@@ -349,12 +349,13 @@ class Inputs:
         return next((r for r in self.eth if r.kind == kind and r.model == model), None)
 
 
-def read_inputs(reports: Path) -> Inputs:
+def read_inputs(reports: Path, *, unfinished: bool = False) -> Inputs:
     """What the report is made from: only the result files the plan names
-    (``paper_jobs.expected_results``); every other file is listed in ``unplanned``."""
+    (``paper_jobs.expected_results``; ``unfinished`` as in ``paper --unfinished``);
+    every other file is listed in ``unplanned``."""
     notes: list[str] = []
     unplanned: list[Path] = []
-    expected = expected_results(reports)
+    expected = expected_results(reports, unfinished=unfinished)
     results = reports / "results"
     eth = build_rows(load_results(results / "eth_ucy", expected["eth_ucy"], unplanned))
     robot = build_rows(load_results(results / "robot", expected["robot"], unplanned))

@@ -51,7 +51,9 @@ def register(sub) -> None:
     p.add_argument("--protocols", default=",".join(paper_jobs.PROTOCOLS))
     p.add_argument("--metrics", default=None, help="'core', 'all' or names, for every job")
     p.add_argument(
-        "--unfinished", action="store_true", help="also evaluate runs still training (preview)"
+        "--unfinished",
+        action="store_true",
+        help="also evaluate and render runs still training (preview)",
     )
     p.add_argument("--dry-run", action="store_true", help="list the jobs and their state")
     p.add_argument(
@@ -146,7 +148,7 @@ def run(args) -> int:
         from trajbench.bench.timing import run_timing
 
         run_timing(reports / "timing", data_root=data_root)
-    inp = paper.read_inputs(reports)
+    inp = paper.read_inputs(reports, unfinished=args.unfinished)
     for path in inp.unplanned:
         print(f"warning: unplanned result {path} is not used", file=sys.stderr)
     built = paper.build_tables(inp)

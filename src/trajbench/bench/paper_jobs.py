@@ -388,11 +388,12 @@ class Expected:
     model_b: str | None = None
 
 
-def expected_results(reports: Path) -> dict[str, dict[str, Expected]]:
+def expected_results(reports: Path, *, unfinished: bool = False) -> dict[str, dict[str, Expected]]:
     """Every result file ``paper`` may read, by folder (protocol, latent, paired) and job
     name: the union of what ``plan_jobs`` can write for the finished runs under
-    ``reports`` (whatever the data root). Any other file there is unplanned."""
-    runs = find_runs(reports)
+    ``reports`` (with ``unfinished``, the runs still training too: a preview), whatever
+    the data root. Any other file there is unplanned."""
+    runs = find_runs(reports, unfinished=unfinished)
     out: dict[str, dict[str, Expected]] = {p: {} for p in (*PROTOCOLS, "latent", "paired")}
     for protocol in PROTOCOLS:
         names = out[protocol]

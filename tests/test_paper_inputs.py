@@ -127,3 +127,15 @@ def test_a_preview_renders_the_runs_still_training(tmp_path: Path, capsys) -> No
     args = ["paper", "--reports", str(reports), "--out", str(tmp_path / "preview")]
     assert main([*args, "--only", "tables", "--unfinished", "--data-root", "x"]) == 0
     assert "trained (3 seeds)" in _table1(tmp_path / "preview")
+
+
+@pytest.mark.parametrize(
+    "content", ["", "[1, 2]", '"s"', "{}", '{"schema_version": 1, "scenes": "x"}', "\xff"]
+)
+def test_loading_any_malformed_result_is_a_value_error_naming_it(tmp_path: Path, content):
+    from trajbench.protocols.results import EvalResult
+
+    path = tmp_path / "r.json"
+    path.write_bytes(content.encode("latin-1"))
+    with pytest.raises(ValueError, match=r"r\.json: unreadable result"):
+        EvalResult.load(path)

@@ -52,17 +52,30 @@ class EvalResult:
 
     @staticmethod
     def from_dict(d: dict[str, Any]) -> EvalResult:
+        """The result in ``d``; anything else (a list, a string, missing or unknown
+        fields) is a ValueError saying what was expected."""
+        if not isinstance(d, dict):
+            raise ValueError(f"a JSON {type(d).__name__}, expected a result object")
         if d.get("schema_version") != SCHEMA_VERSION:
             raise ValueError(
                 f"results schema {d.get('schema_version')} is not {SCHEMA_VERSION}; regenerate"
             )
-        scenes = [SceneResult(**s) for s in d["scenes"]]
-        return EvalResult(**{**d, "scenes": scenes})
+        try:
+            if not isinstance(d["scenes"], list):
+                raise TypeError("scenes is not a list")
+            scenes = [SceneResult(**s) for s in d["scenes"]]
+            return EvalResult(**{**d, "scenes": scenes})
+        except (KeyError, TypeError) as e:
+            raise ValueError(f"not a results document ({type(e).__name__}: {e})") from None
 
     def save(self, path: str | Path) -> None:
         atomic_write_json(path, self.to_dict())
 
     @staticmethod
     def load(path: str | Path) -> EvalResult:
-        with open(path) as f:
-            return EvalResult.from_dict(json.load(f))
+        """Read a result file; a malformed one is a ValueError naming it."""
+        try:
+            with open(path, encoding="utf-8") as f:
+                return EvalResult.from_dict(json.load(f))
+        except (ValueError, UnicodeDecodeError) as e:  # JSONDecodeError is a ValueError
+            raise ValueError(f"{path}: unreadable result: {e}") from None

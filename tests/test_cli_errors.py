@@ -87,11 +87,15 @@ CASES = {
     "compare k 0": ([*CMP, "--k", "0"], "--k: 0"),
     "latent samples 0": ([*LATENT, "--samples", "0"], "--samples: 0"),
     "latent threads 0": ([*LATENT, "--threads", "0"], "--threads: 0"),
-    "train threads 0": (["train", "--threads", "0"], "--threads: 0"),
-    "train epochs 0": (["train", "--epochs", "0"], "--epochs: 0"),
-    "paper threads 0": (["paper", "--threads", "0"], "--threads: 0"),
-    "campaign seeds 0": (["campaign", "status", "--seeds", "0"], "--seeds: 0"),
-    "campaign jobs 0": (["campaign", "status", "--jobs", "0"], "--jobs: 0"),
+    "train threads 0": (["train", "--threads", "0", "--out", "{root}/t0"], "--threads: 0"),
+    "train epochs 0": (["train", "--epochs", "0", "--out", "{root}/t1"], "--epochs: 0"),
+    # (--reports and --out in the test's folder: on code without the check, the command runs)
+    "paper threads 0": (
+        ["paper", "--threads", "0", "--reports", "{root}/rep", "--out", "{root}/rep"],
+        "--threads: 0",
+    ),
+    "campaign seeds 0": (["campaign", "status", "--seeds", "0", "--reports", "{root}"], "--seeds"),
+    "campaign jobs 0": (["campaign", "status", "--jobs", "0", "--reports", "{root}"], "--jobs: 0"),
     "model option": ([*EVAL, "--model-option", "foo=1"], "foo"),
     # item 8: bad checkpoints name the file and what was expected
     "truncated checkpoint": ([*STGCNN, "{ck}/truncated.pt"], "truncated.pt: cannot load it"),

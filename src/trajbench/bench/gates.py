@@ -99,9 +99,12 @@ _CASE_FIELDS = {f.name for f in dataclasses.fields(MetricCase)}
 
 def load_cases(path: Path) -> tuple[list[MetricCase], float | dict[str, float]]:
     """The cases of a gate file and its default tolerance (a number or metric -> number)."""
-    with open(path) as f:
-        spec = json.load(f)
-    if "cases" not in spec:
+    try:
+        with open(path) as f:
+            spec = json.load(f)
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise GateError(f"{path}: not a gate file ({type(e).__name__}: {e})") from None
+    if not isinstance(spec, dict) or not isinstance(spec.get("cases"), list):
         raise GateError(f"{path}: expected an object with 'cases' (and 'tolerance')")
     cases = []
     for i, c in enumerate(spec["cases"]):
@@ -115,8 +118,25 @@ def load_cases(path: Path) -> tuple[list[MetricCase], float | dict[str, float]]:
             raise GateError(
                 f"{path}: case {i}: {what}; a case takes {', '.join(sorted(_CASE_FIELDS))}"
             )
-        cases.append(MetricCase(**{"weights": None, **c}))
-    return cases, spec.get("tolerance", DEFAULT_TOLERANCE)
+        case = MetricCase(**{"weights": None, **c})
+        if case.expected is not None and not isinstance(case.expected, dict):
+            raise GateError(
+                f"{path}: case {i} ({case.model}:{case.scene}): expected is not an object"
+            )
+        for m, v in (case.expected or {}).items():
+            _check_number(path, f"case {i} ({case.model}:{case.scene}) expected {m}", v)
+        cases.append(case)
+    tolerance = spec.get("tolerance", DEFAULT_TOLERANCE)
+    for m, v in tolerance.items() if isinstance(tolerance, dict) else [("", tolerance)]:
+        _check_number(path, f"tolerance {m}".rstrip(), v)
+    return cases, tolerance
+
+
+def _check_number(path: Path, what: str, value) -> None:
+    import math
+
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ValueError(f"{path}: {what} is {value!r}; expected a finite number")
 
 
 DEFAULT_TOLERANCE = 0.002

@@ -19,7 +19,9 @@ import sys
 from pathlib import Path
 
 from trajbench.atomic import atomic_write_text
-from trajbench.bench import paper, paper_figures, paper_jobs
+from trajbench.bench import paper, paper_figures, paper_jobs, staging
+from trajbench.bench.args import positive_int
+from trajbench.bench.runlock import run_lock
 from trajbench.datasets.scenes import resolve_data_root
 
 STEPS = ("results", "latent", "timing", "tables", "figures", "readme")
@@ -49,12 +51,14 @@ def register(sub) -> None:
     p.add_argument("--protocols", default=",".join(paper_jobs.PROTOCOLS))
     p.add_argument("--metrics", default=None, help="'core', 'all' or names, for every job")
     p.add_argument(
-        "--unfinished", action="store_true", help="also evaluate runs still training (preview)"
+        "--unfinished",
+        action="store_true",
+        help="also evaluate and render runs still training (preview)",
     )
     p.add_argument("--dry-run", action="store_true", help="list the jobs and their state")
     p.add_argument(
         "--threads",
-        type=int,
+        type=positive_int,
         default=1,
         help="torch threads (default 1: results and figures then do not depend on the "
         "thread count's summation order, and small kernels run fastest on a shared machine)",
@@ -81,7 +85,8 @@ def parse_steps(only: str | None, recompute: bool, reports: Path, force: bool) -
 def dry_run(plan: paper_jobs.Plan, reports: Path, data_root: Path) -> None:
     for job in plan.jobs:
         try:
-            key = paper_jobs.job_key(job, paper_jobs.checkpoint_digests(job, data_root))
+            digests = paper_jobs.checkpoint_digests(job, data_root)
+            key = paper_jobs.job_key(job, digests, paper_jobs.data_digests(job, data_root))
             state = "current" if paper_jobs.is_current(job.path(reports), key) else "to run"
         except FileNotFoundError as e:
             state = f"cannot run: {e}"
@@ -91,10 +96,10 @@ def dry_run(plan: paper_jobs.Plan, reports: Path, data_root: Path) -> None:
             f"seeds {list(cfg.seeds)}, {len(cfg.metrics)} metrics)"
         )
     for job in plan.latent:
-        state = "current" if paper_jobs.latent_is_current(job, reports) else "to run"
+        state = "current" if paper_jobs.latent_is_current(job, reports, data_root) else "to run"
         print(f"latent/{job.name}: {state}")
     for job in plan.paired:
-        state = "current" if paper_jobs.paired_is_current(job, reports) else "to run"
+        state = "current" if paper_jobs.paired_is_current(job, reports, data_root) else "to run"
         print(f"paired/{job.name}: {state}  ({', '.join(job.scenes)})")
     for note in plan.notes:
         print(f"note: {note}")
@@ -143,13 +148,31 @@ def run(args) -> int:
         from trajbench.bench.timing import run_timing
 
         run_timing(reports / "timing", data_root=data_root)
-    inp = paper.read_inputs(reports)
+    inp = paper.read_inputs(reports, unfinished=args.unfinished)
+    for path in inp.unplanned:
+        print(f"warning: unplanned result {path} is not used", file=sys.stderr)
     built = paper.build_tables(inp)
+    if not set(RENDER) & set(steps):
+        return status
+    # the renderings go to a stage and are swapped in whole (see bench.staging); one
+    # render at a time per folder
+    with run_lock(out):
+        stage = staging.new_stage(out)
+        try:
+            _render(inp, built, steps, reports, out, stage, data)
+            staging.swap_in(stage, out)
+        finally:
+            staging.discard(stage)
+    return status
+
+
+def _render(inp, built, steps, reports: Path, out: Path, stage: Path, data) -> None:
+    """Tables, figures and the README of ``steps`` into ``stage`` (named as in ``out``)."""
     if "tables" in steps:
-        paths = paper.write_tables(built, out) + paper.write_timing(inp, out)
+        paths = paper.write_tables(built, stage) + paper.write_timing(inp, stage)
         print(f"tables: {len(paths)} files in {out / 'tables'}")
     if "figures" in steps:
-        entries = paper_figures.draw_figures(inp, data, out)
+        entries = paper_figures.draw_figures(inp, data, stage)
         drawn = [e.stem for e in entries if e.written]
         print(f"figures: {len(drawn)} drawn in {out / 'figures'}")
         for e in entries:
@@ -158,9 +181,9 @@ def run(args) -> int:
     if "readme" in steps:
         comparison = reports / COMPARISON
         text = comparison.read_text(encoding="utf-8") if comparison.is_file() else None
-        entries = paper_figures.figure_entries(out)
+        # this render's figure index, else the one already published
+        entries = paper_figures.figure_entries(stage if "figures" in steps else out)
         readme = paper.readme_text(inp, built, entries, text)
-        atomic_write_text(out / "README.md", readme)
-        atomic_write_text(out / "provenance.md", paper.provenance_text(inp))
+        atomic_write_text(stage / "README.md", readme)
+        atomic_write_text(stage / "provenance.md", paper.provenance_text(inp))
         print(f"wrote {out / 'README.md'} and {out / 'provenance.md'}")
-    return status

@@ -22,8 +22,9 @@ from trajbench.datasets.parse import parse_trajectory
 from trajbench.datasets.windows import DEFAULT_PARAMS, WindowParams, WindowTable, window_table
 
 # Bump whenever parsing or windowing changes what a file produces.
-# 2: entries carry the displacements subtracted in float64, as upstream (issue 14).
-CODE_VERSION = 2
+# 2: strict numbers, whole in-range frames/ids, bounded positions (issue 16).
+# 3: entries also carry the displacements subtracted in float64, as upstream (issue 14).
+CODE_VERSION = 3
 _TENSORS = ("positions", "agent_ids", "counts", "start_frames", "rel")
 
 

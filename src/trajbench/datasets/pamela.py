@@ -21,6 +21,16 @@ from typing import Literal
 import numpy as np
 
 from trajbench.datasets.errors import DataFormatError
+from trajbench.datasets.fetch import unlisted
+from trajbench.datasets.parse import (
+    BLANK,
+    FIELD_SEP,
+    INT_MAX,
+    INT_MIN,
+    check_numbers,
+    check_values,
+    decode,
+)
 from trajbench.datasets.resample import (
     DEFAULT_MAX_GAP,
     Segment,
@@ -30,7 +40,7 @@ from trajbench.datasets.resample import (
     interpolate,
     stack,
 )
-from trajbench.datasets.window import DT, Window
+from trajbench.datasets.window import DT, SEQ_LEN, Window
 
 SCENARIOS = ("S1", "S2", "S3", "S4")
 FPS = 12.5
@@ -69,12 +79,12 @@ class PamelaTraj:
 
 def _header_int(path: str, line: int, text: str, key: str) -> int:
     value = _HEADER[key].match(text).group(1)  # type: ignore[union-attr]
-    try:
-        return int(value)
-    except ValueError:
+    # int() would also take "1_0" and full-width digits
+    if not re.fullmatch(r"[+-]?[0-9]{1,10}", value) or not INT_MIN <= int(value) <= INT_MAX:
         raise DataFormatError(
-            path, line, f"header value {value!r} is not an integer", "an integer"
-        ) from None
+            path, line, f"header value {value!r} is not an integer", "an integer (ASCII digits)"
+        )
+    return int(value)
 
 
 def read_traj(path: str | os.PathLike) -> PamelaTraj:
@@ -82,25 +92,26 @@ def read_traj(path: str | os.PathLike) -> PamelaTraj:
     path = str(path)
     header: dict[str, tuple[int, int]] = {}  # key -> (value, line)
     rows, lines = [], []
-    with open(path) as f:
-        for n, raw in enumerate(f, start=1):
-            text = raw.strip()
-            if not text:
-                continue
-            if text.startswith("#"):
-                for key, pattern in _HEADER.items():
-                    if pattern.match(text):
-                        if key in header:
-                            raise DataFormatError(
-                                path,
-                                n,
-                                f"second '{key}' header line",
-                                "one '# ids = N' and one '# Robot id = R'",
-                            )
-                        header[key] = (_header_int(path, n, text, key), n)
-                continue
-            rows.append(text.split())
-            lines.append(n)
+    with open(path, "rb") as f:
+        text_all = decode(f.read(), path)  # UTF-8 (a BOM is fine), else names path:line
+    for n, raw in enumerate(text_all.split("\n"), start=1):
+        text = raw.strip(BLANK)
+        if not text:
+            continue
+        if text.startswith("#"):
+            for key, pattern in _HEADER.items():
+                if pattern.match(text):
+                    if key in header:
+                        raise DataFormatError(
+                            path,
+                            n,
+                            f"second '{key}' header line",
+                            "one '# ids = N' and one '# Robot id = R'",
+                        )
+                    header[key] = (_header_int(path, n, text, key), n)
+            continue
+        rows.append(FIELD_SEP.split(text))
+        lines.append(n)
     for key, example in (("ids", "# ids = N"), ("robot", "# Robot id = R")):
         if key not in header:
             raise DataFormatError(
@@ -111,12 +122,9 @@ def read_traj(path: str | os.PathLike) -> PamelaTraj:
             )
     if not rows:
         raise DataFormatError(path, None, "no data rows", "rows 'id frame x y z'")
-    data, line_no = numeric_rows(path, rows, lines, _COLUMNS)[:, :4], np.array(lines)
-    whole = np.flatnonzero((data[:, :2] != np.round(data[:, :2])).any(1))
-    if whole.size:
-        raise DataFormatError(
-            path, lines[whole[0]], "id or frame is not an integer", "integer id and frame"
-        )
+    table, line_no = numeric_rows(path, rows, lines, _COLUMNS), np.array(lines)
+    check_values(table, rows, line_no, path, _COLUMNS, ints=(0, 1), coords=(2, 3, 4))
+    data = table[:, :4]
     order = np.lexsort((data[:, 1], data[:, 0]))
     data, line_no = data[order], line_no[order]
     ids, frames = data[:, 0].astype(np.int64), data[:, 1].astype(np.int64)
@@ -144,6 +152,7 @@ def numeric_rows(
             raise DataFormatError(
                 path, n, f"{len(parts)} fields", f"{len(names)} fields {' '.join(names)}"
             )
+    check_numbers(fields, line_no, path, names)
     try:
         data = np.array(fields, dtype=np.float64).reshape(len(fields), len(names))
         if np.isfinite(data).all():
@@ -212,15 +221,44 @@ def traj_windows(
             segments += interpolate(agent, frames / fps, xy, t0=origin / fps, max_gap=max_gap)
         else:
             raise ValueError(f"unknown method {method!r}; expected 'decimate' or 'interpolate'")
-    times = origin + step * np.arange(int((last - origin) // step) + 1)
+    num_steps = int((last - origin) // step) + 1
     unscored = () if traj.robot_id is None else (traj.robot_id,)
-    return grid_windows(
-        stack(segments, times),
-        source=traj.path,
-        unscored_ids=unscored,
-        min_scored=min_agents,
-        stride=stride,
-    )
+    windows: list[Window] = []
+    counts = WindowCounts()
+    aligned_starts = 0
+    # one dense grid per stretch with data: memory follows the data, not the largest
+    # frame number (a frame of 1e9 would otherwise allocate a grid of 2e8 steps)
+    for a, b in _blocks(segments, num_steps, stride):
+        block = [
+            replace(seg, start=seg.start - a) for seg in segments if a <= max(seg.start, 0) < b
+        ]
+        w, c = grid_windows(
+            stack(block, origin + step * np.arange(a, b)),
+            source=traj.path,
+            unscored_ids=unscored,
+            min_scored=min_agents,
+            stride=stride,
+        )
+        windows += w
+        counts += c
+        aligned_starts += -(-max(b - a - SEQ_LEN + 1, 0) // stride)
+    # the window starts between stretches meet no agent: too few agents, as one grid says
+    skipped = -(-max(num_steps - SEQ_LEN + 1, 0) // stride) - aligned_starts
+    return windows, replace(counts, windows_too_few_agents=counts.windows_too_few_agents + skipped)
+
+
+def _blocks(segments: Sequence[Segment], num_steps: int, stride: int) -> list[tuple[int, int]]:
+    """Grid index ranges [a, b) covering every segment, split where no agent is present
+    for more than a window plus a stride (no window can reach across), each ``a`` a
+    multiple of ``stride`` so window starts stay where one grid would put them."""
+    spans = sorted((max(s.start, 0), min(s.start + len(s.xy), num_steps)) for s in segments)
+    blocks: list[list[int]] = []
+    for lo, hi in spans:
+        if blocks and lo < blocks[-1][1] + SEQ_LEN + stride:
+            blocks[-1][1] = max(blocks[-1][1], hi)
+        else:
+            blocks.append([lo - lo % stride, hi])
+    return [(a, b) for a, b in blocks if b > a]
 
 
 @dataclass(frozen=True)
@@ -247,10 +285,25 @@ class PamelaSet:
 
 def _runs(root: Path, scenario: str) -> list[Path]:
     folder = root / scenario
-    runs = [p for p in folder.glob("run*") if (p / "traj.txt").is_file()]
+    runs = sorted(folder.glob("run*"), key=lambda p: (len(p.name), p.name))
     if not runs:
         raise FileNotFoundError(f"no {scenario}/run*/traj.txt under {root}")
-    return sorted(runs, key=lambda p: (len(p.name), p.name))
+    for run in runs:
+        if not (run / "traj.txt").is_file():  # never skipped: a run is data or an error
+            raise ValueError(f"{run} has no regular traj.txt; expected {scenario}/run<r>/traj.txt")
+    # a manifest data root holds exactly the manifest's runs: a copied run9 is an error
+    extra = unlisted(folder, f"pamela/{scenario}", [f"{r.name}/traj.txt" for r in runs])
+    if extra:
+        raise ValueError(
+            f"{folder} holds {', '.join(extra)}, not in the data manifest; expected only the "
+            "manifest's runs (`trajbench data verify` lists extra files); move them out"
+        )
+    return runs
+
+
+def pamela_files(root: str | os.PathLike, scenarios: Sequence[str] = SCENARIOS) -> list[Path]:
+    """The ``traj.txt`` files ``load_pamela`` reads, in its order (for provenance)."""
+    return [run / "traj.txt" for s in scenarios for run in _runs(Path(root), s)]
 
 
 def load_pamela(

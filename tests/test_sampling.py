@@ -15,7 +15,6 @@ from helpers import random_windows
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from trajbench.models import registry
 from trajbench.models.base import call_predict
 from trajbench.models.noise import WindowNoise, window_key
 from trajbench.models.registry import create_model, list_models
@@ -28,8 +27,9 @@ OPTIONS = {"kde_samples": 200, "hdr_samples": 50}  # fewer extra draws: a fast t
 
 
 def _builtin_models() -> list[str]:
-    names = list_models()
-    return [n for n in names if not registry._REGISTRY[n].__name__.startswith("entry_point:")]
+    """Every registered model (built-ins and installed plugins), less the stand-ins that
+    other test modules register for training tests."""
+    return [n for n in list_models() if not n.startswith("test_")]
 
 
 def _scene():

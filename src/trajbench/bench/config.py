@@ -23,7 +23,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-PACKINGS = ("bucket", "pad", "window")
+PACKINGS = ("packed", "bucket", "pad", "window")
 
 
 class ConfigError(ValueError):
@@ -61,7 +61,7 @@ class TrainConfig:
     select_on: str = "loss"
     kernel: str = "displacement"
     strict: bool = False
-    packing: str = "bucket"
+    packing: str = "packed"
     num_threads: int | None = None
     out_dir: str | None = None
 

@@ -46,7 +46,9 @@ from trajbench.bench.provenance import provenance
 from trajbench.datasets.batch import TrajBatch, collate
 from trajbench.datasets.window import Window
 from trajbench.models.checkpoint import load_meta, save_checkpoint
+from trajbench.models import packed
 from trajbench.models.layers import WindowBatchNorm2d
+from trajbench.models.packed import PackedStore
 from trajbench.models.registry import create_model, list_models
 
 log = logging.getLogger("trajbench.train")
@@ -128,6 +130,11 @@ class WindowStore:
     def __len__(self) -> int:
         return self.counts.numel()
 
+    def packed(self, graph_frames: int | None = None) -> PackedStore:
+        """The same windows as rows for the packed training path (``models.packed``),
+        keeping the graphs of the first ``graph_frames`` frames (default: all)."""
+        return PackedStore(self.counts, self._slot, self._groups, graph_frames)
+
     def batch(self, indices: torch.Tensor) -> TrajBatch:
         """Windows ``indices`` in that order, padded to their largest agent count.
 
@@ -164,7 +171,8 @@ def pack(
 ) -> list[torch.Tensor]:
     """Split one step (agent counts in draw order) into forward passes of positions.
 
-    "window": one window per pass (upstream); "pad": the whole step in one pass;
+    "window": one window per pass (upstream); "pad" (and "packed", whose one pass holds
+    the step's windows as rows, ``models.packed``): the whole step in one pass;
     "bucket": the step sorted by agent count and cut into contiguous runs minimising
     sum(overhead + windows x largest agent count) (exact dynamic programme over the
     distinct counts).
@@ -172,7 +180,7 @@ def pack(
     n = counts.numel()
     if packing == "window":
         return [torch.tensor([i]) for i in range(n)]
-    if packing == "pad":
+    if packing in ("pad", "packed"):
         return [torch.arange(n)]
     if packing != "bucket":
         raise ValueError(f"unknown packing {packing!r}")
@@ -310,6 +318,14 @@ class Trainer:
         self.noise_gen = torch.Generator().manual_seed(derive_seed(config.seed, "noise"))
         self.train_store = WindowStore(data.train, config.kernel)
         self.val_store = WindowStore(data.val, config.kernel)
+        # "packed" for a model without a packed form falls back to agent-count buckets
+        self.packed = config.packing == "packed" and packed.supports(self.model)
+        self.packing = config.packing if config.packing != "packed" or self.packed else "bucket"
+        if self.packed:
+            self.graph_frames = packed.graph_frames(self.model)
+            most = max(self.graph_frames)
+            self.packed_train = self.train_store.packed(most)
+            self.packed_val = self.val_store.packed(most)
         val_gen = torch.Generator().manual_seed(derive_seed(config.seed, "val"))
         # common random numbers: the same per-window seeds for validation every epoch
         self.val_seeds = torch.randint(0, 2**62, (len(self.val_store),), generator=val_gen)
@@ -334,6 +350,19 @@ class Trainer:
         kwargs = {"window_seeds": seeds} if self.takes_seeds else {}
         return self.model.training_loss(batch, epoch=epoch, generator=gen, **kwargs)
 
+    def _pass_loss(
+        self, split: str, idx: torch.Tensor, epoch: int, gen: torch.Generator, seeds: torch.Tensor
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        """The loss of windows ``idx`` of the train or val split in one forward pass."""
+        if self.packed:
+            store = self.packed_train if split == "train" else self.packed_val
+            pb = store.batch(idx, self.graph_frames)
+            return packed.training_loss(
+                self.model, pb, epoch=epoch, generator=gen, window_seeds=seeds
+            )
+        store = self.train_store if split == "train" else self.val_store
+        return self._loss(store.batch(idx), epoch, gen, seeds)
+
     def train_epoch(self, epoch: int) -> dict[str, float]:
         """One pass over the shuffled training windows; returns window-weighted means."""
         cfg, store, model = self.config, self.train_store, self.model
@@ -345,10 +374,10 @@ class Trainer:
                 step = perm[start : start + cfg.batch_size]
                 seeds = torch.randint(0, 2**62, (step.numel(),), generator=self.noise_gen)
                 self.optimizer.zero_grad(set_to_none=True)
-                for pos in pack(store.counts[step], cfg.packing):
+                for pos in pack(store.counts[step], self.packing):
                     self.bn.next_pass(pos)
-                    loss, logs = self._loss(
-                        store.batch(step[pos]), epoch, self.noise_gen, seeds[pos]
+                    loss, logs = self._pass_loss(
+                        "train", step[pos], epoch, self.noise_gen, seeds[pos]
                     )
                     (loss * (pos.numel() / step.numel())).backward()
                     _accumulate(totals, float(loss.detach()), logs, pos.numel())
@@ -361,10 +390,11 @@ class Trainer:
     def _val_passes(self) -> list[torch.Tensor]:
         order = torch.argsort(self.val_store.counts, stable=True)
         bs = self.config.batch_size
+        val_packing = "packed" if self.packed else "bucket"
         return [
             order[s : s + bs][pos]
             for s in range(0, len(order), bs)
-            for pos in pack(self.val_store.counts[order[s : s + bs]], "bucket")
+            for pos in pack(self.val_store.counts[order[s : s + bs]], val_packing)
         ]
 
     @torch.no_grad()
@@ -374,7 +404,7 @@ class Trainer:
         gen = torch.Generator().manual_seed(derive_seed(self.config.seed, "val-generator"))
         totals: dict[str, float] = {}
         for idx in self.val_passes:
-            loss, logs = self._loss(self.val_store.batch(idx), epoch, gen, self.val_seeds[idx])
+            loss, logs = self._pass_loss("val", idx, epoch, gen, self.val_seeds[idx])
             _accumulate(totals, float(loss), logs, idx.numel())
         return _means(totals, len(self.val_store))
 

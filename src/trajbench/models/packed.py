@@ -134,9 +134,11 @@ class PackedStore:
         counts = nr.repeat(frames)
         crow = torch.zeros(frames * r + 1, dtype=torch.long)
         crow[1:] = counts.cumsum(0)
-        offsets = torch.stack([col0, val0], 1) - crow[:-1, None]
-        at = torch.arange(int(crow[-1]))[:, None] + torch.repeat_interleave(offsets, counts, 0)
-        col, vals = at[:, 0], at[:, 1]
+        # entry e of CSR row k: column col0[k] + (e - crow[k]), value val0[k] + (e - crow[k])
+        row_of = torch.repeat_interleave(counts)
+        at = torch.arange(int(crow[-1]))
+        col = (col0 - crow[:-1]).index_select(0, row_of).add_(at)
+        vals = (val0 - crow[:-1]).index_select(0, row_of).add_(at)
         return crow, col, self.lap_t.index_select(0, vals), self.lap.index_select(0, vals)
 
 
@@ -163,7 +165,8 @@ class PackedBatch:
     counts: torch.Tensor  # (B,) agents per window, long
     n: torch.Tensor  # (B,) agents per window, float
     rel: torch.Tensor
-    members: torch.Tensor
+    members: torch.Tensor | None
+    window_of_row: torch.Tensor  # (R,) long
     graphs: dict[int, tuple[torch.Tensor, torch.Tensor]]
     positions: torch.Tensor  # (R,) row positions in the separator layout
     row_mask: torch.Tensor  # (R + B + 1, 1)
@@ -182,8 +185,11 @@ class PackedBatch:
     ) -> PackedBatch:
         b, r = counts.numel(), int(counts.sum())
         seg = torch.repeat_interleave(torch.arange(b), counts)
-        members = torch.zeros(b, r, dtype=dtype)
-        members[seg, torch.arange(r)] = 1
+        members = None
+        if torch.device(device).type != "cpu":  # see seg_sum
+            members = torch.zeros(b, r, dtype=dtype)
+            members[seg, torch.arange(r)] = 1
+            members = members.to(device)
         positions = torch.arange(r) + seg + 1
         row_mask = torch.zeros(r + b + 1, 1, dtype=dtype)
         row_mask[positions] = 1
@@ -202,7 +208,8 @@ class PackedBatch:
             counts=counts.to(device),
             n=counts.to(device=device, dtype=dtype),
             rel=rel.to(device=device, dtype=dtype),
-            members=members.to(device),
+            members=members,
+            window_of_row=seg.to(device),
             graphs=sparse,
             positions=positions.to(device),
             row_mask=row_mask.to(device),
@@ -218,11 +225,19 @@ class PackedBatch:
         return self.rel.shape[1]
 
     def seg_sum(self, x: torch.Tensor) -> torch.Tensor:
-        """(R, C) -> (B, C): sums over each window's rows."""
+        """(R, C) -> (B, C): sums over each window's rows.
+
+        On the CPU ``index_add`` (serial, so deterministic, and 40x faster than the
+        product here); on a GPU, whose ``index_add`` uses atomics, a product with the
+        window-membership matrix, which is deterministic."""
+        if x.device.type == "cpu":
+            return x.new_zeros(self.batch_size, x.shape[1]).index_add_(0, self.window_of_row, x)
         return self.members @ x
 
     def bcast(self, x: torch.Tensor) -> torch.Tensor:
         """(B, C) -> (R, C): each row gets its window's value."""
+        if x.device.type == "cpu":
+            return x.index_select(0, self.window_of_row)
         return self.members.t() @ x
 
     def spread(self, x: torch.Tensor) -> torch.Tensor:
@@ -279,13 +294,39 @@ def window_batchnorm(bn: WindowBatchNorm2d, x: torch.Tensor, pb: PackedBatch) ->
         scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
         return (x - bn.running_mean) * scale + bn.bias
     count = pb.n * x.shape[0]  # (B,) entries per window and channel
-    mean = pb.seg_sum(x.sum(0)) / count[:, None]
-    centred = x - pb.bcast(mean)
-    var = pb.seg_sum((centred * centred).sum(0)) / count[:, None]
-    y = centred * pb.bcast(torch.rsqrt(var + bn.eps)) * bn.weight + bn.bias
+    y, mean, var = _WindowNorm.apply(x, bn.weight, bn.bias, pb, count, bn.eps)
     if bn.track_running_stats:
-        bn._update_running(mean.detach(), var.detach(), count.detach())
+        bn._update_running(mean, var, count)
     return y
+
+
+class _WindowNorm(torch.autograd.Function):
+    """Per-window batch normalisation of (T, R, C) rows with its analytic gradient (half
+    the operations autograd records for the same formula)."""
+
+    @staticmethod
+    def forward(ctx: Any, x, weight, bias, pb: PackedBatch, count: torch.Tensor, eps: float):
+        mean = pb.seg_sum(x.sum(0)) / count[:, None]
+        xc = x - pb.bcast(mean)
+        var = pb.seg_sum((xc * xc).sum(0)) / count[:, None]
+        rstd = torch.rsqrt(var + eps)
+        xhat = xc * pb.bcast(rstd)
+        ctx.pb, ctx.count = pb, count
+        ctx.save_for_backward(xhat, rstd, weight)
+        ctx.mark_non_differentiable(mean, var)
+        return xhat * weight + bias, mean, var
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor, _mean: Any, _var: Any):
+        xhat, rstd, weight = ctx.saved_tensors
+        pb, count = ctx.pb, ctx.count
+        g_rows = grad.sum(0)
+        gx_rows = (grad * xhat).sum(0)
+        scale = rstd * weight / count[:, None]  # (B, C)
+        m1 = pb.bcast(pb.seg_sum(g_rows) * scale)
+        m2 = pb.bcast(pb.seg_sum(gx_rows) * scale)
+        dx = grad * (pb.bcast(rstd) * weight) - m1 - xhat * m2
+        return dx, gx_rows.sum(0), g_rows.sum(0), None, None, None
 
 
 def stgcn_block(block: STGCNBlock, x: torch.Tensor, graph, pb: PackedBatch) -> torch.Tensor:
@@ -379,7 +420,7 @@ class _MaskedPReLU(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx: Any, x: torch.Tensor, a: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        step = torch.heaviside(x, x.new_zeros(()))
+        step = torch.sign(x).clamp_min_(0)  # 1 where x > 0, else 0 (heaviside is slow)
         slope = (step * (1 - a) + a) * mask
         ctx.save_for_backward(x, slope, mask)
         return x * slope

@@ -1,28 +1,34 @@
-"""One Social-STGCNN training epoch on the ETH training split: batched vs one window per forward.
+"""Training epochs on the ETH training split: packed, bucketed and one window per forward.
 
 All loops run in one process, on the same machine, over the same shuffled window order,
-with SGD steps of 128 windows:
+with SGD steps of 128 windows, so every ratio compares numbers of the same run:
 
-- ``batched``: ``Trainer.train_epoch``, the trainer's loop (graphs built once per run,
-  each step packed into a few padded forward passes by agent count);
+- ``packed``: ``Trainer.train_epoch`` with ``packing="packed"`` (the default since
+  issue 15: a step's windows as rows, ``trajbench.models.packed``);
+- ``bucket``: the same trainer with ``packing="bucket"`` (the trainer before issue 15:
+  each step padded into a few forward passes by agent count);
 - ``per_window``: the same model, one window per forward, the 128 losses summed and
   divided by 128 before one backward (upstream's ``train.py``), graphs prebuilt;
 - ``per_window_upstream_module``: the same loop with upstream's own module layout
-  (``tests/upstream_reference.py``: plain ``nn.BatchNorm2d``, no masks), graphs prebuilt;
+  (``tests/upstream_reference.py``: plain ``nn.BatchNorm2d``, no masks), graphs prebuilt:
+  the baseline of the issue's 10x target;
 - ``per_window_building_graphs``: ``per_window`` building each window's graph in the loop
-  (``collate`` of one window), i.e. without any caching.
+  (``collate`` of one window), i.e. without any caching (``--all``).
 
-One-off costs are reported beside: building every graph of the split batched
+The CVAE (z 20) section times ``packed`` against ``bucket`` the same way (the issue's 4x
+target). One-off costs are reported beside: building every graph of the split batched
 (``WindowStore``) and upstream-style (Python loops + networkx, timed on a sample of
 windows and scaled to the split).
 
 Threads default to 1: on the shared 2-core development machine two intra-op threads
 made every loop slower (OpenMP threads spin-wait while other processes hold the cores);
-``--threads 2`` measures that case. Wall and process CPU time are both reported.
+``--threads 2`` measures that case. Wall and process CPU time are both reported, as
+medians over the repeats; on a loaded machine the CPU time is the steadier of the two
+(``loadavg_before``/``loadavg_after`` say how loaded it was).
 
 ``python benchmarks/bench_train.py [--threads N] [--json FILE]`` prints the numbers;
-``measure_train_epoch()`` returns them for the timing report; under pytest-benchmark
-(``tox -e bench``) each loop is a benchmark.
+``measure_train_epoch()`` returns them; under pytest-benchmark (``tox -e bench``) each
+loop is a benchmark.
 """
 
 from __future__ import annotations
@@ -57,9 +63,39 @@ def _default_root() -> Path:
     return Path(os.environ.get("TRAJBENCH_DATA", Path(__file__).parents[2] / "shared/data"))
 
 
-def _trainer(data: TrainData, packing: str = "bucket") -> Trainer:
-    cfg = TrainConfig(model="social_stgcnn", scene="eth", packing=packing)
+def _trainer(data: TrainData, packing: str = "packed", model: str = "social_stgcnn") -> Trainer:
+    cfg = TrainConfig(model=model, scene="eth", packing=packing)
     return Trainer(cfg, data, progress=False)
+
+
+def _epochs(trainer: Trainer) -> Callable[[], Any]:
+    """A callable training the next epoch (after one warm-up epoch)."""
+    epoch = iter(range(10**6))
+    trainer.train_epoch(next(epoch))
+    return lambda: trainer.train_epoch(next(epoch))
+
+
+def _interleaved(fns: dict[str, Callable[[], Any]], repeats: int) -> dict[str, dict[str, Any]]:
+    """Time each callable ``repeats`` times, taking turns, so that a change in the
+    machine's load hits every loop alike."""
+    runs: dict[str, tuple[list[float], list[float]]] = {k: ([], []) for k in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            t, c = time.perf_counter(), time.process_time()
+            fn()
+            runs[name][0].append(time.perf_counter() - t)
+            runs[name][1].append(time.process_time() - c)
+    return {k: _summary(w, c) for k, (w, c) in runs.items()}
+
+
+def _summary(wall: list[float], cpu: list[float]) -> dict[str, Any]:
+    return {
+        "median_s": statistics.median(wall),
+        "min_s": min(wall),
+        "cpu_median_s": statistics.median(cpu),
+        "runs_s": wall,
+        "cpu_runs_s": cpu,
+    }
 
 
 def _per_window_epoch(
@@ -114,12 +150,11 @@ def _timed(fn: Callable[[], Any], repeats: int) -> dict[str, Any]:
         fn()
         wall.append(time.perf_counter() - t)
         cpu.append(time.process_time() - c)
-    return {
-        "median_s": statistics.median(wall),
-        "min_s": min(wall),
-        "cpu_median_s": statistics.median(cpu),
-        "runs_s": wall,
-    }
+    return _summary(wall, cpu)
+
+
+def _ratios(loops: dict[str, dict[str, Any]], base: str, key: str) -> dict[str, float]:
+    return {k: v[key] / loops[base][key] for k, v in loops.items() if k != base}
 
 
 def measure_train_epoch(
@@ -128,7 +163,9 @@ def measure_train_epoch(
     threads: int = 1,
     batched_epochs: int = 5,
     per_window_epochs: int = 1,
+    cvae_epochs: int = 3,
     graph_sample: int = 100,
+    everything: bool = False,
 ) -> dict[str, Any]:
     """Time the loops above on the ETH training split; returns seconds and provenance."""
     root = Path(data_root) if data_root is not None else _default_root()
@@ -142,22 +179,15 @@ def measure_train_epoch(
         WindowStore(windows)
         store_s = time.perf_counter() - t
 
-        trainer = _trainer(data)
-        trainer.train_epoch(0)  # warm-up
-        batched = _timed(lambda: trainer.train_epoch(1), batched_epochs)
-
+        results = _interleaved(
+            {
+                "packed": _epochs(_trainer(data, "packed")),
+                "bucket": _epochs(_trainer(data, "bucket")),
+            },
+            batched_epochs,
+        )
         order = torch.randperm(len(windows), generator=torch.Generator().manual_seed(0)).tolist()
         singles = [collate([w]) for w in windows]  # prebuilt graphs, as upstream's dataset
-        torch.manual_seed(0)
-        ours = _trainer(data).model
-        per_window = _timed(
-            lambda: _per_window_epoch(ours, singles.__getitem__, _ours_loss, order),
-            per_window_epochs,
-        )
-        results: dict[str, Any] = {
-            "batched": batched,
-            "per_window": per_window,
-        }
         sys.path.insert(0, str(TESTS_DIR))
         try:
             from upstream_reference import RefSocialSTGCNN
@@ -172,25 +202,38 @@ def measure_train_epoch(
             pass
         finally:
             sys.path.remove(str(TESTS_DIR))
-        results["per_window_building_graphs"] = _timed(
-            lambda: _per_window_epoch(ours, lambda i: collate([windows[i]]), _ours_loss, order),
+        torch.manual_seed(0)
+        ours = _trainer(data).model
+        results["per_window"] = _timed(
+            lambda: _per_window_epoch(ours, singles.__getitem__, _ours_loss, order),
             per_window_epochs,
         )
-        per_graph = _upstream_graph_seconds(windows, graph_sample)
-        base, cpu_base = results["batched"]["median_s"], results["batched"]["cpu_median_s"]
-        return {
-            "benchmark": "social_stgcnn training epoch, ETH train split",
+        if everything:
+            results["per_window_building_graphs"] = _timed(
+                lambda: _per_window_epoch(ours, lambda i: collate([windows[i]]), _ours_loss, order),
+                per_window_epochs,
+            )
+        cvae = {}
+        if cvae_epochs:
+            cvae = _interleaved(
+                {p: _epochs(_trainer(data, p, "cvae_stgcnn.z20")) for p in ("packed", "bucket")},
+                cvae_epochs,
+            )
+        per_graph = _upstream_graph_seconds(windows, graph_sample) if everything else None
+        out = {
+            "benchmark": "training epoch, ETH train split",
             "windows": len(windows),
             "agents": int(sum(w.num_agents for w in windows)),
             "steps": -(-len(windows) // BATCH),
             "threads": threads,
             "loops": results,
-            "speedup_vs_batched": {
-                k: v["median_s"] / base for k, v in results.items() if k != "batched"
-            },
-            "cpu_speedup_vs_batched": {
-                k: v["cpu_median_s"] / cpu_base for k, v in results.items() if k != "batched"
-            },
+            "speedup_of_packed": _ratios(results, "packed", "median_s"),
+            "cpu_speedup_of_packed": _ratios(results, "packed", "cpu_median_s"),
+            "cvae_z20_loops": cvae,
+            "cvae_z20_speedup_of_packed": _ratios(cvae, "packed", "median_s") if cvae else {},
+            "cvae_z20_cpu_speedup_of_packed": (
+                _ratios(cvae, "packed", "cpu_median_s") if cvae else {}
+            ),
             "one_off": {
                 "graphs_batched_s": store_s,
                 "graphs_upstream_style_s": None if per_graph is None else per_graph * len(windows),
@@ -202,6 +245,7 @@ def measure_train_epoch(
             "torch": torch.__version__,
             "python": platform.python_version(),
         }
+        return out
     finally:
         torch.set_num_threads(previous)
 
@@ -222,10 +266,12 @@ def _bench_data(data_root: Path) -> TrainData:
     return load_data(TrainConfig(scene="eth", data_root=str(data_root)))
 
 
-def test_train_epoch_batched(benchmark, data_root):
-    trainer = _trainer(_bench_data(data_root))
+@pytest.mark.parametrize("packing", ["packed", "bucket"])
+@pytest.mark.parametrize("model", ["social_stgcnn", "cvae_stgcnn.z20"])
+def test_train_epoch(benchmark, data_root, model, packing):
+    trainer = _trainer(_bench_data(data_root), packing, model)
     epoch = iter(range(10**6))
-    benchmark.pedantic(lambda: trainer.train_epoch(next(epoch)), rounds=5, warmup_rounds=1)
+    benchmark.pedantic(lambda: trainer.train_epoch(next(epoch)), rounds=3, warmup_rounds=1)
 
 
 def test_train_epoch_per_window(benchmark, data_root):
@@ -246,6 +292,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=1, help="torch threads (see module doc)")
     p.add_argument("--batched-epochs", type=int, default=5)
     p.add_argument("--per-window-epochs", type=int, default=1)
+    p.add_argument("--cvae-epochs", type=int, default=3, help="0 skips the CVAE section")
+    p.add_argument("--all", action="store_true", help="also the uncached loop and graph build")
     p.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     args = p.parse_args(argv)
     out = measure_train_epoch(
@@ -253,16 +301,28 @@ def main(argv: list[str] | None = None) -> int:
         threads=args.threads,
         batched_epochs=args.batched_epochs,
         per_window_epochs=args.per_window_epochs,
+        cvae_epochs=args.cvae_epochs,
+        everything=args.all,
     )
     print(f"{out['benchmark']}: {out['windows']} windows, {out['steps']} steps, "
           f"{out['threads']} threads, load {out['loadavg_before'][0]:.1f}")  # fmt: skip
-    for name, r in out["loops"].items():
-        ratio = out["speedup_vs_batched"].get(name)
-        extra = f"  ({ratio:.1f}x the batched epoch)" if ratio else ""
-        print(
-            f"  {name:28s} median {r['median_s']:8.3f} s  min {r['min_s']:8.3f} s  "
-            f"cpu {r['cpu_median_s']:8.3f} s{extra}"
-        )
+    sections = [("social_stgcnn", out["loops"], out["speedup_of_packed"],
+                 out["cpu_speedup_of_packed"]),
+                ("cvae_stgcnn.z20", out["cvae_z20_loops"], out["cvae_z20_speedup_of_packed"],
+                 out["cvae_z20_cpu_speedup_of_packed"])]  # fmt: skip
+    for title, loops, ratio, cpu_ratio in sections:
+        if loops:
+            print(title)
+        for name, r in loops.items():
+            extra = (
+                f"  ({ratio[name]:.1f}x packed, cpu {cpu_ratio[name]:.1f}x)"
+                if name in ratio
+                else ""
+            )
+            print(
+                f"  {name:28s} median {r['median_s']:8.3f} s  min {r['min_s']:8.3f} s  "
+                f"cpu {r['cpu_median_s']:8.3f} s{extra}"
+            )
     oo = out["one_off"]
     print(f"  graphs, batched build        {oo['graphs_batched_s']:8.3f} s")
     if oo["graphs_upstream_style_s"] is not None:

@@ -114,7 +114,9 @@ def test_packed_float32_is_as_close_to_float64_as_the_padded_trainer(scene, name
     def padded(m):
         seeds = _seeds(len(order))
         kw = {"window_seeds": seeds} if hasattr(m, "kl_anneal") else {}
-        loss, _ = m.training_loss(store.batch(order), epoch=EPOCH, generator=torch.Generator(), **kw)
+        loss, _ = m.training_loss(
+            store.batch(order), epoch=EPOCH, generator=torch.Generator(), **kw
+        )
         return loss
 
     old = _run(name, torch.float32, padded)

@@ -17,6 +17,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from trajbench.bench.device import resolve_device
 from trajbench.datasets.scenes import SCENES
 
 FULL = ("social_stgcnn", "cvae_stgcnn.z20", "spp_cvae")
@@ -123,7 +124,9 @@ def time_left(runs: list[Run], reports: Path, planned: int = 250) -> dict[Run, f
     return out
 
 
-def command(run: Run, reports: Path, data_root: str | None, resume: bool) -> list[str]:
+def command(
+    run: Run, reports: Path, data_root: str | None, resume: bool, device: str | None = None
+) -> list[str]:
     cmd = [
         sys.executable,
         "-m",
@@ -143,12 +146,23 @@ def command(run: Run, reports: Path, data_root: str | None, resume: bool) -> lis
     ]
     if data_root:
         cmd += ["--data-root", data_root]
+    if device:
+        cmd += ["--device", device]
     return cmd + (["--resume"] if resume else [])
 
 
 def run_campaign(
-    runs: list[Run], reports: Path, *, jobs: int = 2, data_root: str | None = None
+    runs: list[Run],
+    reports: Path,
+    *,
+    jobs: int = 2,
+    data_root: str | None = None,
+    device: str | None = None,
 ) -> list[tuple[Run, int]]:
+    """Train ``runs``, ``jobs`` at a time, each a ``trajbench train`` subprocess on
+    ``device`` (cpu when None; checked before the first run starts)."""
+    if device is not None:
+        resolve_device(device)
     states = {r: status(r, reports) for r in runs}
     todo = [r for r in runs if states[r] in ("new", "partial")]
     elsewhere = [r for r in runs if states[r] == "running"]
@@ -174,7 +188,9 @@ def run_campaign(
             resume = now == "partial"
             log = open(out / "stdout.log", "a")
             proc = subprocess.Popen(
-                command(run, reports, data_root, resume), stdout=log, stderr=subprocess.STDOUT
+                command(run, reports, data_root, resume, device),
+                stdout=log,
+                stderr=subprocess.STDOUT,
             )
             (out / "campaign.pid").write_text(str(proc.pid))
             active.append((run, proc))

@@ -29,6 +29,7 @@ def register(sub) -> None:
     p.add_argument("--models", default=None, help="comma-separated subset of models")
     p.add_argument("--scenes", default=None, help="comma-separated subset of scenes")
     p.add_argument("--data-root", default=None)
+    p.add_argument("--device", default=None, help="cpu (default), cuda or cuda:N for training")
     p.set_defaults(func=run)
 
 
@@ -61,7 +62,9 @@ def run(args) -> int:
         return 0
     failed = [
         r
-        for r, rc in run_campaign(runs, reports, jobs=args.jobs, data_root=args.data_root)
+        for r, rc in run_campaign(
+            runs, reports, jobs=args.jobs, data_root=args.data_root, device=args.device
+        )
         if rc != 0
     ]
     return 1 if failed else 0

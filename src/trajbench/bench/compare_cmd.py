@@ -18,6 +18,8 @@ from tabulate import tabulate
 from tqdm import tqdm
 
 from trajbench.atomic import atomic_write_json
+from trajbench.bench.device import device_info, resolve_device
+from trajbench.bench.provenance import git_commit, machine
 from trajbench.bench.run_eval import EvalSpec, parse_scenes, run_eval
 from trajbench.datasets.scenes import load_split, resolve_data_root
 from trajbench.datasets.window import Window
@@ -40,6 +42,7 @@ def register(sub) -> None:
     p.add_argument("--data-root", default=None, help="data folder (default $TRAJBENCH_DATA)")
     p.add_argument("--batch-size", type=int, default=512)
     p.add_argument("--strict", action="store_true", help="windows may not span frame gaps")
+    p.add_argument("--device", default="cpu", help="cpu (default), cuda or cuda:N")
     p.add_argument("--output", default=None, help="write the comparison as JSON here")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
@@ -93,6 +96,7 @@ def compare_models(
     strict: bool = False,
     progress: Callable[[int], None] | None = None,
     windows: Mapping[str, Sequence[Window]] | None = None,
+    device: str = "cpu",
 ) -> list[dict]:
     """A and B on the same test windows of every scene: the records of ``compare_rows``.
     ``windows`` (scene -> test windows) skips loading them again."""
@@ -110,6 +114,7 @@ def compare_models(
             batch_size=batch_size,
             strict=strict,
             overrides=dict(side.overrides),
+            device=device,
         )
         run_eval(
             spec, data_root, windows_by_scene=windows, progress=progress, keep_stats=stats[key]
@@ -133,6 +138,7 @@ def _fmt(x: float | None) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    resolve_device(args.device)
     data_root = resolve_data_root(args.data_root)
     scenes = parse_scenes(args.scenes)
     windows = {s: load_split(data_root, s, "test", strict=args.strict) for s in scenes}
@@ -152,6 +158,7 @@ def run(args: argparse.Namespace) -> int:
             strict=args.strict,
             progress=bar.update,
             windows=windows,
+            device=args.device,
         )
     pct = f"{100 * args.level:g}%"
     print(f"A = {args.model_a}, B = {args.model_b}, K={args.k}, seed {args.seed}, {pct} CI")
@@ -171,6 +178,8 @@ def run(args: argparse.Namespace) -> int:
     print(tabulate(table, headers=headers, tablefmt="github"))
     if args.output:
         config = {k: v for k, v in vars(args).items() if k != "func"}
-        atomic_write_json(args.output, {"config": config, "rows": rows})
+        doc = {"config": config, "rows": rows, "provenance": {**git_commit(),
+               **device_info(args.device), "machine": machine()}}  # fmt: skip
+        atomic_write_json(args.output, doc)
         print(f"wrote {args.output}")
     return 0

@@ -18,6 +18,8 @@ from typing import Any, Union, get_args, get_origin, get_type_hints
 
 import tomli_w
 
+from trajbench.bench.device import check_device_name
+
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover
@@ -35,9 +37,12 @@ class TrainConfig:
     """Everything that decides a training run's result, plus where it is written.
 
     ``packing`` only decides how the windows of an optimiser step are grouped into
-    forward passes ("bucket": by agent count, "pad": one padded forward per step,
-    "window": one window per forward, as upstream); it changes results by float
-    rounding only (about 1e-7 on the weights after an epoch).
+    forward passes ("packed": the step's windows as rows of one unpadded pass,
+    ``models.packed``, for the models that have that form, else "bucket"; "bucket": by
+    agent count, "pad": one padded forward per step, "window": one window per forward,
+    as upstream); it changes results by float rounding only (about 1e-7 on the weights
+    after an epoch). ``device`` is cpu (unset), cuda or cuda:N; like ``num_threads``
+    it may change when a run is resumed.
     ``kl_weight_per_epoch`` is w_KL / epoch for models with a KL term (w_KL = 0 at
     epoch 0, passed to a model as its ``kl_anneal``). ``strict`` refuses windows that
     span a gap in frame numbers (upstream spans them). ``select_on`` is the validation
@@ -63,6 +68,7 @@ class TrainConfig:
     strict: bool = False
     packing: str = "packed"
     num_threads: int | None = None
+    device: str | None = None
     out_dir: str | None = None
 
     def __post_init__(self) -> None:
@@ -81,6 +87,10 @@ class TrainConfig:
             raise ConfigError(f"num_threads must be at least 1, got {self.num_threads}")
         if self.packing not in PACKINGS:
             raise ConfigError(f"packing must be one of {', '.join(PACKINGS)}, got {self.packing!r}")
+        try:
+            check_device_name(self.device)
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
         if self.kernel not in ("displacement", "position"):
             raise ConfigError(f"kernel must be 'displacement' or 'position', got {self.kernel!r}")
 

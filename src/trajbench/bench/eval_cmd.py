@@ -9,6 +9,7 @@ from tabulate import tabulate
 from tqdm import tqdm
 
 from trajbench.bench.config import parse_assignment
+from trajbench.bench.device import resolve_device
 from trajbench.bench.run_eval import EvalSpec, average_row, parse_scenes, run_eval
 from trajbench.datasets.scenes import load_split, resolve_data_root
 from trajbench.protocols.metric_registry import resolve_metrics
@@ -32,6 +33,7 @@ def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data-root", default=None, help="data folder (default $TRAJBENCH_DATA)")
     p.add_argument("--batch-size", type=int, default=512)
     p.add_argument("--strict", action="store_true", help="windows may not span frame gaps")
+    p.add_argument("--device", default="cpu", help="cpu (default), cuda or cuda:N")
     p.add_argument(
         "--metric-option",
         action="append",
@@ -71,6 +73,7 @@ def spec_from_args(args) -> EvalSpec:
         strict=args.strict,
         options=dict(parse_assignment(a) for a in args.metric_option),
         overrides=dict(parse_assignment(a) for a in args.model_option),
+        device=getattr(args, "device", "cpu"),
     )
 
 
@@ -100,6 +103,7 @@ def run(args) -> int:
         from trajbench.bench.robot_eval import run_robot_cmd
 
         return run_robot_cmd(args)
+    resolve_device(args.device)
     data_root = resolve_data_root(args.data_root)
     spec = spec_from_args(args)
     windows = {s: load_split(data_root, s, spec.split, strict=spec.strict) for s in spec.scenes}

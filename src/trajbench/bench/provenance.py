@@ -65,10 +65,17 @@ def machine() -> dict[str, Any]:
 
 
 def provenance(
-    *, config: dict[str, Any], data_sha256: dict[str, str], seeds: list[int]
+    *,
+    config: dict[str, Any],
+    data_sha256: dict[str, str],
+    seeds: list[int],
+    device: str | torch.device = "cpu",
 ) -> dict[str, Any]:
+    from trajbench.bench.device import device_info
+
     return {
         **git_commit(),
+        **device_info(device),
         "trajbench_version": trajbench.__version__,
         "torch_version": torch.__version__,
         "machine": machine(),

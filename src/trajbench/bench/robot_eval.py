@@ -69,6 +69,7 @@ def run_robot(
                         seed=s,
                         batch_size=spec.batch_size,
                         on_batch=progress,
+                        device=spec.device,
                     ).values
                     for s in spec.seeds
                 ]
@@ -110,7 +111,10 @@ def run_robot(
         scenes=scenes,
         config=config,
         provenance=provenance(
-            config=config, data_sha256=data_checksums(files, root=data_root), seeds=list(spec.seeds)
+            config=config,
+            data_sha256=data_checksums(files, root=data_root),
+            seeds=list(spec.seeds),
+            device=spec.device,
         ),
     )
 

@@ -7,6 +7,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from trajbench.bench.device import resolve_device
 from trajbench.bench.provenance import provenance
 from trajbench.bench.weights import resolve_weights
 from trajbench.datasets.scenes import SCENES, data_checksums, load_split, split_files
@@ -34,6 +35,7 @@ class EvalSpec:
     strict: bool = False
     overrides: dict = field(default_factory=dict)
     options: dict = field(default_factory=dict)  # metric options (see protocols.probabilistic)
+    device: str = "cpu"  # not in config(): where a result was computed is provenance
 
     def config(self) -> dict:
         return {
@@ -71,6 +73,8 @@ def build_model(spec: EvalSpec, scene: str, data_root: Path):
     model = create_model(spec.model, weights=path, **spec.overrides)
     if getattr(model.meta, "trainable", False) and path is None:
         raise ValueError(f"{spec.model} is trainable but no --weights were given")
+    if hasattr(model, "to"):
+        model = model.to(resolve_device(spec.device))
     if hasattr(model, "eval"):
         model.eval()
     return model, path
@@ -108,6 +112,7 @@ def run_eval(
     keep_stats: dict | None = None,
 ) -> EvalResult:
     """Evaluate ``spec`` on every scene; ``keep_stats[(scene, seed)]`` receives raw stats."""
+    resolve_device(spec.device)  # a clear error before any data is read
     scenes_out, checksums, weights_used = [], {}, {}
     for scene in spec.scenes:
         if windows_by_scene is not None:
@@ -130,6 +135,7 @@ def run_eval(
                 batch_size=spec.batch_size,
                 options=spec.options,
                 on_batch=progress,
+                device=spec.device,
             )
             runs.append(ev)
             if keep_stats is not None:
@@ -144,7 +150,9 @@ def run_eval(
         seeds=list(spec.seeds),
         scenes=scenes_out,
         config=config,
-        provenance=provenance(config=config, data_sha256=checksums, seeds=list(spec.seeds)),
+        provenance=provenance(
+            config=config, data_sha256=checksums, seeds=list(spec.seeds), device=spec.device
+        ),
     )
 
 

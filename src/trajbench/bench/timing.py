@@ -36,6 +36,7 @@ from typing import Any
 import torch
 
 from trajbench.atomic import atomic_write_json, atomic_write_text
+from trajbench.bench.device import device_info, resolve_device
 from trajbench.bench.list_cmd import parameter_count
 from trajbench.bench.provenance import git_commit, machine
 from trajbench.bench.weights import resolve_weights
@@ -158,16 +159,24 @@ def measure_throughput(
     return summary(rates)
 
 
-def make_trainer(name: str, train: Sequence[Window], val: Sequence[Window]) -> Any | None:
-    """The project's ``Trainer`` for a trainable model with the paper's config (CPU);
-    None for a model that does not train. Nothing is written until ``Trainer.run``."""
+def make_trainer(
+    name: str,
+    train: Sequence[Window],
+    val: Sequence[Window],
+    device: torch.device | str = "cpu",
+    packing: str = "packed",
+) -> Any | None:
+    """The project's ``Trainer`` for a trainable model with the paper's config on
+    ``device``; None for a model that does not train. Nothing is written until
+    ``Trainer.run``."""
     if not getattr(create_model(name).meta, "trainable", False):
         return None
     from trajbench.bench.config import TrainConfig
     from trajbench.bench.train import TrainData, Trainer
 
     out = Path(tempfile.gettempdir()) / "trajbench-timing" / name
-    config = TrainConfig(model=name, scene="eth", out_dir=str(out))
+    dev = None if torch.device(device).type == "cpu" else str(device)
+    config = TrainConfig(model=name, scene="eth", out_dir=str(out), device=dev, packing=packing)
     return Trainer(config, TrainData.from_windows(list(train), list(val)), progress=False)
 
 
@@ -176,8 +185,10 @@ def measure_train_epoch(trainer: Any, *, rounds: int = 2) -> dict[str, float | i
     trainer.train_epoch(0)
     times = []
     for epoch in range(1, rounds + 1):
+        _sync(trainer.device)
         start = time.perf_counter()
         trainer.train_epoch(epoch)
+        _sync(trainer.device)
         times.append(time.perf_counter() - start)
     return summary(times)
 
@@ -191,15 +202,18 @@ def measure_model(
     device: torch.device,
     log: Callable[[str], None] = lambda s: None,
 ) -> dict[str, Any]:
-    """Every timing of one model; ``train_val`` None skips training (e.g. on a GPU)."""
+    """Every timing of one model; ``train_val`` None skips training."""
     model = make_model(name, device)
     one = eval_batch([window], device)
     row: dict[str, Any] = {"params": parameter_count(model)}
     row["latency_s"] = measure_latency(model, one, num_samples=1)
     row["latency_k20_s"] = measure_latency(model, one, num_samples=K, rounds=5)
     row["throughput_windows_per_s"] = measure_throughput(model, throughput_batches)
-    trainer = make_trainer(name, *train_val) if train_val is not None else None
+    trainer = make_trainer(name, *train_val, device) if train_val is not None else None
     row["train_epoch_s"] = measure_train_epoch(trainer) if trainer is not None else None
+    if trainer is not None and trainer.packed:  # today's trainer before issue 15, same run
+        old = make_trainer(name, *train_val, device, packing="bucket")
+        row["train_epoch_bucket_s"] = measure_train_epoch(old, rounds=1)
     log(
         f"{name}: {row['params']:,} params, {row['latency_s']['mean'] * 1e3:.3f} ms/step, "
         f"{row['throughput_windows_per_s']['mean']:.0f} windows/s"
@@ -306,22 +320,21 @@ def run_timing(
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     out_dir = Path(out_dir)
     root = resolve_data_root(data_root)
-    dev = torch.device(device)
+    dev = resolve_device(device)
     name = name or ("timing" if dev.type == "cpu" else f"timing_{dev.type}")
     test = load_split(root, "eth", "test")
     window = latency_window(test)
     val = load_split(root, "eth", "val")
     thr = eval_batches(val, dev)
     train = load_split(root, "eth", "train")
-    train_val = (train, val) if dev.type == "cpu" else None
+    train_val = (train, val)
     rows = {}
     for m in models or list_models():
         rows[m] = measure_model(m, window, thr, train_val, device=dev, log=log)
     mach = machine()
     if load is not None:
         mach["load_average"] = [round(x, 2) for x in load]
-    if dev.type == "cuda":
-        mach["device"] = torch.cuda.get_device_name(dev)
+    mach.update(device_info(dev))
     doc: dict[str, Any] = {
         "device": str(dev),
         "machine": mach,
@@ -335,9 +348,8 @@ def run_timing(
             "throughput_split": f"ETH val ({len(val)} windows)",
             "train_split": f"ETH train ({len(train)} windows)",
             "train_note": "Training: trajbench.bench.train.Trainer.train_epoch with the "
-            "paper's config (shuffle, bucket packing, SGD), validation not included."
-            if train_val is not None
-            else "Training not timed on this device (the trainer runs on the CPU).",
+            "paper's config (shuffle, packed steps, SGD), validation not included; "
+            "train_epoch_bucket_s is the bucketed trainer of before issue 15, same run.",
         },
         "models": rows,
         "created": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),

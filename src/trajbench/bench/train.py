@@ -42,11 +42,12 @@ from tqdm import tqdm
 
 from trajbench.atomic import atomic_write_bytes, atomic_write_text
 from trajbench.bench.config import ConfigError, TrainConfig
+from trajbench.bench.device import resolve_device
 from trajbench.bench.provenance import provenance
 from trajbench.datasets.batch import TrajBatch, collate
 from trajbench.datasets.window import Window
-from trajbench.models.checkpoint import load_meta, save_checkpoint
 from trajbench.models import packed
+from trajbench.models.checkpoint import load_meta, save_checkpoint
 from trajbench.models.layers import WindowBatchNorm2d
 from trajbench.models.packed import PackedStore
 from trajbench.models.registry import create_model, list_models
@@ -65,7 +66,7 @@ class TrainingDiverged(RuntimeError):
 
 STATE_FORMAT = 1
 # config keys that may change between a run and its resumption
-RESUMABLE_CHANGES = frozenset({"epochs", "out_dir", "data_root", "num_threads"})
+RESUMABLE_CHANGES = frozenset({"epochs", "out_dir", "data_root", "num_threads", "device"})
 # a forward+backward pass costs about this many padded agent slots of work on top of its
 # size; packing="bucket" splits a step only where the padding saved outweighs it
 PASS_OVERHEAD_SLOTS = 1024
@@ -304,7 +305,9 @@ class Trainer:
     def __init__(self, config: TrainConfig, data: TrainData, *, progress: bool = True):
         self.config, self.data, self.progress = config, data, progress
         self.run_dir = config.run_dir
-        self.model = build_model(config)
+        self.device = resolve_device(config.device)
+        # built on the CPU from the seed, then moved: the same initial weights anywhere
+        self.model = build_model(config).to(self.device)
         self.optimizer = torch.optim.SGD(
             self.model.parameters(),
             lr=config.lr,
@@ -337,7 +340,10 @@ class Trainer:
         self.best: dict[str, Any] = {"epoch": -1, "value": math.inf}
         self.history: list[dict[str, Any]] = []
         self.provenance = provenance(
-            config=config.to_dict(), data_sha256=data.sha256, seeds=[config.seed]
+            config=config.to_dict(),
+            data_sha256=data.sha256,
+            seeds=[config.seed],
+            device=self.device,
         )
         wide = batch_wide_batchnorms(self.model)
         if wide and config.packing != "window":
@@ -356,12 +362,12 @@ class Trainer:
         """The loss of windows ``idx`` of the train or val split in one forward pass."""
         if self.packed:
             store = self.packed_train if split == "train" else self.packed_val
-            pb = store.batch(idx, self.graph_frames)
+            pb = store.batch(idx, self.graph_frames, device=self.device)
             return packed.training_loss(
                 self.model, pb, epoch=epoch, generator=gen, window_seeds=seeds
             )
         store = self.train_store if split == "train" else self.val_store
-        return self._loss(store.batch(idx), epoch, gen, seeds)
+        return self._loss(store.batch(idx).to(self.device), epoch, gen, seeds)
 
     def train_epoch(self, epoch: int) -> dict[str, float]:
         """One pass over the shuffled training windows; returns window-weighted means."""
@@ -477,12 +483,11 @@ class Trainer:
         )  # fmt: skip
         # order matters: state.pt is the commit point; a kill before it redoes this epoch
         toml = self.config.to_toml()
+        weights = _cpu(self.model.state_dict())
         if improved:
-            save_checkpoint(self.run_dir / "best", self.model.state_dict(),
-                            self._meta(record, "best"), toml)  # fmt: skip
+            save_checkpoint(self.run_dir / "best", weights, self._meta(record, "best"), toml)
         atomic_write_text(self.run_dir / HISTORY_FILE, _jsonl(self.history))
-        save_checkpoint(self.run_dir / "last", self.model.state_dict(),
-                        self._meta(record, "last"), toml)  # fmt: skip
+        save_checkpoint(self.run_dir / "last", weights, self._meta(record, "last"), toml)
         _atomic_torch_save(self.run_dir / "last" / STATE_FILE, self.state_dict())
         if not _is_finite(record["train_loss"]):
             self._diverged(epoch, record["train_loss"])
@@ -512,7 +517,7 @@ class Trainer:
         prev = previous_meta.get("provenance") or {}
         if not prev:
             return
-        keys = ("commit", "dirty", "torch_version", "machine", "created")
+        keys = ("commit", "dirty", "torch_version", "machine", "device", "created")
         segment = {k: prev.get(k) for k in keys} | {"until_epoch": self.epoch - 1}
         earlier = [s for s in prev.get("earlier_segments", []) if s["until_epoch"] < self.epoch - 1]
         self.provenance = {**self.provenance, "earlier_segments": [*earlier, segment]}
@@ -546,8 +551,8 @@ class Trainer:
             "epoch": self.epoch,
             "config": self.config.to_dict(),
             "data_sha256": dict(self.data.sha256),
-            "model": self.model.state_dict(),
-            "optimizer": self.optimizer.state_dict(),
+            "model": _cpu(self.model.state_dict()),
+            "optimizer": _cpu(self.optimizer.state_dict()),
             "scheduler": self.scheduler.state_dict(),
             "rng": {
                 "torch": torch.get_rng_state(),
@@ -592,6 +597,7 @@ def train(
     """
     if config.model not in list_models():
         create_model(config.model)  # raises, naming the registered models
+    resolve_device(config.device)  # an unusable --device fails before anything is written
     run_dir = config.run_dir
     state_path = run_dir / "last" / STATE_FILE
     if state_path.is_file() and not resume:
@@ -616,7 +622,8 @@ def train(
             log.info("run %s: %d train / %d val windows", run_dir, len(data.train), len(data.val))
             trainer = Trainer(config, data, progress=progress)
             if state_path.is_file():
-                trainer.load_state_dict(torch.load(state_path, weights_only=True))
+                state = torch.load(state_path, weights_only=True, map_location="cpu")
+                trainer.load_state_dict(state)
                 trainer.note_resume(load_meta(run_dir / "last"))
                 log.info("resumed after epoch %d", trainer.epoch - 1)
                 trainer.check_not_diverged()
@@ -675,6 +682,21 @@ def _finite(obj: Any) -> Any:
 
 def _jsonl(records: list[dict[str, Any]]) -> str:
     return "".join(json.dumps(_finite(r), allow_nan=False) + "\n" for r in records)
+
+
+def _cpu(obj: Any) -> Any:
+    """Tensors (in nested dicts and lists) on the CPU: a checkpoint written on a GPU
+    loads anywhere. CPU tensors are returned as they are."""
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().cpu()
+    if isinstance(obj, dict):
+        out = type(obj)((k, _cpu(v)) for k, v in obj.items())
+        if hasattr(obj, "_metadata"):  # state_dict versions (BatchNorm's, e.g.)
+            out._metadata = obj._metadata
+        return out
+    if isinstance(obj, list | tuple):
+        return type(obj)(_cpu(v) for v in obj)
+    return obj
 
 
 def _atomic_torch_save(path: Path, obj: Any) -> None:

@@ -32,6 +32,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument("--data-root", help="folder holding eth_ucy/ (default $TRAJBENCH_DATA)")
     p.add_argument("--threads", type=int, help="torch CPU threads")
+    p.add_argument("--device", help="cpu (default), cuda or cuda:N")
     p.add_argument(
         "--set",
         action="append",
@@ -58,6 +59,7 @@ def resolve_config(args: argparse.Namespace) -> TrainConfig:
         "out_dir": args.out,
         "data_root": args.data_root,
         "num_threads": args.threads,
+        "device": args.device,
     }
     config = base.with_overrides(flags, source="command line")
     sets = dict(parse_assignment(a) for a in args.set)

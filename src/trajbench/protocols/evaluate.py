@@ -61,11 +61,15 @@ def evaluate_windows(
     kernel: Kernel = "displacement",
     options: dict | None = None,
     on_batch: Callable[[int], None] | None = None,
+    device: torch.device | str = "cpu",
 ) -> SceneEvaluation:
-    """Metrics of ``model`` on ``windows`` with K samples from a generator seeded by seed."""
+    """Metrics of ``model`` on ``windows`` with K samples from a generator seeded by seed.
+
+    ``device``: where the batches, the generator and ``model`` (moved by the caller)
+    live. A CUDA generator draws other numbers than the CPU's for the same seed."""
     if not windows:
         raise ValueError("no windows to evaluate")
-    generator = torch.Generator().manual_seed(seed)
+    generator = torch.Generator(device=device).manual_seed(seed)
     order = padding_order(windows)
     parts: dict[str, list[MetricStats]] = {m: [] for m in metrics}
     undefined: set[str] = set()
@@ -73,7 +77,7 @@ def evaluate_windows(
         for start in range(0, len(order), batch_size):
             idx = order[start : start + batch_size]
             chunk = [windows[i] for i in idx]
-            batch = collate(chunk, kernel, graph_frames=chunk[0].obs_len)
+            batch = collate(chunk, kernel, graph_frames=chunk[0].obs_len).to(device)
             pred = model.predict(batch, num_samples=k, generator=generator)
             _check_finite(pred.samples, batch.mask, chunk, model)
             ctx = MetricContext(

@@ -64,7 +64,7 @@ from torch import nn
 from trajbench.datasets.batch import TrajBatch
 from trajbench.models.base import BivariateGaussian, ModelMeta, Prediction, to_absolute
 from trajbench.models.checkpoint import load_state_dict
-from trajbench.models.layers import STGCNBlock, masked
+from trajbench.models.layers import STGCNBlock, dense_mask, masked
 from trajbench.models.losses import bivariate_nll as bivariate_nll_per_window
 from trajbench.models.registry import register_model
 
@@ -219,8 +219,9 @@ class STGCNEncoder(nn.Module):
         rng: WindowRandom | None = None,
     ) -> torch.Tensor:
         """v (N, 2, T, V), a (N, T, V, V) -> embedding (N, P^, T, V), padded agents 0."""
+        dense = dense_mask(mask)
         for block in self.blocks:
-            v = block(v, a, mask)
+            v = block(v, a, dense)
             if self.training and self.dropout > 0 and rng is not None:
                 keep = rng.uniform(tuple(v.shape[1:3]), mask) >= self.dropout
                 v = v * keep.to(v.dtype) / (1 - self.dropout)
@@ -243,7 +244,8 @@ class TXPBlock(nn.Module):
         )
         self.prelus = nn.ModuleList([nn.PReLU() for _ in self.convs])
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+        mask = dense_mask(mask)
         x = masked(self.prelus[0](self.convs[0](masked(x, mask))), mask)
         for conv, act in zip(self.convs[1:], self.prelus[1:], strict=True):
             x = masked(act(conv(x)), mask) + x
@@ -264,8 +266,9 @@ class LatentHeads(nn.Module):
         self.reshape = reshape
 
     def forward(self, emb: torch.Tensor, mask: torch.Tensor) -> LatentGaussian:
-        x = masked(to_channels(emb, self.reshape), mask)
-        return LatentGaussian(masked(self.mu(x), mask), masked(self.logvar(x), mask), mask)
+        dense = dense_mask(mask)
+        x = masked(to_channels(emb, self.reshape), dense)
+        return LatentGaussian(masked(self.mu(x), dense), masked(self.logvar(x), dense), mask)
 
 
 class Decoder(nn.Module):
@@ -310,6 +313,7 @@ class Decoder(nn.Module):
 
     def forward(self, obs_rel: torch.Tensor, z: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """obs_rel (N, 2, T_obs, V), z (N, C_z, P^, V) -> raw (N, T, V, 5)."""
+        mask = dense_mask(mask)
         past = masked(self.past_act(self.past(obs_rel)), mask)  # (N, P^, T_obs, V)
         past = to_channels(past, self.reshape)  # (N, T_obs, P^, V)
         lat = masked(self.latent_act(self.latent(masked(z, mask))), mask)  # (N, C, P^, V)

@@ -51,6 +51,13 @@ class WindowBatchNorm2d(nn.BatchNorm2d):
         self.num_batches_tracked.add_(n)
 
 
+def dense_mask(mask: torch.Tensor | None) -> torch.Tensor | None:
+    """None when every agent is real (one window, or equal agent counts): the masks are
+    then products with 1, and skipping them, bit for bit the same, saves a bool-to-float
+    conversion and a product per layer (most of a batch-1 forward)."""
+    return None if mask is None or bool(mask.all()) else mask
+
+
 def masked(x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
     """Zero padded agents; x is (N, C, T, V) and mask (N, V)."""
     return x if mask is None else x * mask[:, None, None, :].to(x.dtype)

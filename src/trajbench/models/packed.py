@@ -109,7 +109,10 @@ class PackedStore:
         rel = self.rel.index_select(1, rows)
         if max(graph_frames) > self.graph_frames:
             raise ValueError(f"this store keeps graphs over {self.graph_frames} frames only")
-        graphs = {f: self._graph(indices, n, f) for f in graph_frames}
+        # rows (t, window, j) are frame-major: the graph over the first f frames is the
+        # leading block of the graph over more frames, so only the longest is built
+        most = self._graph(indices, n, max(graph_frames))
+        graphs = {f: _leading_frames(most, f, int(n.sum())) for f in graph_frames}
         return PackedBatch.build(n, rel, graphs, self.obs_len, dtype=dtype, device=device)
 
     def _graph(
@@ -140,6 +143,13 @@ class PackedStore:
         col = (col0 - crow[:-1]).index_select(0, row_of).add_(at)
         vals = (val0 - crow[:-1]).index_select(0, row_of).add_(at)
         return crow, col, self.lap_t.index_select(0, vals), self.lap.index_select(0, vals)
+
+
+def _leading_frames(graph: tuple[torch.Tensor, ...], frames: int, rows: int):
+    crow, col, v, vt = graph
+    crow = crow[: frames * rows + 1]
+    nnz = int(crow[-1])
+    return crow, col[:nnz], v[:nnz], vt[:nnz]
 
 
 def _exclusive_cumsum(x: torch.Tensor) -> torch.Tensor:
@@ -336,7 +346,17 @@ def stgcn_block(block: STGCNBlock, x: torch.Tensor, graph, pb: PackedBatch) -> t
     else:
         res = window_batchnorm(block.residual[1], conv1x1(block.residual[0], x), pb)
     bn0, act, conv, bn1, drop = block.tcn
-    h = graph_product(conv1x1(block.gcn.conv, x), graph)
+    if x.requires_grad:
+        h = graph_product(conv1x1(block.gcn.conv, x), graph)
+    else:
+        # x is data (the first block): the graph commutes with the 1x1 conv, so it is
+        # applied to the 2 input channels, once, with no backward pass through it:
+        # L^T (W x + b) = W (L^T x) + b (L^T 1)
+        with torch.no_grad():
+            t, r, c = x.shape
+            gx = graph_product(torch.cat([x, x.new_ones(t, r, 1)], -1), graph)
+        w = block.gcn.conv.weight.flatten(1)
+        h = F.linear(gx[..., :c], w) + gx[..., c:] * block.gcn.conv.bias
     h = prelu(window_batchnorm(bn0, h, pb), act.weight)
     h = drop(window_batchnorm(bn1, temporal_conv(conv, h), pb))
     return prelu(h + res, block.prelu.weight)

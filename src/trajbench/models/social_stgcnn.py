@@ -23,7 +23,7 @@ from trajbench.models.base import (
     to_absolute,
 )
 from trajbench.models.checkpoint import load_state_dict
-from trajbench.models.layers import STGCNBlock, masked
+from trajbench.models.layers import STGCNBlock, dense_mask, masked
 from trajbench.models.losses import bivariate_nll
 from trajbench.models.registry import register_model
 
@@ -67,6 +67,7 @@ class SocialSTGCNN(nn.Module):
 
         Returns upstream's raw output (N, 5, T_pred, V).
         """
+        mask = dense_mask(mask)
         for block in self.st_gcns:
             v = block(v, a, mask)
         n, c, t, w = v.shape

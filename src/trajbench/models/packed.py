@@ -426,12 +426,17 @@ class _ShiftedProduct(torch.autograd.Function):
         x, w = ctx.saved_tensors
         r, f = grad.shape
         inner = grad[1:-1]
-        ga = grad.new_zeros(r, 3, f)
+        ga = grad.new_empty(r, 3, f)  # every entry is written below: no zero fill
         ga[:-2, 0] = inner
+        ga[-2:, 0] = 0
         ga[1:-1, 1] = inner
+        ga[0, 1] = 0
+        ga[-1, 1] = 0
         ga[2:, 2] = inner
+        ga[:2, 2] = 0
         ga = ga.view(r, 3 * f)
-        return ga @ w.t(), x.t() @ ga, inner.sum(0)
+        grad_b = (inner.new_ones(1, r - 2) @ inner)[0]  # a column sum as a product: faster
+        return ga @ w.t(), x.t() @ ga, grad_b
 
 
 class _MaskedPReLU(torch.autograd.Function):

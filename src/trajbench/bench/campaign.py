@@ -188,7 +188,7 @@ def run_campaign(
             resume = now == "partial"
             log = open(out / "stdout.log", "a")
             proc = subprocess.Popen(
-                command(run, reports, data_root, resume, device),
+                command(run, reports, data_root, resume, *([device] if device else [])),
                 stdout=log,
                 stderr=subprocess.STDOUT,
             )

@@ -290,6 +290,17 @@ def render_timing(doc: dict[str, Any], out_dir: Path, name: str = "timing") -> l
         )
         + ".",
     )
+    before = [
+        f"{m} {r['train_epoch_bucket_s']['mean']:.2f} s "
+        f"({r['train_epoch_bucket_s']['mean'] / r['train_epoch_s']['mean']:.1f}×)"
+        for m, r in doc["models"].items()
+        if r.get("train_epoch_bucket_s") and r.get("train_epoch_s")
+    ]
+    if before:
+        extra_notes += (
+            "Training epoch with the bucketed trainer of before issue 15 (same run; × the "
+            "packed epoch): " + ", ".join(before) + ".",
+        )
     table = replace(table, notes=table.notes + extra_notes)
     paths = [out_dir / f"{name}.md", out_dir / f"{name}.tex"]
     atomic_write_text(paths[0], to_markdown(table))

@@ -226,6 +226,21 @@ def measure_model(
     return row
 
 
+def interleaved_latency_ratio(
+    num: str, den: str, batch: TrajBatch, device: torch.device, *, rounds: int = 7
+) -> dict[str, float]:
+    """Batch-1 latency of ``num`` over ``den``, the two measured in alternation (medians
+    of ``rounds`` turns each), so that the shared machine's changing load cancels out of
+    the ratio; the per-model rows are measured minutes apart."""
+    models = {num: make_model(num, device), den: make_model(den, device)}
+    times: dict[str, list[float]] = {num: [], den: []}
+    for _ in range(rounds):
+        for name, model in models.items():
+            times[name].append(measure_latency(model, batch, rounds=3)["median"])
+    a, b = statistics.median(times[num]), statistics.median(times[den])
+    return {"ratio": a / b, f"{num}_s": a, f"{den}_s": b, "rounds": rounds}
+
+
 def _cell(d: dict[str, Any] | None) -> Cell | None:
     return None if d is None else Cell(d["mean"], d["std"], d["n"])
 
@@ -301,6 +316,13 @@ def render_timing(doc: dict[str, Any], out_dir: Path, name: str = "timing") -> l
             "Training epoch with the bucketed trainer of before issue 15 (same run; × the "
             "packed epoch): " + ", ".join(before) + ".",
         )
+    inter = doc.get("latency_ratios_interleaved") or {}
+    if inter:
+        extra_notes += (
+            "Latency ratios measured in alternation (steadier on a shared machine): "
+            + ", ".join(f"{k} {v['ratio']:.2f}×" for k, v in inter.items())
+            + ".",
+        )
     table = replace(table, notes=table.notes + extra_notes)
     paths = [out_dir / f"{name}.md", out_dir / f"{name}.tex"]
     atomic_write_text(paths[0], to_markdown(table))
@@ -366,14 +388,22 @@ def run_timing(
         "created": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
     }
     doc["latency_ratios"] = latency_ratios(doc)
+    one = eval_batch([window], dev)
+    doc["latency_ratios_interleaved"] = {
+        f"{num} / {den}": interleaved_latency_ratio(num, den, one, dev)
+        for num, den in RATIOS
+        if num in rows and den in rows
+    }
     doc["paper_latency_ratio"] = paper_ratios()
     path = out_dir / f"{name}.json"
     atomic_write_json(path, doc)
     render_timing(doc, out_dir, name)
     for k, v in doc["latency_ratios"].items():
         rep = doc["paper_latency_ratio"].get(k)
+        alt = doc["latency_ratios_interleaved"].get(k)
         log(
             f"latency ratio {k}: {v:.2f}x"
+            + (f", {alt['ratio']:.2f}x measured in alternation" if alt else "")
             + (f" (the paper, on an A100: {rep:.2f}x)" if rep else "")
         )
     return path

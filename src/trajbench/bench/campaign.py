@@ -17,6 +17,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from trajbench.bench.device import resolve_device
 from trajbench.bench.runlock import is_locked
 from trajbench.datasets.scenes import SCENES
 
@@ -168,9 +169,13 @@ def run_campaign(
     data_root: str | None = None,
     epochs: int | None = None,
     retries: int = 0,
+    device: str | None = None,
 ) -> list[tuple[Run, int]]:
     """Train ``runs`` as local subprocesses, ``jobs`` at a time; a run that fails (other
-    than by diverging) is started again, resuming, up to ``retries`` more times."""
+    than by diverging) is started again, resuming, up to ``retries`` more times. Each run
+    trains on ``device`` (cpu when None; checked before the first run starts)."""
+    if device is not None:
+        resolve_device(device)
     tries: dict[Run, int] = {}
     states = {r: status(r, reports) for r in runs}
     todo = [r for r in runs if states[r] in ("new", "partial")]
@@ -196,7 +201,7 @@ def run_campaign(
             out.mkdir(parents=True, exist_ok=True)
             resume = now == "partial"
             log = open(out / "stdout.log", "a")
-            cmd = command(run, reports, data_root, resume, train_flags(epochs))
+            cmd = command(run, reports, data_root, resume, train_flags(epochs, device))
             proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
             tries[run] = tries.get(run, 0) + 1
             (out / "campaign.pid").write_text(str(proc.pid))

@@ -47,7 +47,11 @@ def register(sub) -> None:
         default="auto",
         help="Ray: train in --reports where the workers share it, else ship files back",
     )
-    p.add_argument("--device", default=None, help="Ray: cuda[:N] asks each run for a GPU")
+    p.add_argument(
+        "--device",
+        default=None,
+        help="cpu (default), cuda or cuda:N for training (under Ray: a GPU per run)",
+    )
     p.add_argument("--against", default=None, help="compare: the other reports folder")
     p.set_defaults(func=run)
 
@@ -97,7 +101,7 @@ def run(args) -> int:
     else:
         if args.address:
             raise SystemExit("--address is a Ray cluster's; add --executor ray")
-        finished = run_campaign(runs, reports, retries=args.retries, **common)
+        finished = run_campaign(runs, reports, retries=args.retries, device=args.device, **common)
     return 1 if any(rc != 0 for _, rc in finished) else 0
 
 

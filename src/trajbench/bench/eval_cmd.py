@@ -15,6 +15,7 @@ from trajbench.bench.args import (
     positive_int,
 )
 from trajbench.bench.config import parse_assignment
+from trajbench.bench.device import resolve_device
 from trajbench.bench.run_eval import EvalSpec, average_row, parse_scenes, run_eval
 from trajbench.datasets.scenes import load_split, resolve_data_root
 from trajbench.protocols.metric_registry import resolve_metrics
@@ -52,6 +53,7 @@ def add_common(p: argparse.ArgumentParser, *, model_required: bool = True) -> No
         help="per-window normals: pseudo-random (mc) or scrambled Sobol (qmc)",
     )
     p.add_argument("--strict", action="store_true", help="windows may not span frame gaps")
+    p.add_argument("--device", default="cpu", help="cpu (default), cuda or cuda:N")
     p.add_argument(
         "--metric-option",
         action="append",
@@ -102,6 +104,7 @@ def spec_from_args(args) -> EvalSpec:
         strict=args.strict,
         options=options,
         overrides=dict(parse_assignment(a) for a in args.model_option),
+        device=getattr(args, "device", "cpu"),
     )
 
 
@@ -136,6 +139,7 @@ def run(args) -> int:
         return run_robot_cmd(args)
     if bool(args.model) == bool(args.predictions):
         raise SystemExit("trajbench eval: give one of --model NAME or --predictions DIR")
+    resolve_device(args.device)
     data_root = resolve_data_root(args.data_root)
     if args.predictions:
         return run_predictions(args, data_root)

@@ -77,10 +77,17 @@ def worker() -> dict[str, Any]:
 
 
 def provenance(
-    *, config: dict[str, Any], data_sha256: dict[str, str], seeds: list[int]
+    *,
+    config: dict[str, Any],
+    data_sha256: dict[str, str],
+    seeds: list[int],
+    device: str | torch.device = "cpu",
 ) -> dict[str, Any]:
+    from trajbench.bench.device import device_info
+
     return {
         **git_commit(),
+        **device_info(device),
         "trajbench_version": trajbench.__version__,
         "model_source": _model_source(config.get("model")),
         "data_pipeline": PIPELINE_VERSION,  # missing in older records: version 1

@@ -70,6 +70,7 @@ def run_robot(
                         batch_size=spec.batch_size,
                         sampler=spec.sampler,
                         on_batch=progress,
+                        device=spec.device,
                     ).values
                     for s in spec.seeds
                 ]
@@ -111,7 +112,10 @@ def run_robot(
         scenes=scenes,
         config=config,
         provenance=provenance(
-            config=config, data_sha256=data_checksums(files, root=data_root), seeds=list(spec.seeds)
+            config=config,
+            data_sha256=data_checksums(files, root=data_root),
+            seeds=list(spec.seeds),
+            device=spec.device,
         ),
     )
 

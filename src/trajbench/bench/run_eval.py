@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from trajbench.bench.args import unique
+from trajbench.bench.device import resolve_device
 from trajbench.bench.provenance import provenance
 from trajbench.bench.weights import load_model, resolve_weights
 from trajbench.datasets.scenes import SCENES, data_checksums, load_split, split_files
@@ -39,6 +40,7 @@ class EvalSpec:
     overrides: dict = field(default_factory=dict)
     options: dict = field(default_factory=dict)  # metric options (see protocols.probabilistic)
     predictor: Any = None  # a Predictor object evaluated instead of create_model(model)
+    device: str = "cpu"  # not in config(): where a result was computed is provenance
 
     def __post_init__(self) -> None:
         """The checks (and messages) of the command line, for callers from Python too."""
@@ -67,6 +69,7 @@ class EvalSpec:
         self.seeds = [int(s) for s in self.seeds]
         if not self.seeds:
             raise ValueError("seeds must name at least one sampling seed")
+
 
     def config(self) -> dict:
         return {
@@ -131,6 +134,8 @@ def build_model(spec: EvalSpec, scene: str, data_root: Path):
     model = load_model(spec.model, path, spec.overrides)  # one-line errors (issue 16)
     if getattr(model.meta, "trainable", False) and path is None:
         raise ValueError(f"{spec.model} is trainable but no --weights were given")
+    if hasattr(model, "to"):
+        model = model.to(resolve_device(spec.device))
     if hasattr(model, "eval"):
         model.eval()
     return model, path
@@ -168,6 +173,7 @@ def run_eval(
     keep_stats: dict | None = None,
 ) -> EvalResult:
     """Evaluate ``spec`` on every scene; ``keep_stats[(scene, seed)]`` receives raw stats."""
+    resolve_device(spec.device)  # a clear error before any data is read
     scenes_out, checksums, weights_used = [], {}, {}
     for scene in spec.scenes:
         if windows_by_scene is not None:
@@ -191,6 +197,7 @@ def run_eval(
                 sampler=spec.sampler,
                 options=spec.options,
                 on_batch=progress,
+                device=spec.device,
             )
             runs.append(ev)
             if keep_stats is not None:
@@ -205,7 +212,9 @@ def run_eval(
         seeds=list(spec.seeds),
         scenes=scenes_out,
         config=config,
-        provenance=provenance(config=config, data_sha256=checksums, seeds=list(spec.seeds)),
+        provenance=provenance(
+            config=config, data_sha256=checksums, seeds=list(spec.seeds), device=spec.device
+        ),
     )
 
 

@@ -36,6 +36,7 @@ from typing import Any
 import torch
 
 from trajbench.atomic import atomic_write_json, atomic_write_text
+from trajbench.bench.device import device_info, resolve_device
 from trajbench.bench.list_cmd import parameter_count
 from trajbench.bench.provenance import git_commit, machine
 from trajbench.bench.weights import resolve_weights
@@ -160,16 +161,24 @@ def measure_throughput(
     return summary(rates)
 
 
-def make_trainer(name: str, train: Sequence[Window], val: Sequence[Window]) -> Any | None:
-    """The project's ``Trainer`` for a trainable model with the paper's config (CPU);
-    None for a model that does not train. Nothing is written until ``Trainer.run``."""
+def make_trainer(
+    name: str,
+    train: Sequence[Window],
+    val: Sequence[Window],
+    device: torch.device | str = "cpu",
+    packing: str = "packed",
+) -> Any | None:
+    """The project's ``Trainer`` for a trainable model with the paper's config on
+    ``device``; None for a model that does not train. Nothing is written until
+    ``Trainer.run``."""
     if not getattr(create_model(name).meta, "trainable", False):
         return None
     from trajbench.bench.config import TrainConfig
     from trajbench.bench.train import TrainData, Trainer
 
     out = Path(tempfile.gettempdir()) / "trajbench-timing" / name
-    config = TrainConfig(model=name, scene="eth", out_dir=str(out))
+    dev = None if torch.device(device).type == "cpu" else str(device)
+    config = TrainConfig(model=name, scene="eth", out_dir=str(out), device=dev, packing=packing)
     return Trainer(config, TrainData.from_windows(list(train), list(val)), progress=False)
 
 
@@ -178,8 +187,10 @@ def measure_train_epoch(trainer: Any, *, rounds: int = 2) -> dict[str, float | i
     trainer.train_epoch(0)
     times = []
     for epoch in range(1, rounds + 1):
+        _sync(trainer.device)
         start = time.perf_counter()
         trainer.train_epoch(epoch)
+        _sync(trainer.device)
         times.append(time.perf_counter() - start)
     return summary(times)
 
@@ -193,15 +204,18 @@ def measure_model(
     device: torch.device,
     log: Callable[[str], None] = lambda s: None,
 ) -> dict[str, Any]:
-    """Every timing of one model; ``train_val`` None skips training (e.g. on a GPU)."""
+    """Every timing of one model; ``train_val`` None skips training."""
     model = make_model(name, device)
     one = eval_batch([window], device)
     row: dict[str, Any] = {"params": parameter_count(model)}
     row["latency_s"] = measure_latency(model, one, num_samples=1)
     row["latency_k20_s"] = measure_latency(model, one, num_samples=K, rounds=5)
     row["throughput_windows_per_s"] = measure_throughput(model, throughput_batches)
-    trainer = make_trainer(name, *train_val) if train_val is not None else None
+    trainer = make_trainer(name, *train_val, device) if train_val is not None else None
     row["train_epoch_s"] = measure_train_epoch(trainer) if trainer is not None else None
+    if trainer is not None and trainer.packed:  # today's trainer before issue 15, same run
+        old = make_trainer(name, *train_val, device, packing="bucket")
+        row["train_epoch_bucket_s"] = measure_train_epoch(old, rounds=1)
     log(
         f"{name}: {row['params']:,} params, {row['latency_s']['mean'] * 1e3:.3f} ms/step, "
         f"{row['throughput_windows_per_s']['mean']:.0f} windows/s"
@@ -212,6 +226,21 @@ def measure_model(
         )
     )
     return row
+
+
+def interleaved_latency_ratio(
+    num: str, den: str, batch: TrajBatch, device: torch.device, *, rounds: int = 7
+) -> dict[str, float]:
+    """Batch-1 latency of ``num`` over ``den``, the two measured in alternation (medians
+    of ``rounds`` turns each), so that the shared machine's changing load cancels out of
+    the ratio; the per-model rows are measured minutes apart."""
+    models = {num: make_model(num, device), den: make_model(den, device)}
+    times: dict[str, list[float]] = {num: [], den: []}
+    for _ in range(rounds):
+        for name, model in models.items():
+            times[name].append(measure_latency(model, batch, rounds=3)["median"])
+    a, b = statistics.median(times[num]), statistics.median(times[den])
+    return {"ratio": a / b, f"{num}_s": a, f"{den}_s": b, "rounds": rounds}
 
 
 def _cell(d: dict[str, Any] | None) -> Cell | None:
@@ -278,6 +307,24 @@ def render_timing(doc: dict[str, Any], out_dir: Path, name: str = "timing") -> l
         )
         + ".",
     )
+    before = [
+        f"{m} {r['train_epoch_bucket_s']['mean']:.2f} s "
+        f"({r['train_epoch_bucket_s']['mean'] / r['train_epoch_s']['mean']:.1f}×)"
+        for m, r in doc["models"].items()
+        if r.get("train_epoch_bucket_s") and r.get("train_epoch_s")
+    ]
+    if before:
+        extra_notes += (
+            "Training epoch with the bucketed trainer of before issue 15 (same run; × the "
+            "packed epoch): " + ", ".join(before) + ".",
+        )
+    inter = doc.get("latency_ratios_interleaved") or {}
+    if inter:
+        extra_notes += (
+            "Latency ratios measured in alternation (steadier on a shared machine): "
+            + ", ".join(f"{k} {v['ratio']:.2f}×" for k, v in inter.items())
+            + ".",
+        )
     table = replace(table, notes=table.notes + extra_notes)
     paths = [out_dir / f"{name}.md", out_dir / f"{name}.tex"]
     atomic_write_text(paths[0], to_markdown(table))
@@ -308,22 +355,21 @@ def run_timing(
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     out_dir = Path(out_dir)
     root = resolve_data_root(data_root)
-    dev = torch.device(device)
+    dev = resolve_device(device)
     name = name or ("timing" if dev.type == "cpu" else f"timing_{dev.type}")
     test = load_split(root, "eth", "test")
     window = latency_window(test)
     val = load_split(root, "eth", "val")
     thr = eval_batches(val, dev)
     train = load_split(root, "eth", "train")
-    train_val = (train, val) if dev.type == "cpu" else None
+    train_val = (train, val)
     rows = {}
     for m in models or list_models():
         rows[m] = measure_model(m, window, thr, train_val, device=dev, log=log)
     mach = machine()
     if load is not None:
         mach["load_average"] = [round(x, 2) for x in load]
-    if dev.type == "cuda":
-        mach["device"] = torch.cuda.get_device_name(dev)
+    mach.update(device_info(dev))
     doc: dict[str, Any] = {
         "device": str(dev),
         "machine": mach,
@@ -337,22 +383,29 @@ def run_timing(
             "throughput_split": f"ETH val ({len(val)} windows)",
             "train_split": f"ETH train ({len(train)} windows)",
             "train_note": "Training: trajbench.bench.train.Trainer.train_epoch with the "
-            "paper's config (shuffle, bucket packing, SGD), validation not included."
-            if train_val is not None
-            else "Training not timed on this device (the trainer runs on the CPU).",
+            "paper's config (shuffle, packed steps, SGD), validation not included; "
+            "train_epoch_bucket_s is the bucketed trainer of before issue 15, same run.",
         },
         "models": rows,
         "created": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
     }
     doc["latency_ratios"] = latency_ratios(doc)
+    one = eval_batch([window], dev)
+    doc["latency_ratios_interleaved"] = {
+        f"{num} / {den}": interleaved_latency_ratio(num, den, one, dev)
+        for num, den in RATIOS
+        if num in rows and den in rows
+    }
     doc["paper_latency_ratio"] = paper_ratios()
     path = out_dir / f"{name}.json"
     atomic_write_json(path, doc)
     render_timing(doc, out_dir, name)
     for k, v in doc["latency_ratios"].items():
         rep = doc["paper_latency_ratio"].get(k)
+        alt = doc["latency_ratios_interleaved"].get(k)
         log(
             f"latency ratio {k}: {v:.2f}x"
+            + (f", {alt['ratio']:.2f}x measured in alternation" if alt else "")
             + (f" (the paper, on an A100: {rep:.2f}x)" if rep else "")
         )
     return path

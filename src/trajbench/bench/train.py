@@ -42,12 +42,15 @@ from tqdm import tqdm
 
 from trajbench.atomic import atomic_write_bytes, atomic_write_text
 from trajbench.bench.config import ConfigError, TrainConfig
+from trajbench.bench.device import resolve_device
 from trajbench.bench.provenance import provenance, worker
 from trajbench.bench.runlock import run_lock
 from trajbench.datasets.batch import TrajBatch, collate
 from trajbench.datasets.window import Window
+from trajbench.models import packed
 from trajbench.models.checkpoint import load_meta, save_checkpoint
 from trajbench.models.layers import WindowBatchNorm2d
+from trajbench.models.packed import PackedStore
 from trajbench.models.registry import create_model, list_models
 
 log = logging.getLogger("trajbench.train")
@@ -64,7 +67,7 @@ class TrainingDiverged(RuntimeError):
 
 STATE_FORMAT = 1
 # config keys that may change between a run and its resumption
-RESUMABLE_CHANGES = frozenset({"epochs", "out_dir", "data_root", "num_threads"})
+RESUMABLE_CHANGES = frozenset({"epochs", "out_dir", "data_root", "num_threads", "device"})
 # a forward+backward pass costs about this many padded agent slots of work on top of its
 # size; packing="bucket" splits a step only where the padding saved outweighs it
 PASS_OVERHEAD_SLOTS = 1024
@@ -129,6 +132,11 @@ class WindowStore:
     def __len__(self) -> int:
         return self.counts.numel()
 
+    def packed(self, graph_frames: int | None = None) -> PackedStore:
+        """The same windows as rows for the packed training path (``models.packed``),
+        keeping the graphs of the first ``graph_frames`` frames (default: all)."""
+        return PackedStore(self.counts, self._slot, self._groups, graph_frames)
+
     def batch(self, indices: torch.Tensor) -> TrajBatch:
         """Windows ``indices`` in that order, padded to their largest agent count.
 
@@ -165,7 +173,8 @@ def pack(
 ) -> list[torch.Tensor]:
     """Split one step (agent counts in draw order) into forward passes of positions.
 
-    "window": one window per pass (upstream); "pad": the whole step in one pass;
+    "window": one window per pass (upstream); "pad" (and "packed", whose one pass holds
+    the step's windows as rows, ``models.packed``): the whole step in one pass;
     "bucket": the step sorted by agent count and cut into contiguous runs minimising
     sum(overhead + windows x largest agent count) (exact dynamic programme over the
     distinct counts).
@@ -173,7 +182,7 @@ def pack(
     n = counts.numel()
     if packing == "window":
         return [torch.tensor([i]) for i in range(n)]
-    if packing == "pad":
+    if packing in ("pad", "packed"):
         return [torch.arange(n)]
     if packing != "bucket":
         raise ValueError(f"unknown packing {packing!r}")
@@ -297,7 +306,9 @@ class Trainer:
     def __init__(self, config: TrainConfig, data: TrainData, *, progress: bool = True):
         self.config, self.data, self.progress = config, data, progress
         self.run_dir = config.run_dir
-        self.model = build_model(config)
+        self.device = resolve_device(config.device)
+        # built on the CPU from the seed, then moved: the same initial weights anywhere
+        self.model = build_model(config).to(self.device)
         self.optimizer = torch.optim.SGD(
             self.model.parameters(),
             lr=config.lr,
@@ -311,6 +322,14 @@ class Trainer:
         self.noise_gen = torch.Generator().manual_seed(derive_seed(config.seed, "noise"))
         self.train_store = WindowStore(data.train, config.kernel)
         self.val_store = WindowStore(data.val, config.kernel)
+        # "packed" for a model without a packed form falls back to agent-count buckets
+        self.packed = config.packing == "packed" and packed.supports(self.model)
+        self.packing = config.packing if config.packing != "packed" or self.packed else "bucket"
+        if self.packed:
+            self.graph_frames = packed.graph_frames(self.model)
+            most = max(self.graph_frames)
+            self.packed_train = self.train_store.packed(most)
+            self.packed_val = self.val_store.packed(most)
         val_gen = torch.Generator().manual_seed(derive_seed(config.seed, "val"))
         # common random numbers: the same per-window seeds for validation every epoch
         self.val_seeds = torch.randint(0, 2**62, (len(self.val_store),), generator=val_gen)
@@ -322,7 +341,10 @@ class Trainer:
         self.best: dict[str, Any] = {"epoch": -1, "value": math.inf}
         self.history: list[dict[str, Any]] = []
         self.provenance = provenance(
-            config=config.to_dict(), data_sha256=data.sha256, seeds=[config.seed]
+            config=config.to_dict(),
+            data_sha256=data.sha256,
+            seeds=[config.seed],
+            device=self.device,
         ) | {"worker": worker()}  # who trains this segment (a campaign spans machines)
         wide = batch_wide_batchnorms(self.model)
         if wide and config.packing != "window":
@@ -335,6 +357,19 @@ class Trainer:
         kwargs = {"window_seeds": seeds} if self.takes_seeds else {}
         return self.model.training_loss(batch, epoch=epoch, generator=gen, **kwargs)
 
+    def _pass_loss(
+        self, split: str, idx: torch.Tensor, epoch: int, gen: torch.Generator, seeds: torch.Tensor
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        """The loss of windows ``idx`` of the train or val split in one forward pass."""
+        if self.packed:
+            store = self.packed_train if split == "train" else self.packed_val
+            pb = store.batch(idx, self.graph_frames, device=self.device)
+            return packed.training_loss(
+                self.model, pb, epoch=epoch, generator=gen, window_seeds=seeds
+            )
+        store = self.train_store if split == "train" else self.val_store
+        return self._loss(store.batch(idx).to(self.device), epoch, gen, seeds)
+
     def train_epoch(self, epoch: int) -> dict[str, float]:
         """One pass over the shuffled training windows; returns window-weighted means."""
         cfg, store, model = self.config, self.train_store, self.model
@@ -346,10 +381,10 @@ class Trainer:
                 step = perm[start : start + cfg.batch_size]
                 seeds = torch.randint(0, 2**62, (step.numel(),), generator=self.noise_gen)
                 self.optimizer.zero_grad(set_to_none=True)
-                for pos in pack(store.counts[step], cfg.packing):
+                for pos in pack(store.counts[step], self.packing):
                     self.bn.next_pass(pos)
-                    loss, logs = self._loss(
-                        store.batch(step[pos]), epoch, self.noise_gen, seeds[pos]
+                    loss, logs = self._pass_loss(
+                        "train", step[pos], epoch, self.noise_gen, seeds[pos]
                     )
                     (loss * (pos.numel() / step.numel())).backward()
                     _accumulate(totals, float(loss.detach()), logs, pos.numel())
@@ -362,10 +397,11 @@ class Trainer:
     def _val_passes(self) -> list[torch.Tensor]:
         order = torch.argsort(self.val_store.counts, stable=True)
         bs = self.config.batch_size
+        val_packing = "packed" if self.packed else "bucket"
         return [
             order[s : s + bs][pos]
             for s in range(0, len(order), bs)
-            for pos in pack(self.val_store.counts[order[s : s + bs]], "bucket")
+            for pos in pack(self.val_store.counts[order[s : s + bs]], val_packing)
         ]
 
     @torch.no_grad()
@@ -375,7 +411,7 @@ class Trainer:
         gen = torch.Generator().manual_seed(derive_seed(self.config.seed, "val-generator"))
         totals: dict[str, float] = {}
         for idx in self.val_passes:
-            loss, logs = self._loss(self.val_store.batch(idx), epoch, gen, self.val_seeds[idx])
+            loss, logs = self._pass_loss("val", idx, epoch, gen, self.val_seeds[idx])
             _accumulate(totals, float(loss), logs, idx.numel())
         return _means(totals, len(self.val_store))
 
@@ -448,12 +484,11 @@ class Trainer:
         )  # fmt: skip
         # order matters: state.pt is the commit point; a kill before it redoes this epoch
         toml = self.config.to_toml()
+        weights = _cpu(self.model.state_dict())
         if improved:
-            save_checkpoint(self.run_dir / "best", self.model.state_dict(),
-                            self._meta(record, "best"), toml)  # fmt: skip
+            save_checkpoint(self.run_dir / "best", weights, self._meta(record, "best"), toml)
         atomic_write_text(self.run_dir / HISTORY_FILE, _jsonl(self.history))
-        save_checkpoint(self.run_dir / "last", self.model.state_dict(),
-                        self._meta(record, "last"), toml)  # fmt: skip
+        save_checkpoint(self.run_dir / "last", weights, self._meta(record, "last"), toml)
         _atomic_torch_save(self.run_dir / "last" / STATE_FILE, self.state_dict())
         if not _is_finite(record["train_loss"]):
             self._diverged(epoch, record["train_loss"])
@@ -483,7 +518,10 @@ class Trainer:
         prev = previous_meta.get("provenance") or {}
         if not prev:
             return
-        keys = ("commit", "dirty", "torch_version", "data_pipeline", "machine", "worker", "created")
+        keys = (
+            "commit", "dirty", "torch_version", "data_pipeline", "machine", "device", "worker",
+            "created",
+        )  # fmt: skip
         segment = {k: prev.get(k) for k in keys} | {"until_epoch": self.epoch - 1}
         earlier = [s for s in prev.get("earlier_segments", []) if s["until_epoch"] < self.epoch - 1]
         self.provenance = {**self.provenance, "earlier_segments": [*earlier, segment]}
@@ -517,8 +555,8 @@ class Trainer:
             "epoch": self.epoch,
             "config": self.config.to_dict(),
             "data_sha256": dict(self.data.sha256),
-            "model": self.model.state_dict(),
-            "optimizer": self.optimizer.state_dict(),
+            "model": _cpu(self.model.state_dict()),
+            "optimizer": _cpu(self.optimizer.state_dict()),
             "scheduler": self.scheduler.state_dict(),
             "rng": {
                 "torch": torch.get_rng_state(),
@@ -563,6 +601,7 @@ def train(
     """
     if config.model not in list_models():
         create_model(config.model)  # raises, naming the registered models
+    resolve_device(config.device)  # an unusable --device fails before anything is written
     # one process per run directory for the whole run (issue 16): a second run into the
     # same --out fails here instead of mixing its checkpoints and log with this one's
     with run_lock(config.run_dir):
@@ -662,13 +701,28 @@ def _load_state(path: Path) -> dict[str, Any]:
     import pickle
 
     try:
-        return torch.load(path, weights_only=True)
+        return torch.load(path, weights_only=True, map_location="cpu")
     except (RuntimeError, EOFError, pickle.UnpicklingError, ValueError) as e:
         first = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
         raise ValueError(
             f"{path}: cannot resume from it, it is truncated or corrupt ({first}); expected "
             f"the trainer state torch.save wrote; delete {path.parent} to start the run again"
         ) from None
+
+
+def _cpu(obj: Any) -> Any:
+    """Tensors (in nested dicts and lists) on the CPU: a checkpoint written on a GPU
+    loads anywhere. CPU tensors are returned as they are."""
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().cpu()
+    if isinstance(obj, dict):
+        out = type(obj)((k, _cpu(v)) for k, v in obj.items())
+        if hasattr(obj, "_metadata"):  # state_dict versions (BatchNorm's, e.g.)
+            out._metadata = obj._metadata
+        return out
+    if isinstance(obj, list | tuple):
+        return type(obj)(_cpu(v) for v in obj)
+    return obj
 
 
 def _atomic_torch_save(path: Path, obj: Any) -> None:

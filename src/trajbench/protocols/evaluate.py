@@ -82,23 +82,26 @@ def evaluate_windows(
     options: dict | None = None,
     on_batch: Callable[[int], None] | None = None,
     sampler: str = "mc",
+    device: torch.device | str = "cpu",
 ) -> SceneEvaluation:
     """Metrics of ``model`` on ``windows`` with K samples; every draw from per-window
     streams keyed by ``seed`` (``sampler``: "mc" pseudo-random, "qmc" scrambled Sobol).
 
     ``batch_size`` is accepted for compatibility and changes nothing: predict and the
     metrics run on the canonical prediction groups (see the module docstring).
+    ``device``: where the batches, the noise and ``model`` (moved by the caller) live; a
+    CUDA generator draws other numbers than the CPU's for the same seed.
     """
     del batch_size
     if not windows:
         raise ValueError("no windows to evaluate")
-    root = WindowNoise(seed, [window_key(w) for w in windows], sampler=sampler)
+    root = WindowNoise(seed, [window_key(w) for w in windows], sampler=sampler, device=device)
     parts: dict[str, list[MetricStats]] = {m: [] for m in metrics}
     undefined: set[str] = set()
     with torch.inference_mode():
         for idx in prediction_groups(windows):
             chunk = [windows[i] for i in idx]
-            batch = collate(chunk, kernel, graph_frames=chunk[0].obs_len)
+            batch = collate(chunk, kernel, graph_frames=chunk[0].obs_len).to(device)
             noise = root.subset(idx)
             pred = predict_checked(
                 model,

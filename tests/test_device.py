@@ -8,7 +8,7 @@ import pytest
 import torch
 from helpers import random_windows
 
-from trajbench.bench.campaign import Run, command
+from trajbench.bench.campaign import Run, command, train_flags
 from trajbench.bench.cli import main as cli_main
 from trajbench.bench.config import ConfigError, TrainConfig
 from trajbench.bench.device import DeviceError, resolve_device
@@ -74,5 +74,5 @@ def test_device_is_in_the_provenance_and_resumable(tmp_path: Path):
 def test_campaign_passes_the_device_to_every_run(tmp_path: Path):
     run = Run("social_stgcnn", "eth", 0)
     assert "--device" not in command(run, tmp_path, None, False)
-    cmd = command(run, tmp_path, None, False, "cuda:1")
+    cmd = command(run, tmp_path, None, False, train_flags(device="cuda:1"))
     assert cmd[cmd.index("--device") + 1] == "cuda:1"

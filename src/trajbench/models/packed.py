@@ -684,11 +684,17 @@ def supports(model: nn.Module) -> bool:
     if isinstance(model, SocialSTGCNN):
         return _plain_blocks(model.st_gcns)
     if isinstance(model, LatentSTGCNBase):
+        # exact types: a variant with its own heads or KL (cvae_variants) has its own loss,
+        # which the packed form does not compute, so it trains padded
         heads_ok = all(
-            isinstance(h, LatentHeads | SPPHeads) for h in (model.prior_heads, model.recog_heads)
+            type(h) in (LatentHeads, SPPHeads) for h in (model.prior_heads, model.recog_heads)
+        )
+        own_kl = (
+            type(model).kl_loss is not LatentSTGCNBase.kl_loss
+            or type(model).window_kl is not LatentSTGCNBase.window_kl
         )
         blocks = list(model.prior_encoder.blocks) + list(model.recog_encoder.blocks)
-        return model.rng == "per_window" and heads_ok and _plain_blocks(blocks)
+        return model.rng == "per_window" and heads_ok and not own_kl and _plain_blocks(blocks)
     return False
 
 

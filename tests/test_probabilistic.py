@@ -22,7 +22,7 @@ from trajbench.models.base import (
 from trajbench.protocols import amd as amd_mod
 from trajbench.protocols.calibration import LEVELS, calibration_curve
 from trajbench.protocols.evaluate import evaluate_windows
-from trajbench.protocols.kde import kde_logpdf
+from trajbench.protocols.kde import floor_eigenvalues, kde_logpdf
 from trajbench.protocols.metric_registry import MetricContext, get_metric, list_metrics
 
 MU = (0.3, -0.1)
@@ -214,7 +214,7 @@ def test_kde_logpdf_equals_scipy():
     pts[1, :, 1] += 0.95 * pts[1, :, 0]  # strongly correlated
     query = torch.randn(4, 5, 2, generator=g, dtype=torch.float64) * 2
     logp, degenerate = kde_logpdf((pts + 3).permute(1, 2, 0), (query + 3).permute(1, 2, 0))
-    assert not degenerate.any()
+    assert torch.all(degenerate == 0)
     for i in range(4):
         ref = gaussian_kde(pts[i].numpy().T + 3).logpdf(query[i].numpy().T + 3)
         np.testing.assert_allclose(logp[:, i].numpy(), ref, rtol=1e-10, atol=1e-10)
@@ -272,8 +272,41 @@ def test_collinear_samples_are_degenerate_but_finite():
     pts = torch.stack([t, 2 * t + 1], 0)[None].permute(2, 1, 0)  # (50, 2, 1): on a line
     query = torch.tensor([[[0.0], [1.0]], [[0.0], [1.5]]], dtype=torch.float64)  # on, off
     logp, degenerate = kde_logpdf(pts, query)
-    assert degenerate.tolist() == [True] and torch.isfinite(logp).all()
+    assert degenerate.tolist() == [1.0] and torch.isfinite(logp).all()
     assert logp[0, 0] > logp[1, 0] + 100  # off the line: the 1 cm floor makes it unlikely
+
+
+def test_eigenvalue_floor_is_the_spectral_one_and_continuous():
+    g = torch.Generator().manual_seed(4)
+    m = torch.randn(200, 2, 2, generator=g, dtype=torch.float64)
+    scale = 10.0 ** torch.empty(200, 1, 1, dtype=torch.float64).uniform_(-6, -2, generator=g)
+    cov = m @ m.transpose(1, 2) * scale
+    cov[:5] = torch.eye(2, dtype=torch.float64) * 3e-5  # equal eigenvalues below the floor
+    cov[5] = torch.tensor([[2e-4, 0.0], [0.0, 2e-4]])  # above: unchanged
+    got, lam_min = floor_eigenvalues(cov, 1e-4)
+    evals, evecs = torch.linalg.eigh(cov)
+    want = evecs @ torch.diag_embed(evals.clamp_min(1e-4)) @ evecs.transpose(1, 2)
+    torch.testing.assert_close(got, want, rtol=1e-9, atol=1e-15)
+    torch.testing.assert_close(lam_min, evals[:, 0], rtol=1e-9, atol=1e-15)
+    assert torch.equal(got[5], cov[5])
+
+
+def test_kde_is_continuous_through_collinearity():
+    """Samples squeezed onto a line: the density and kde_degenerate change smoothly, with
+    no jump between a floored kernel and scipy's near-singular one."""
+    g = torch.Generator().manual_seed(8)
+    base = torch.randn(100, 2, generator=g, dtype=torch.float64) * torch.tensor([0.5, 0.1])
+    query = torch.tensor([[[0.3], [0.004]]], dtype=torch.float64)
+    widths = torch.logspace(-1, -9, 200, dtype=torch.float64)
+    logps, degs = [], []
+    for w in widths:
+        pts = (base * torch.tensor([1.0, float(w) / 0.1])).T[None].permute(2, 1, 0)
+        logp, deg = kde_logpdf(pts.contiguous(), query)
+        logps.append(float(logp))
+        degs.append(float(deg))
+    steps = np.abs(np.diff(logps))
+    assert steps.max() < 0.5 and np.all(np.diff(degs) >= -1e-12)  # smooth, monotone
+    assert degs[0] == 0.0 and degs[-1] == pytest.approx(1.0, abs=1e-6)
 
 
 def test_extra_draws_do_not_change_the_k_samples():
@@ -341,10 +374,12 @@ def _clusters(k: int, n: int, g: torch.Generator) -> torch.Tensor:
 
 
 def test_torch_gmm_selection_matches_sklearn():
-    """Where the BIC choice is clear-cut, the batched EM is sklearn's fit, to 1e-6."""
+    """From the same start the batched EM is sklearn's fit, to 1e-6; with 200 samples the
+    BIC choice is clear-cut (a component on one outlying sample no longer pays for its
+    6 parameters, as it can with 48)."""
     g = torch.Generator().manual_seed(0)
-    x = torch.stack([_clusters(k, 48, g) for k in (1, 2, 3, 2)], -1)  # (N, 2, G)
-    ours = amd_mod.fit_best_gmm(x, torch.Generator().manual_seed(0))
+    x = torch.stack([_clusters(k, 200, g) for k in (1, 2, 3, 2)], -1)  # (N, 2, G)
+    ours = amd_mod.fit_best_gmm(x)
     ref = amd_mod.fit_best_gmm_sklearn(x, workers=1)
     assert torch.equal(ours.n_components, torch.tensor([1, 2, 3, 2]))
     assert torch.equal(ref.n_components, ours.n_components)
@@ -375,6 +410,36 @@ def test_amd_backends_agree_through_the_metric():
         ctx = context(samples, [still_window(fut)], **opts)
         values[backend] = [float(get_metric(m).compute(ctx).rows[0, 0]) for m in ("amd", "amv")]
     assert values["torch"] == pytest.approx(values["sklearn"], rel=1e-6)
+
+
+def test_bic_search_is_the_hard_one_away_from_ties_and_mixes_at_a_tie():
+    bics = torch.tensor(
+        [
+            [10.0, -30.0, 40.0, 50.0],  # clear: 2 components
+            [10.0, 10.0, 60.0, 70.0],  # a tie between 1 and 2
+            [0.0, -50.0, -100.0, -150.0],  # every step clearly better: 4
+            [0.0, 40.0, math.nan, math.nan],  # stopped at 1, later fits not run
+        ],
+        dtype=torch.float64,
+    )
+    p = amd_mod.selection_probabilities(bics)
+    torch.testing.assert_close(p.sum(1), torch.ones(4, dtype=torch.float64))
+    assert p[0, 1] > 1 - 1e-6 and p[2, 3] > 1 - 1e-6 and p[3, 0] > 1 - 1e-6
+    assert p[1, 0] == pytest.approx(0.5, abs=1e-6) and p[1, 1] == pytest.approx(0.5, abs=1e-6)
+
+
+def test_soft_rank_level_and_coverage_ramp():
+    from trajbench.protocols.calibration import coverage, soft_rank_level
+
+    far = torch.tensor([[5.0, -5.0, 3.0, -3.0]]).T.expand(4, 3).double()  # 2 of 4 denser
+    u = soft_rank_level(far, 0.01)
+    torch.testing.assert_close(u, torch.full((3,), 2.5 / 5, dtype=torch.float64))
+    tied = soft_rank_level(torch.zeros(4, 1, dtype=torch.float64), 0.01)  # point mass
+    assert float(tied) == pytest.approx(0.5)
+    rows = torch.tensor([[0.1, 0.5, 0.9]], dtype=torch.float64)
+    assert coverage(rows, 0.5, width=0) == pytest.approx(2 / 3)
+    assert coverage(rows, 0.5) == pytest.approx(1 / 3 + 0.5 / 3)  # u = p counts half
+    assert coverage(rows, 0.7) == pytest.approx(2 / 3)  # far from every u: the hard count
 
 
 # -- diversity, collisions, misses -----------------------------------------------------

@@ -3,8 +3,13 @@
 Definition, as in the paper's reference code (``amd_amv_kde_metrics.py``): for every
 agent and step, fit full-covariance GMMs with 1, 2, ... components to the samples and keep
 the last one that lowered the BIC (early stop at the first non-improvement, at most 4
-components). With the mixture's mean c (weighted component means) and covariance
-(law of total covariance: sum_k w_k Sigma_k + sum_k w_k (mu_k - c)(mu_k - c)^T):
+components). Here the stop is soft (``selection_probabilities``): the step from k to
+k + 1 is taken with the BIC posterior probability of the larger model,
+sigmoid((BIC_k - BIC_k+1) / 2), and the mixture is the average of the search's fits
+weighted by where it stops (``blend``); away from near-ties (|BIC difference| > 20) that
+is the reference's choice, at a tie it mixes the two instead of flipping between them.
+With the mixture's mean c (weighted component means) and covariance (law of total
+covariance: sum_k w_k Sigma_k + sum_k w_k (mu_k - c)(mu_k - c)^T):
 
 - AMD: the Mahalanobis distance for GMMs of the truth y to c, d = sqrt(v^T G v) with
   v = c - y and G = sum_k a_k Sigma_k^-1, where a_k is proportional to w_k times the
@@ -15,18 +20,23 @@ components). With the mixture's mean c (weighted component means) and covariance
 
 Both are per window (mean over the window's scored agents and steps) and averaged over
 windows, as the reference does with one window per batch. Differences from the reference,
-all deliberate: the fits are seeded (``amd_seed``); the GMM Mahalanobis weights are
-computed in log space, where the reference's exp/erf underflow turns a far-off truth into
-a NaN that it silently reports as distance 0; only scored agents count.
+all deliberate: the soft stop above; the k-means that starts each fit is seeded
+deterministically (``initial_params``) instead of at random, so the fit depends on the
+samples alone and rounding-level changes cannot pick another start; the fits run in
+float64 (so AMD is a continuous function of the samples except where EM itself has two
+nearly equal local optima, which a change of ~1e-6 can tip; ~1e-7 does not); the GMM
+Mahalanobis weights are computed in log space, where the reference's exp/erf underflow
+turns a far-off truth into a NaN that it silently reports as distance 0; only scored
+agents count.
 
 The fits dominate the cost of every metric here. sklearn's ``GaussianMixture`` takes
 milliseconds per fit, i.e. hours per scene, so the default backend is a batched torch EM
-over all (agent, step) groups at once that follows sklearn's algorithm (k-means++ then
-Lloyd for the initial responsibilities, EM with tol 1e-3 on the mean log-likelihood,
+over all (agent, step) groups at once that follows sklearn's algorithm (k-means labels
+for the initial responsibilities, then EM with tol 1e-3 on the mean log-likelihood,
 reg_covar 1e-6, at most 100 iterations, BIC with 6k - 1 parameters). ``amd_backend =
-"sklearn"`` runs sklearn itself across ``amd_workers`` processes (default 2), for
-reference; on clear-cut data the two agree to 1e-6, elsewhere they find different local
-optima at the same rate. A deterministic model's identical samples give a covariance of
+"sklearn"`` runs sklearn itself, given the same start (``weights_init``, ``means_init``,
+``precisions_init``), across ``amd_workers`` processes (default 2), for reference; the
+two agree to 1e-6. A deterministic model's identical samples give a covariance of
 reg_covar (1e-6 m^2), so its AMD is its error in millimetres, as the definition implies.
 
 Samples: the evaluation's K (20) by default; Social-Implicit used 1000 (``amd_samples``,
@@ -47,8 +57,6 @@ import numpy as np
 import torch
 
 from trajbench.protocols.draws import (
-    SALT_GMM,
-    derived_generator,
     draw_chunks,
     inv_logdet_2x2,
     max_eigenvalue_2x2,
@@ -81,9 +89,13 @@ class GMM:
     weights: torch.Tensor  # (G, K)
     means: torch.Tensor  # (G, K, 2)
     covs: torch.Tensor  # (G, K, 2, 2)
+    selection: torch.Tensor | None = None  # (G, k_max) P(k) of a blended search
 
     @property
     def n_components(self) -> torch.Tensor:
+        """The most probable number of components of a search's blend (else: nonzero)."""
+        if self.selection is not None:
+            return self.selection.argmax(1) + 1
         return (self.weights > 0).sum(1)
 
     def moments(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -167,23 +179,29 @@ def _m_step(x0: torch.Tensor, x1: torch.Tensor, resp: torch.Tensor, reg: float) 
     return _Params(nk / nk.sum(0), m0, m1, sxx, sxy, syy)
 
 
-def _kmeans_labels(
-    x0: torch.Tensor, x1: torch.Tensor, k: int, generator: torch.Generator
-) -> torch.Tensor:
-    """Greedy k-means++ seeding (sklearn's, 2 + log k trials), then Lloyd to a fixed
-    point, per group; labels (N, G)."""
+MAX_CANDIDATES = 64  # seeding candidates per group: every ceil(N / 64)-th sample
+
+
+def _kmeans_labels(x0: torch.Tensor, x1: torch.Tensor, k: int) -> torch.Tensor:
+    """Deterministic greedy k-means++ seeding, then Lloyd to a fixed point, per group of
+    points x0, x1 (N, G); labels (N, G).
+
+    sklearn draws its first centre and 2 + log k candidates per further centre at
+    random; here the first centre is the sample nearest the mean (the best single
+    centre among the samples) and each further one the candidate, out of every
+    ceil(N / 64)-th sample, that lowers the k-means potential most. Nothing is drawn, so
+    the start depends on the samples alone and changes only where two candidates (or, in
+    Lloyd, two centres) tie to rounding, instead of with every random draw.
+    """
     n, g = x0.shape
     cols = torch.arange(g, device=x0.device)
-    first = torch.randint(n, (g,), generator=generator).to(x0.device)
+    first = ((x0 - x0.mean(0)).square() + (x1 - x1.mean(0)).square()).argmin(0)
     c0, c1 = [x0[first, cols]], [x1[first, cols]]
     closest = (x0 - c0[0]).square_() + (x1 - c1[0]).square_()  # (N, G)
-    trials = 2 + int(math.log(k))
+    cand = torch.arange(0, n, max(1, -(-n // MAX_CANDIDATES)), device=x0.device)
+    cx0, cx1 = x0[cand], x1[cand]  # (L, G)
+    dist = (x0 - cx0[:, None]).square_() + (x1 - cx1[:, None]).square_()  # (L, N, G)
     for _ in range(1, k):
-        probs = (closest.T + 1e-300).cpu()
-        cand = torch.multinomial(probs, trials, replacement=True, generator=generator).T
-        cand = cand.to(x0.device)  # (L, G)
-        cx0, cx1 = x0[cand, cols], x1[cand, cols]  # (L, G)
-        dist = (x0 - cx0[:, None]).square_() + (x1 - cx1[:, None]).square_()  # (L, N, G)
         new_closest = torch.minimum(closest, dist)
         best = new_closest.sum(1).argmin(0)  # (G,)
         closest = new_closest[best, :, cols].T
@@ -212,27 +230,30 @@ def _kmeans_labels(
     return labels
 
 
-def fit_gmm(
-    x: torch.Tensor, k: int, generator: torch.Generator, reg: float = REG_COVAR
-) -> tuple[GMM, torch.Tensor]:
+def initial_params(x0: torch.Tensor, x1: torch.Tensor, k: int, reg: float) -> _Params:
+    """The start of a k-component fit to the groups x0, x1 (N, G): sklearn's (one M-step
+    from the k-means labels), with the k-means seeded deterministically."""
+    comp = torch.arange(k, device=x0.device)[:, None, None]
+    return _m_step(x0, x1, (_kmeans_labels(x0, x1, k) == comp).to(x0.dtype), reg)
+
+
+def fit_gmm(x: torch.Tensor, k: int, reg: float = REG_COVAR) -> tuple[GMM, torch.Tensor]:
     """EM fit of k full-covariance components to every group of x (N, 2, G); BIC (G,).
 
-    sklearn's algorithm: responsibilities from k-means labels, then EM until the mean
+    sklearn's EM from :func:`initial_params`: E- and M-steps until the mean
     log-likelihood moves by less than 1e-3 (each group stops on its own), at most 100
-    iterations; BIC with 6k - 1 free parameters.
+    iterations; BIC with 6k - 1 free parameters. Computes in x's dtype (float64 here).
     """
-    params, bic = _fit(x[:, 0], x[:, 1], k, generator, reg)
+    params, bic = _fit(x[:, 0], x[:, 1], k, reg)
     return params.to_gmm(), bic
 
 
-def _fit(x0: torch.Tensor, x1: torch.Tensor, k: int, generator: torch.Generator, reg: float):
+def _fit(x0: torch.Tensor, x1: torch.Tensor, k: int, reg: float):
     n, g = x0.shape
     if k == 1:
         p = _m_step(x0, x1, torch.ones(1, n, g, dtype=x0.dtype, device=x0.device), reg)
     else:
-        labels = _kmeans_labels(x0, x1, k, generator)
-        comp = torch.arange(k, device=x0.device)[:, None, None]
-        p = _m_step(x0, x1, (labels == comp).to(x0.dtype), reg)
+        p = initial_params(x0, x1, k, reg)
         lower = torch.full((g,), -math.inf, dtype=x0.dtype, device=x0.device)
         active = torch.arange(g, device=x0.device)
         for _ in range(MAX_ITER):
@@ -250,53 +271,103 @@ def _fit(x0: torch.Tensor, x1: torch.Tensor, k: int, generator: torch.Generator,
     return p, -2 * score * n + (6 * k - 1) * math.log(n)
 
 
-def fit_best_gmm(x: torch.Tensor, generator: torch.Generator, max_components: int = 4) -> GMM:
-    """Social-Implicit's early-stopped BIC selection, batched over the groups of x
-    (N, 2, G): k = 1, 2, ... while the BIC drops, at most ``max_components``."""
+def selection_probabilities(bics: torch.Tensor) -> torch.Tensor:
+    """P(the early-stopped BIC search ends at k) (G, K) from BIC_1..BIC_K (G, K).
+
+    Social-Implicit moves from k to k + 1 components while the BIC drops. A hard test
+    flips where two BICs tie, and rounding then picks another mixture; here the step is
+    taken with the BIC posterior probability of the larger model,
+    sigmoid((BIC_k - BIC_k+1) / 2) (the BIC approximates -2 log evidence), so a clear
+    drop or rise (|difference| > 20: probability < 5e-5) is the hard test and a near-tie
+    mixes both. NaN BICs (fits not run) count as a certain stop.
+    """
+    step = torch.sigmoid((bics[:, :-1] - bics[:, 1:]) / 2).nan_to_num(0.0)
+    ones = torch.ones_like(bics[:, :1])
+    reach = torch.cat([ones, step], 1).cumprod(1)  # P(the search reaches k)
+    return reach - torch.cat([reach[:, 1:], torch.zeros_like(ones)], 1)
+
+
+def blend(fits: list[GMM], select: torch.Tensor) -> GMM:
+    """One mixture from the k-component fits (k = 1..K), component weights scaled by
+    P(k): the BIC-weighted average of the search's mixtures, with 1 + ... + K components."""
+    weights = torch.cat([f.weights * select[:, i : i + 1] for i, f in enumerate(fits)], 1)
+    means = torch.cat([f.means for f in fits], 1)
+    covs = torch.cat([f.covs for f in fits], 1)
+    return GMM(weights, means, covs, select)
+
+
+def fit_best_gmm(x: torch.Tensor, max_components: int = 4) -> GMM:
+    """Social-Implicit's early-stopped BIC search, batched over the groups of x (N, 2, G):
+    k = 1, 2, ... while the BIC drops, at most ``max_components``, with the stop made
+    continuous (:func:`selection_probabilities`, :func:`blend`). float64. The k + 1 fit
+    runs for a group only while P(reaching k) > 1e-12."""
+    x = x.double()
     center = x.mean(0)  # (2, G): the fit is translation invariant; centred for precision
     x0, x1 = x[:, 0] - center[0], x[:, 1] - center[1]
-    best, best_bic = _fit(x0, x1, 1, generator, REG_COVAR)
     g = x0.shape[1]
-    pad = max_components - 1
-    zeros = torch.zeros(pad, g, dtype=x.dtype, device=x.device)
-    ones = torch.ones(pad, g, dtype=x.dtype, device=x.device)
-    out = _Params(
-        *(torch.cat([getattr(best, f), ones if f in ("sxx", "syy") else zeros]) for f in _FIELDS)
-    )
+    bics = torch.full((g, max_components), math.nan, dtype=x.dtype, device=x.device)
+    first, bics[:, 0] = _fit(x0, x1, 1, REG_COVAR)
+    fits = [first.to_gmm()]
+    reach = torch.ones(g, dtype=x.dtype, device=x.device)
     active = torch.arange(g, device=x.device)
     for k in range(2, max_components + 1):
-        fit, bic = _fit(x0[:, active], x1[:, active], k, generator, REG_COVAR)
-        better = bic < best_bic[active]
-        idx = active[better]
-        best_bic[idx] = bic[better]
-        for f in _FIELDS:
-            col = getattr(out, f)
-            col[:k, idx] = getattr(fit, f)[:, better]
-            col[k:, idx] = 0.0 if f not in ("sxx", "syy") else 1.0
-        active = idx
+        fit, bic = _fit(x0[:, active], x1[:, active], k, REG_COVAR)
+        bics[active, k - 1] = bic
+        full = _Params(*(torch.zeros(k, g, dtype=x.dtype, device=x.device) for _ in _FIELDS))
+        full.sxx.fill_(1.0)
+        full.syy.fill_(1.0)
+        full.put(active, fit)
+        fits.append(full.to_gmm())
+        reach = selection_probabilities(bics).flip(1).cumsum(1).flip(1)[:, k - 1]
+        active = torch.nonzero(reach > 1e-12).flatten()
         if active.numel() == 0:
             break
-    gmm = out.to_gmm()
-    return GMM(gmm.weights, gmm.means + center.T[:, None], gmm.covs)
+    for k in range(len(fits) + 1, max_components + 1):  # searches that all stopped early
+        fits.append(GMM(*_padding(g, k, x)))
+    gmm = blend(fits, selection_probabilities(bics))
+    return GMM(gmm.weights, gmm.means + center.T[:, None], gmm.covs, gmm.selection)
+
+
+def _padding(g: int, k: int, like: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    eye = torch.eye(2, dtype=like.dtype, device=like.device)
+    zeros = torch.zeros(g, k, dtype=like.dtype, device=like.device)
+    return zeros, torch.zeros(g, k, 2, dtype=like.dtype, device=like.device), eye.expand(g, k, 2, 2)
 
 
 # -- sklearn reference backend -----------------------------------------------------------
 
 
-def fit_best_gmm_sklearn(
-    x: torch.Tensor, max_components: int = 4, seed: int = 0, workers: int = 2
-) -> GMM:
-    """The same selection with sklearn itself, for x (N, 2, G), over ``workers`` processes."""
-    arr = x.double().permute(2, 0, 1).cpu().numpy()  # (G, N, 2)
-    parts = np.array_split(arr, max(1, min(workers, len(arr))))
+def fit_best_gmm_sklearn(x: torch.Tensor, max_components: int = 4, workers: int = 2) -> GMM:
+    """The same selection with sklearn itself, for x (N, 2, G), over ``workers`` processes,
+    each fit started from :func:`initial_params` (the torch backend's start)."""
+    x = x.double()
+    center = x.mean(0)
+    x0, x1 = x[:, 0] - center[0], x[:, 1] - center[1]
+    starts = []
+    for k in range(2, min(max_components, x.shape[0]) + 1):
+        p = initial_params(x0, x1, k, REG_COVAR).to_gmm()
+        prec, _ = inv_logdet_2x2(p.covs)
+        means = p.means + center.T[:, None]
+        starts.append(tuple(t.cpu().numpy() for t in (p.weights, means, prec)))
+    arr = x.permute(2, 0, 1).cpu().numpy()  # (G, N, 2)
+    pieces = np.array_split(np.arange(len(arr)), max(1, min(workers, len(arr))))
+    parts = [arr[i] for i in pieces]
+    inits = [[tuple(a[i] for a in start) for start in starts] for i in pieces]
     if workers <= 1 or len(parts) == 1:
-        results = [fit_groups(p, max_components, seed) for p in parts]
+        results = [fit_groups(p, max_components, s) for p, s in zip(parts, inits, strict=True)]
     else:  # spawned workers import only numpy and sklearn (gmm_sklearn has no torch)
         with ProcessPoolExecutor(len(parts), mp_context=get_context("spawn")) as pool:
             n = len(parts)
-            results = list(pool.map(fit_groups, parts, [max_components] * n, [seed] * n))
-    w, m, c = (torch.from_numpy(np.concatenate(r)).to(x.device) for r in zip(*results, strict=True))
-    return GMM(w, m, c)
+            results = list(pool.map(fit_groups, parts, [max_components] * n, inits))
+
+    def cat(arrays) -> torch.Tensor:
+        return torch.from_numpy(np.concatenate(arrays)).to(x.device)
+
+    fits = [
+        GMM(*(cat([r[0][k][f] for r in results]) for f in range(3))) for k in range(max_components)
+    ]
+    bics = cat([r[1] for r in results])
+    return blend(fits, selection_probabilities(bics))
 
 
 # -- the distance --------------------------------------------------------------------
@@ -343,7 +414,6 @@ def _amd_pass(ctx: MetricContext) -> tuple[MetricStats, MetricStats]:
     max_k = option(ctx, "amd_max_components", 4)
     backend = option(ctx, "amd_backend", "torch")
     workers = option(ctx, "amd_workers", 2)
-    seed = option(ctx, "amd_seed", 0)
     amd_rows, amv_rows, wins = [], [], []
     for sl, samples, sub in draw_chunks(ctx, n):
         b_idx, v_idx = scored_agents(sub)
@@ -353,16 +423,15 @@ def _amd_pass(ctx: MetricContext) -> tuple[MetricStats, MetricStats]:
         a, t, ns = b_idx.numel(), sub.pred_len, x.shape[0]
         truth = sample_major(sub.fut[None], b_idx, v_idx)[0].T.double()  # (A * T, 2)
         if backend == "sklearn":
-            gmm = fit_best_gmm_sklearn(x, max_k, seed, workers)
+            gmm = fit_best_gmm_sklearn(x, max_k, workers)
             dist, cov = gmm_mahalanobis(gmm, truth).cpu(), gmm.moments()[1].cpu()
         elif backend == "torch":
-            gen = derived_generator(ctx, sl, SALT_GMM, seed, device="cpu")
             dist = torch.empty(a * t, dtype=torch.float64)
             cov = torch.empty(a * t, 2, 2, dtype=torch.float64)
             step = max(1, _ELEMENTS_PER_PASS // (ns * max_k))
             for s in range(0, a * t, step):
                 e = slice(s, s + step)
-                gmm = fit_best_gmm(x[:, :, e], gen, max_k)
+                gmm = fit_best_gmm(x[:, :, e], max_k)
                 dist[e], cov[e] = gmm_mahalanobis(gmm, truth[e]).cpu(), gmm.moments()[1].cpu()
         else:
             raise ValueError(f"amd_backend must be 'torch' or 'sklearn', not {backend!r}")
@@ -393,8 +462,9 @@ register_metric(
         name="amd",
         description=(
             "AMD (Social-Implicit): Mahalanobis distance for GMMs of the true position to a "
-            "GMM (1-4 components, early-stopped BIC) fitted to the K samples of each agent "
-            "and step (option amd_samples for more); unitless"
+            "GMM (1-4 components, early-stopped BIC search, soft at ties) fitted in float64 "
+            "from a deterministic start to the K samples of each agent and step (option "
+            "amd_samples for more); unitless"
         ),
         higher_is_better=False,
         compute=lambda ctx: _amd_stats(ctx, 0),

@@ -11,13 +11,19 @@ the coverage at every level, and the reliability diagram at any resolution.
   d the truth's Mahalanobis distance (the chi-square(2) CDF). Exact.
 - Mixture (CVAE): the HDR of the mixture, by Monte Carlo: ``hdr_samples`` (default 200)
   draws from the position mixture, u = fraction of draws denser than the truth.
-- Sample-only models: a Gaussian KDE (as in ``kde``) of ``coverage_kde_samples``
-  (default 100) fresh model samples defines the density; u = fraction of
-  ``coverage_eval_samples`` (default 100) further, independent model samples that are
-  denser than the truth under that KDE. Held-out samples avoid the self-density bias of
-  scoring the KDE's own centres, and measure mass under the model itself.
+- Sample-only models: a Gaussian KDE (as in ``kde``, eigenvalues floored at
+  ``kde_min_var``) of ``coverage_kde_samples`` (default 100) fresh model samples defines
+  the density; u = the truth's mid-rank (k + 1/2) / (n + 1) among
+  ``coverage_eval_samples`` (n, default 100) further, independent model samples, k the
+  number denser than the truth under that KDE, counted softly (``soft_rank_level``: a
+  comparison within ``coverage_tie_nats``, default 0.01 nats, counts as a partial tie),
+  so that u is a continuous function of the samples. Held-out samples avoid the
+  self-density bias of scoring the KDE's own centres, and measure mass under the model
+  itself.
 
-ECE = mean over p in {0.1, ..., 0.9, 0.95} of |coverage(p) - p|.
+ECE = mean over p in {0.1, ..., 0.9, 0.95} of |coverage(p) - p|, coverage(p) the
+fraction of points with u <= p, a point within 0.025 of p counting partly (a linear
+ramp, ``coverage``), so that ECE is a continuous function of the u values.
 """
 
 from __future__ import annotations
@@ -46,11 +52,24 @@ from trajbench.protocols.metric_registry import (
 LEVELS: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95)
 _ELEMENTS_PER_PASS = 1 << 20
 DEFAULT_HDR_SAMPLES = 200
+COVERAGE_WIDTH = 0.05  # ramp width of coverage(): u within +-0.025 of p counts partly
+DEFAULT_TIE_NATS = 0.01  # log densities this close count as tied (soft_rank_level)
 
 
-def coverage(rows: torch.Tensor, p: float) -> float:
-    """Fraction of (agent, step) points whose HDR level u is within p."""
-    return float((rows <= p).double().mean()) if rows.numel() else float("nan")
+def coverage(rows: torch.Tensor, p: float, width: float = COVERAGE_WIDTH) -> float:
+    """Fraction of (agent, step) points whose HDR level u is within p, each point counted
+    by a linear ramp of ``width`` centred on p: clip((p - u) / width + 1/2, 0, 1).
+
+    The hard count 1[u <= p] jumps by 1/N when rounding moves a u across p; the ramp
+    moves it by a rounding-level amount. It is the empirical CDF of u smoothed by a
+    uniform kernel of ``width`` (0.05, half the spacing of the levels), a bias of order
+    width^2 / 24 times the curvature of u's CDF; width 0 gives the hard count.
+    """
+    if not rows.numel():
+        return float("nan")
+    if width == 0:
+        return float((rows <= p).double().mean())
+    return float(((p - rows.double()) / width + 0.5).clamp(0.0, 1.0).mean())
 
 
 def calibration_curve(rows: torch.Tensor, levels: tuple[float, ...] = LEVELS) -> dict[float, float]:
@@ -125,10 +144,27 @@ def _gaussian_levels(ctx: MetricContext) -> tuple[torch.Tensor, torch.Tensor]:
     return mixture_hdr_level(mu, c, truth, n, gen).reshape(a, t), b_idx
 
 
+def soft_rank_level(denser_by: torch.Tensor, tie: float) -> torch.Tensor:
+    """HDR level u (G,) from n held-out samples' log-density minus the truth's (n, G).
+
+    The truth's mid-rank among the samples, (k + 1/2) / (n + 1), with k the number of
+    samples denser than the truth counted softly: each comparison contributes
+    Phi(difference / tie), so densities within ``tie`` nats count as (partly) tied. A
+    hard count jumps by 1/n whenever rounding reorders two nearly equal densities, and
+    such near-ties are common where samples lie on a curve (e.g. a sampled heading); the
+    soft count moves by a rounding-level amount instead, and a point mass on the truth
+    gets u = 1/2 (tied with every sample), not 0 or 1 by the sign of a rounding error.
+    """
+    n = denser_by.shape[0]
+    k = torch.special.ndtr(denser_by / tie).sum(0)
+    return (k + 0.5) / (n + 1)
+
+
 def _sample_levels(ctx: MetricContext) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
     n_kde = option(ctx, "coverage_kde_samples", 100)
     n_eval = option(ctx, "coverage_eval_samples", 100)
     min_var = option(ctx, "kde_min_var", DEFAULT_MIN_VAR)
+    tie = option(ctx, "coverage_tie_nats", DEFAULT_TIE_NATS)
     levels, wins = [], []
     for sl, samples, sub in draw_chunks(ctx, n_kde + n_eval):
         b_idx, v_idx = scored_agents(sub)
@@ -139,7 +175,7 @@ def _sample_levels(ctx: MetricContext) -> tuple[list[torch.Tensor], list[torch.T
         truth = sample_major(sub.fut[None].to(pts.dtype), b_idx, v_idx)  # (1, 2, A * T)
         query = torch.cat([truth, pts[n_kde:]], 0)
         logp, _ = kde_logpdf(pts[:n_kde], query, min_var=min_var)  # (1 + n_eval, A * T)
-        u = (logp[1:] > logp[:1]).double().mean(0)
+        u = soft_rank_level(logp[1:].double() - logp[:1].double(), tie)
         levels.append(u.reshape(a, t).cpu())
         wins.append(ctx.window_index[sl][b_idx.cpu()])
     return levels, wins

@@ -8,13 +8,19 @@ covariance is the kernel covariance, whitened by its Cholesky factor.
 
 Degenerate KDEs (all samples identical, or collinear: a deterministic model, or a standing
 agent under constant velocity) have a singular covariance; scipy raises and Trajectron++
-turns the whole batch into NaN. Here a KDE is degenerate when its covariance's smaller
-eigenvalue is below 100 float-epsilons of the larger (or below 1e-12 m^2): rounding
-noise, not spread. Its eigenvalues are then floored at ``kde_min_var`` (default 1e-4 m^2,
-a 1 cm kernel: the resolution of the ETH annotations), so a point mass on the truth
-scores log(1 / (2 pi 1e-4)) = 7.4 nats at most and one 10 cm off hits the -20 clip.
-Every such (agent, step) is counted by the ``kde_degenerate`` metric; none is dropped,
-and every non-degenerate KDE is exactly scipy's.
+turns the whole batch into NaN. Here the kernel covariance's eigenvalues are *always*
+floored at ``kde_min_var`` (default 1e-4 m^2, a 1 cm kernel: the resolution of the ETH
+annotations), in float64: C' = V max(L, kde_min_var) V^T for C = V L V^T. So a point
+mass on the truth scores log(1 / (2 pi 1e-4)) = 7.4 nats at most and one 10 cm off hits
+the -20 clip, and a KDE whose kernel is at least 1 cm wide in every direction is exactly
+scipy's. The floor is a continuous function of the samples; an earlier version floored
+only KDEs that a threshold test called singular, so sample sets near the threshold
+jumped between the floor and scipy's huge near-singular densities.
+
+``kde_degenerate`` says how much of the floor was used: per (agent, step),
+``clip(1 - lambda_min / kde_min_var, 0, 1)`` with lambda_min the smaller eigenvalue of
+scipy's kernel covariance: 1 for a singular KDE (identical or collinear samples), 0 for
+one already wider than the floor, continuous in between. None is dropped.
 """
 
 from __future__ import annotations
@@ -49,11 +55,12 @@ def kde_bandwidth(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Kernel covariance of ``gaussian_kde`` for each group of points (N, 2, G).
 
-    Returns (center (G, 2), kernel covariance (G, 2, 2), degenerate (G,) bool), float64.
-    The covariance is scipy's: Scott's factor N^(-1/6) squared times the unbiased
-    covariance; where it is singular to working precision its eigenvalues are floored at
-    ``min_var``. Sums run in the points' dtype after shifting by each group's first
-    point, so float32 samples keep their digits without a float64 copy.
+    Returns (center (G, 2), kernel covariance (G, 2, 2), degenerate (G,)), float64.
+    The covariance is scipy's, Scott's factor N^(-1/6) squared times the unbiased
+    covariance, with its eigenvalues floored at ``min_var``; ``degenerate`` is
+    ``clip(1 - lambda_min / min_var, 0, 1)`` (module docstring). Sums run in the points'
+    dtype after shifting by each group's first point, so float32 samples keep their
+    digits without a float64 copy.
     """
     n = points.shape[0]
     shift = points[0]  # (2, G)
@@ -64,16 +71,29 @@ def kde_bandwidth(
     s2 = torch.stack([torch.stack([sxx, sxy], -1), torch.stack([sxy, syy], -1)], -2)
     cov = (s2 - s1[:, :, None] * s1[:, None, :] / n) / (n - 1) * n ** (-2.0 / 6.0)
     center = shift.double().T + s1 / n
+    cov, lam_min = floor_eigenvalues(cov, min_var)
+    degenerate = (1.0 - lam_min / min_var).clamp(0.0, 1.0)
+    return center, cov, degenerate
+
+
+def floor_eigenvalues(cov: torch.Tensor, min_var: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """V max(L, min_var) V^T of symmetric 2x2 matrices (G, 2, 2), and their smaller
+    eigenvalue before the floor (G,). Closed form, by the spectral projector
+    P = (C - l_min I) / (l_max - l_min): f(C) = f(l_min) I + (f(l_max) - f(l_min)) P,
+    whose slope (f(l_max) - f(l_min)) / (l_max - l_min) lies in [0, 1] (f is
+    1-Lipschitz), so it is continuous also where the eigenvalues meet. A matrix
+    with both eigenvalues above the floor is returned unchanged."""
+    cov = cov.nan_to_num(0.0)
     a, b, c = cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 1]
     root = torch.sqrt((0.5 * (a - c)) ** 2 + b * b)
     lam_min, lam_max = 0.5 * (a + c) - root, 0.5 * (a + c) + root
-    rel = 100 * torch.finfo(points.dtype).eps
-    degenerate = ~((lam_min > rel * lam_max) & (lam_min > 1e-12))
-    if degenerate.any():
-        evals, evecs = torch.linalg.eigh(cov[degenerate].nan_to_num(0.0))
-        floored = evals.clamp_min(min_var)
-        cov[degenerate] = evecs @ torch.diag_embed(floored) @ evecs.transpose(1, 2)
-    return center, cov, degenerate
+    f_min, f_max = lam_min.clamp_min(min_var), lam_max.clamp_min(min_var)
+    gap = lam_max - lam_min
+    slope = torch.where(gap > 0, (f_max - f_min) / gap.clamp_min(1e-300), 1.0)
+    eye = torch.eye(2, dtype=cov.dtype, device=cov.device)
+    lo, k = lam_min[:, None, None], slope[:, None, None]
+    floored = f_min[:, None, None] * eye + k * (cov - lo * eye)
+    return torch.where((lam_min >= min_var)[:, None, None], cov, floored), lam_min
 
 
 def kde_logpdf(
@@ -83,14 +103,15 @@ def kde_logpdf(
 
     Sample-major layout (see ``draws.sample_major``). Equals
     ``scipy.stats.gaussian_kde(points[:, :, g].T).logpdf(query[:, :, g].T)`` for every
-    non-degenerate group (to 1e-10 in float64; float32 points compute in float32); also
-    returns the degenerate mask (G,). Runs over chunks of groups small enough to stay in
-    cache: the cost is memory traffic, not arithmetic.
+    group whose kernel variances are at least ``min_var`` (to 1e-10 in float64; float32
+    points compute in float32); also returns ``degenerate`` (G,) in [0, 1]. Runs over
+    chunks of groups small enough to stay in cache: the cost is memory traffic, not
+    arithmetic.
     """
     n, _, g = points.shape
     query = query.to(points.dtype)
     out = torch.empty(query.shape[0], g, dtype=points.dtype, device=points.device)
-    degenerate = torch.empty(g, dtype=torch.bool, device=points.device)
+    degenerate = torch.empty(g, dtype=torch.float64, device=points.device)
     step = max(64, _ELEMENTS_PER_PASS // (n * (query.shape[0] + 2)))
     for s in range(0, g, step):
         e = slice(s, s + step)
@@ -173,8 +194,9 @@ register_metric(
             "KDE-NLL (Trajectron++): -log density of the true position under a Gaussian KDE "
             "(scipy's, Scott's rule) of the model's samples of that agent and step, log "
             "density clipped at -20, 1000 samples (option kde_samples) drawn afresh; "
-            "comparable across every model; degenerate KDEs floored and counted in "
-            "kde_degenerate; rows also hold the per-step curve"
+            "comparable across every model; kernel covariance eigenvalues floored at "
+            "kde_min_var (1e-4 m^2) always, see kde_degenerate; rows also hold the per-step "
+            "curve"
         ),
         higher_is_better=False,
         compute=lambda ctx: _kde_stats(ctx, 0),
@@ -189,8 +211,9 @@ register_metric(
     Metric(
         name="kde_degenerate",
         description=(
-            "fraction of (agent, step) KDEs of kde_nll whose kernel covariance was singular "
-            "(identical or collinear samples) and was floored at kde_min_var (1e-4 m^2)"
+            "how much of the kde_min_var floor (1e-4 m^2) the kernels of kde_nll needed: mean "
+            "over (agent, step) of clip(1 - smaller kernel eigenvalue / kde_min_var, 0, 1); "
+            "1 for identical or collinear samples, 0 for kernels wider than 1 cm"
         ),
         higher_is_better=False,
         compute=lambda ctx: _kde_stats(ctx, 1),

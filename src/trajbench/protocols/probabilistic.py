@@ -9,16 +9,17 @@ All of them are in group "probabilistic"; options come from ``ctx.options``:
 option                    default  used by
 ========================  =======  ==================================================
 kde_samples               1000     kde_nll, kde_degenerate (fresh draw from the model)
-kde_min_var               1e-4     kernel-variance floor of degenerate KDEs (m^2)
+kde_min_var               1e-4     floor of every KDE kernel's eigenvalues (m^2)
 nll_components            0        nll: fresh mixture of n components (0: the model's)
 hdr_samples               200      ece of Gaussian mixtures (Monte Carlo HDR)
 coverage_kde_samples      100      ece of sample-only models: KDE centres
 coverage_eval_samples     100      ece of sample-only models: held-out samples
+coverage_tie_nats         0.01     ece of sample-only models: soft-tie width (nats)
 amd_samples               0        amd/amv samples (0: the K of the evaluation)
 amd_max_components        4        amd/amv
 amd_backend               torch    amd/amv: "torch" (batched EM) or "sklearn"
 amd_workers               2        amd/amv with the sklearn backend: processes
-amd_seed                  0        amd/amv: seeds the k-means++ initialisation
+amd_seed                  0        ignored: the GMM start is deterministic (kept for old configs)
 collision_parts           2        collision: interpolated parts per segment (0: exact)
 person_radius             0.1      collision (m)
 miss_threshold            2.0      miss_rate (m)

@@ -1,0 +1,162 @@
+"""Every metric is a continuous function of the samples: rounding cannot flip it.
+
+Every sample a model returns (the K of the evaluation and every fresh draw a metric asks
+for) is multiplied by 1 + 1e-6 * (+-1), signs fixed per element; every metric of every
+built-in model must then stay within 1e-4 relative of its unperturbed value. Threshold
+tests (which KDE to floor, which random k-means start a GMM fit gets, a hard count of
+denser samples) would flip under such a change and move a metric by far more.
+
+A metric that is 0 by construction (APD/FPD of a deterministic model) cannot move by a
+*relative* amount; it may move by the perturbation's own size, the most it can move two
+samples apart (3e-6 times the largest position), like any distance between samples.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+
+import pytest
+import torch
+from helpers import random_windows
+
+from trajbench.models.registry import _REGISTRY, create_model, list_models
+from trajbench.protocols.evaluate import evaluate_windows
+from trajbench.protocols.metric_registry import list_metrics
+
+REL = 1e-6  # the perturbation
+TOL = 1e-4  # allowed relative change of a metric
+ROUNDING = 1e-7  # about one float32 rounding of a position
+
+# AMD is checked at ROUNDING instead of REL. Its fits are deterministic (no seed) and its
+# BIC search is blended (no hard stop), so nothing in trajbench flips; what remains is
+# EM's own nature: a few groups sit where EM (or the k-means before it) has two local
+# optima of nearly equal pull, and a 1e-6 change of 20 samples can tip one into the
+# other (about 4 of 13,000 groups on UNIV, moving AMD by up to 3e-4). The sampled-heading
+# baseline adds ill-conditioning: its samples lie on circular arcs, so components are
+# needles 1 mm (reg_covar) wide and the truth's Mahalanobis distance turns with their
+# axes (up to 2e-3 at 1e-6). Both shrink faster than the perturbation: at ROUNDING
+# (about one float32 rounding, what another CPU changes) AMD stays within TOL.
+ROUNDING_ONLY = {"amd"}
+
+# Ill-posed: the sampled-heading baseline puts each step's samples exactly on an arc, and
+# a GMM of collinear samples has needle components as wide as reg_covar (1 mm), so its
+# AMD swings with the needles' axes even at ROUNDING. The same degeneracy that the KDE's
+# floor removes; flooring AMD's component covariances the same way would change AMD's
+# definition for every model (a decision for the benchmark, not this test).
+LOOSE = {("constant_velocity_sampled", "amd"): 1e-2}
+ROOT = Path(__file__).resolve().parents[1]
+DATA = Path(os.environ.get("TRAJBENCH_DATA", ROOT.parent / "shared" / "data"))
+OFFICIAL = ROOT.parent / "shared" / "reference" / "social-stgcnn-official"
+RUNS = ROOT / "reports" / "runs"
+
+
+class Perturbed:
+    """Wraps a predictor; every sample it returns is moved by a relative +-REL."""
+
+    def __init__(self, model, rel: float = REL):
+        self.model, self.meta, self.rel = model, model.meta, rel
+
+    def __getattr__(self, name):
+        return getattr(self.__dict__["model"], name)
+
+    def predict(self, batch, *, num_samples, generator):
+        p = self.model.predict(batch, num_samples=num_samples, generator=generator)
+        g = torch.Generator().manual_seed(1234)
+        sign = torch.randint(0, 2, p.samples.shape, generator=g).to(p.samples.dtype) * 2 - 1
+        return dataclasses.replace(p, samples=p.samples * (1 + self.rel * sign))
+
+
+def builtin_models() -> list[str]:
+    """Registered in the package (plugins installed in the environment are not ours)."""
+    return [n for n in list_models() if not _REGISTRY[n].__name__.startswith("entry_point:")]
+
+
+def discontinuities(name: str, model, windows, where: str, **kw) -> list[str]:
+    """Metrics that move by more than TOL (relative) when the samples move by REL, or by
+    ROUNDING for the ROUNDING_ONLY metrics."""
+    metrics = list_metrics()
+    a = evaluate_windows(model, windows, metrics=metrics, **kw).values
+    bad = []
+    for rel in (REL, ROUNDING):
+        picked = [m for m in metrics if (m in ROUNDING_ONLY) == (rel == ROUNDING)]
+        if picked:
+            b = evaluate_windows(Perturbed(model, rel), windows, metrics=picked, **kw).values
+            bad += _compare(name, a, b, picked, rel, windows, where)
+    return bad
+
+
+def _compare(model, a, b, metrics, rel, windows, where) -> list[str]:
+    size = 3 * rel * max(float(w.positions.abs().max()) for w in windows)
+    bad = []
+    for name in metrics:
+        x, y = a[name], b[name]
+        if x is None:
+            assert y is None, f"{where} {name}"
+            continue
+        tol = LOOSE.get((model, name), TOL)
+        if abs(x - y) > tol * abs(x) and abs(x - y) > size:
+            moved = abs(x - y) / abs(x) if x else float("inf")
+            bad.append(f"{where} {name} {x:.8g} -> {y:.8g} (relative {moved:.1e} at {rel:g})")
+    return bad
+
+
+def _model(name: str, weights: str | None = None):
+    model = create_model(name) if weights is None else create_model(name, weights=weights)
+    return model.eval() if hasattr(model, "eval") else model
+
+
+@pytest.mark.parametrize("name", builtin_models())
+def test_synthetic_metrics_are_continuous_in_the_samples(name):
+    torch.manual_seed(0)  # untrained weights
+    windows = random_windows([1, 2, 3, 5, 2, 4], seed=3)
+    opts = {"kde_samples": 300}
+    assert not discontinuities(name, _model(name), windows, name, k=20, seed=0, options=opts)
+
+
+def _weights(name: str, scene: str) -> str | None | bool:
+    """The checkpoint the reports evaluate (seed 0), None for weightless models, False
+    if it is not present here."""
+    if name.startswith("constant_velocity"):
+        return None
+    if name == "social_stgcnn":
+        path = OFFICIAL / f"{scene}.pth"
+    else:
+        path = RUNS / name / scene / "seed0" / "best"
+    return str(path) if path.exists() else False
+
+
+def _real_scene(scene: str, count: int) -> None:
+    """``count`` evenly spaced test windows of the scene, every built-in model with weights."""
+    from trajbench.datasets.scenes import load_split
+
+    windows = load_split(DATA, scene, "test")
+    windows = windows[:: max(1, len(windows) // count)][:count]
+    bad = []
+    for name in builtin_models():
+        weights = _weights(name, scene)
+        if weights is False:
+            continue
+        model, where = _model(name, weights), f"{scene} {name}"
+        bad += discontinuities(name, model, windows, where, k=20, seed=0)
+    assert not bad, "; ".join(bad)
+
+
+needs_data = pytest.mark.skipif(not (DATA / "eth_ucy").is_dir(), reason="real data not available")
+
+
+@pytest.mark.data
+@needs_data
+@pytest.mark.parametrize("scene", ["hotel", "zara2"])
+def test_real_scene_metrics_are_continuous_in_the_samples(scene):
+    """20 windows of two scenes (about a minute); the five scenes at 40 are ``slow``."""
+    _real_scene(scene, 20)
+
+
+@pytest.mark.data
+@pytest.mark.slow
+@needs_data
+@pytest.mark.parametrize("scene", ["eth", "hotel", "univ", "zara1", "zara2"])
+def test_every_real_scene_metrics_are_continuous_in_the_samples(scene):
+    _real_scene(scene, 40)

@@ -65,11 +65,14 @@ def coverage(rows: torch.Tensor, p: float, width: float = COVERAGE_WIDTH) -> flo
     uniform kernel of ``width`` (0.05, half the spacing of the levels), a bias of order
     width^2 / 24 times the curvature of u's CDF; width 0 gives the hard count.
     """
-    if not rows.numel():
-        return float("nan")
+    return float(inside(rows, p, width).mean()) if rows.numel() else float("nan")
+
+
+def inside(rows: torch.Tensor, p: float, width: float = COVERAGE_WIDTH) -> torch.Tensor:
+    """How much each u counts as within p (see ``coverage``), float64, rows' shape."""
     if width == 0:
-        return float((rows <= p).double().mean())
-    return float(((p - rows.double()) / width + 0.5).clamp(0.0, 1.0).mean())
+        return (rows <= p).double()
+    return ((p - rows.double()) / width + 0.5).clamp(0.0, 1.0)
 
 
 def calibration_curve(rows: torch.Tensor, levels: tuple[float, ...] = LEVELS) -> dict[float, float]:

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from trajbench.protocols.calibration import LEVELS, expected_calibration_error
+from trajbench.protocols.calibration import LEVELS, expected_calibration_error, inside
 from trajbench.protocols.evaluate import SceneEvaluation, evaluate_windows
 from trajbench.protocols.metric_registry import MetricStats, mean_of_first, ratio_of_sums
 
@@ -76,7 +76,7 @@ def _weighted_ratio_of_sums(rows: torch.Tensor, w: torch.Tensor) -> torch.Tensor
 
 def _weighted_ece(rows: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     total = w.sum(1)
-    gaps = [((w @ (rows <= p).double().mean(1)) / total - p).abs() for p in LEVELS]
+    gaps = [((w @ inside(rows, p).mean(1)) / total - p).abs() for p in LEVELS]
     return torch.stack(gaps).mean(0)
 
 

@@ -70,7 +70,6 @@ class EvalSpec:
         if not self.seeds:
             raise ValueError("seeds must name at least one sampling seed")
 
-
     def config(self) -> dict:
         return {
             "model": self.model,

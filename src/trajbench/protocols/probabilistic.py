@@ -20,7 +20,6 @@ amd_samples               0        amd/amv samples (0: the K of the evaluation)
 amd_max_components        4        amd/amv
 amd_backend               torch    amd/amv: "torch" (batched EM) or "sklearn"
 amd_workers               2        amd/amv with the sklearn backend: processes
-amd_seed                  0        ignored: the GMM start is deterministic (kept for old configs)
 collision_parts           2        collision_all_pairs, col_i, col_ii: interpolated
                                    parts per segment (0: exact)
 person_radius             0.1      collision_all_pairs, col_i, col_ii (m)

@@ -33,8 +33,10 @@ from trajbench.atomic import atomic_write_json
 from trajbench.bench.provenance import provenance
 from trajbench.bench.run_eval import EvalSpec, run_eval
 from trajbench.bench.weights import OFFICIAL, official_dir, resolve_weights
+from trajbench.datasets import PIPELINE_VERSION
 from trajbench.datasets.cache import file_sha256
 from trajbench.datasets.scenes import SCENES, data_checksums, load_split, split_files
+from trajbench.protocols.evaluate import EVAL_PROTOCOL_VERSION
 from trajbench.protocols.latent import diagnostic_fields
 from trajbench.protocols.metric_registry import list_metrics, resolve_metrics
 from trajbench.protocols.results import EvalResult
@@ -447,14 +449,37 @@ def data_digests(job: Job, data_root: Path) -> dict[str, str]:
     return data_checksums(job_data_files(job, data_root), root=data_root)
 
 
+def versions(prov: dict[str, Any] | None) -> dict[str, int]:
+    """The data-pipeline and evaluation-protocol versions a record was made with (1 where
+    it predates them): code that changes what the same inputs score makes it stale."""
+    prov = prov or {}
+    return {
+        "data_pipeline": int(prov.get("data_pipeline", 1)),
+        "eval_protocol": int(prov.get("eval_protocol", 1)),
+    }
+
+
+CURRENT_VERSIONS = {"data_pipeline": PIPELINE_VERSION, "eval_protocol": EVAL_PROTOCOL_VERSION}
+
+
 def _key(
-    cfg: dict[str, Any], protocol: str, digests: dict[str, str], data: dict[str, str] | None
+    cfg: dict[str, Any],
+    protocol: str,
+    digests: dict[str, str],
+    data: dict[str, str] | None,
+    made_with: dict[str, int] = CURRENT_VERSIONS,
 ) -> str:
     key = {k: cfg.get(k) for k in MATCH_KEYS}
     key["metrics"] = sorted(key["metrics"] or [])  # registration order is import order
     # the data files' bytes decide a result as much as the checkpoint's (issue 16)
     return _canonical(
-        {**key, "protocol": protocol, "checkpoint_sha256": digests, "data_sha256": data}
+        {
+            **key,
+            "protocol": protocol,
+            "checkpoint_sha256": digests,
+            "data_sha256": data,
+            **made_with,
+        }
     )
 
 
@@ -468,6 +493,7 @@ def stored_key(result: EvalResult) -> str:
         result.protocol,
         result.config.get("checkpoint_sha256", {}),
         result.provenance.get("data_sha256"),
+        versions(result.provenance),
     )
 
 
@@ -633,6 +659,8 @@ def _config_matches(
         with open(path) as f:
             doc = json.load(f)
         if _canonical(doc.get("config")) != _canonical(config):
+            return False
+        if versions(doc.get("provenance")) != CURRENT_VERSIONS:
             return False
         if files is None:
             return True

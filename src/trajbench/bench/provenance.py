@@ -14,6 +14,7 @@ import torch
 
 import trajbench
 from trajbench.datasets import PIPELINE_VERSION
+from trajbench.protocols.evaluate import EVAL_PROTOCOL_VERSION
 
 # Outputs, not code: a campaign rewrites tracked files here all the time, and counting
 # them would mark every result made while training as dirty.
@@ -91,6 +92,7 @@ def provenance(
         "trajbench_version": trajbench.__version__,
         "model_source": _model_source(config.get("model")),
         "data_pipeline": PIPELINE_VERSION,  # missing in older records: version 1
+        "eval_protocol": EVAL_PROTOCOL_VERSION,  # likewise
         "torch_version": torch.__version__,
         "machine": machine(),
         "seeds": seeds,

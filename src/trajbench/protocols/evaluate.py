@@ -35,6 +35,12 @@ from trajbench.protocols.contract import (  # noqa: F401  (re-exported)
 )
 from trajbench.protocols.metric_registry import MetricContext, MetricStats, get_metric
 
+# What the evaluation code makes of (model, weights, data, seed, K); recorded in every
+# result's provenance ("eval_protocol"; missing: 1) and part of ``paper``'s staleness key.
+# 1: one generator shared by padded batches, threshold-tested KDE floor, k-means++ AMD
+# 2: per-window noise on fixed prediction groups, metrics continuous in the samples
+#    (issue 14), randomised-rank ECE, col_i / collision_all_pairs (issue 18)
+EVAL_PROTOCOL_VERSION = 2
 GROUP_AGENTS = 1024  # agents per prediction group: part of the protocol (see module doc)
 
 

@@ -44,11 +44,11 @@ class Drift:
             variant={"noise": noise},
         )
 
-    def predict(self, batch, *, num_samples: int, generator: torch.Generator) -> Prediction:
+    def predict(self, batch, *, num_samples: int, noise) -> Prediction:
         vel = batch.obs_rel[:, -1]  # (B, V, 2) last observed displacement
-        shape = (num_samples, batch.batch_size, batch.pred_len, batch.max_agents, 2)
-        eps = torch.randn(shape, generator=generator, device=vel.device) * self.noise
-        disp = vel[None, :, None] + eps  # (S, B, T, V, 2)
+        # each window's normals from its own stream: (B, S, T, 2, V) -> (S, B, T, V, 2)
+        eps = noise.normal((num_samples, batch.pred_len, 2), batch.mask).permute(1, 0, 2, 4, 3)
+        disp = vel[None, :, None] + eps * self.noise
         return Prediction(samples=to_absolute(disp, batch.last_obs))
 
 
@@ -75,9 +75,9 @@ class TinyMLP(nn.Module):
         raw = self.net(x).view(*x.shape[:2], self.pred_len, 5).transpose(1, 2)  # (B, T, V, 5)
         return BivariateGaussian.from_raw(raw.unsqueeze(0))
 
-    def predict(self, batch, *, num_samples: int, generator: torch.Generator) -> Prediction:
+    def predict(self, batch, *, num_samples: int, noise) -> Prediction:
         g = self.gaussian(batch)
-        disp = sample_displacements(g, num_samples, generator)
+        disp = sample_displacements(g, num_samples, noise, batch.mask)
         return Prediction(samples=to_absolute(disp, batch.last_obs), gaussian=g)
 
     def training_loss(self, batch, *, epoch: int, generator: torch.Generator):

@@ -42,6 +42,8 @@ def env(tmp_path_factory) -> dict[str, Path]:
     good = (ck / "good" / "weights.pt").read_bytes()
     (ck / "truncated.pt").write_bytes(good[: len(good) // 2])
     (ck / "random.pt").write_bytes(bytes(range(256)) * 16)
+    # a text file: torch's weights-only unpickler fails inside with an IndexError
+    (ck / "text.pt").write_text("root:x:0:0:root:/root:/bin/bash\n" * 4)
     torch.save(create_model("cvae_stgcnn.z20").state_dict(), ck / "other_model.pt")
     state = create_model("social_stgcnn").state_dict()
     name = next(iter(state))
@@ -100,6 +102,7 @@ CASES = {
     # item 8: bad checkpoints name the file and what was expected
     "truncated checkpoint": ([*STGCNN, "{ck}/truncated.pt"], "truncated.pt: cannot load it"),
     "random checkpoint": ([*STGCNN, "{ck}/random.pt"], "random.pt: cannot load it"),
+    "text file as checkpoint": ([*STGCNN, "{ck}/text.pt"], "text.pt: cannot load it"),
     "other model's checkpoint": ([*STGCNN, "{ck}/other_model.pt"], "another model's"),
     "wrong shape checkpoint": ([*STGCNN, "{ck}/wrong_shape.pt"], "tensor shapes differ"),
     # item 8: other files

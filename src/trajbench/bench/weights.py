@@ -65,7 +65,18 @@ def load_model(name: str, weights: str | None, overrides: dict | None = None):
         return bare
     try:
         return create_model(name, weights=weights, **overrides)
-    except (RuntimeError, pickle.UnpicklingError, EOFError, ValueError, KeyError, OSError) as e:
+    except (
+        RuntimeError,
+        pickle.UnpicklingError,
+        EOFError,
+        ValueError,
+        KeyError,
+        OSError,
+        IndexError,
+        AttributeError,
+        TypeError,
+        UnicodeDecodeError,
+    ) as e:  # fmt: skip  (arbitrary bytes make torch's weights-only unpickler raise any)
         if isinstance(e, (FileNotFoundError, PermissionError)):
             raise  # their messages name the file already
         raise CheckpointError(_describe(weights, name, bare, e)) from None

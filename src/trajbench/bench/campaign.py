@@ -30,9 +30,13 @@ class Run:
     model: str
     scene: str
     seed: int
+    # a benchmark spec's own row (bench.spec_jobs): its runs/ folder (default: the model)
+    # and the ``--set KEY=VALUE`` flags of its training config
+    folder: str | None = None
+    sets: tuple[str, ...] = ()
 
     def dir(self, reports: Path) -> Path:
-        return reports / "runs" / self.model / self.scene / f"seed{self.seed}"
+        return reports / "runs" / (self.folder or self.model) / self.scene / f"seed{self.seed}"
 
 
 def paper_grid(seeds: int = 3) -> list[Run]:
@@ -146,6 +150,7 @@ def command(
     ]
     if data_root:
         cmd += ["--data-root", data_root]
+    cmd += [f for s in run.sets for f in ("--set", s)]
     return cmd + list(extra) + (["--resume"] if resume else [])
 
 

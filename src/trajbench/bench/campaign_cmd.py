@@ -1,4 +1,9 @@
-"""``trajbench campaign``: train the paper's grid in the background, resumably."""
+"""``trajbench campaign``: train the paper's grid in the background, resumably.
+
+``--spec FILE`` trains a benchmark spec's ``[row.train]`` rows instead (any trainable
+registered model; an own row's runs in ``runs/<row>/<scene>/seed<k>/``, see
+``bench.spec_jobs``); ``--models`` then names rows or models, ``--seeds`` does not apply.
+"""
 
 from __future__ import annotations
 
@@ -30,6 +35,11 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=None, help="only this training seed")
     p.add_argument("--jobs", type=positive_int, default=2, help="runs at a time (one thread each)")
     p.add_argument("--models", default=None, help="comma-separated subset of models")
+    p.add_argument(
+        "--spec",
+        default=None,
+        help="a benchmark spec (TOML): train its [row.train] rows instead of the paper's grid",
+    )
     p.add_argument("--scenes", default=None, help="comma-separated subset of scenes")
     p.add_argument("--data-root", default=None)
     p.add_argument("--epochs", type=int, default=None, help="epochs per run (default: paper's)")
@@ -57,7 +67,9 @@ def register(sub) -> None:
 
 
 def select(args) -> list[Run]:
-    """The grid's runs that the --seeds/--seed/--models/--scenes filters keep."""
+    """The grid's (or --spec's) runs that the --seeds/--seed/--models/--scenes filters keep."""
+    if getattr(args, "spec", None):
+        return _spec_runs(args)
     seeds = args.seeds if args.seed is None else max(args.seeds, args.seed + 1)
     runs = paper_grid(seeds)
     for name, field, known in (
@@ -75,6 +87,25 @@ def select(args) -> list[Run]:
     if args.seed is not None:
         runs = [r for r in runs if r.seed == args.seed]
     return runs
+
+
+def _spec_runs(args) -> list[Run]:
+    from trajbench.bench.spec import SpecError, load_spec
+    from trajbench.bench.spec_jobs import campaign_runs, checked, select_runs
+
+    if args.scenes:
+        unknown = sorted(set(args.scenes.split(",")) - set(SCENES))
+        if unknown:
+            raise SystemExit(
+                f"--scenes: unknown {', '.join(unknown)}; expected {', '.join(SCENES)}"
+            )
+    try:
+        runs = campaign_runs(checked(load_spec(args.spec, check_models=True)), Path(args.reports))
+    except SpecError as e:
+        raise SystemExit(f"trajbench campaign: {e}") from None
+    if not runs:
+        raise SystemExit(f"trajbench campaign: {args.spec} has no [row.train] row to train")
+    return select_runs(runs, models=args.models, scenes=args.scenes, seed=args.seed)
 
 
 def run(args) -> int:
@@ -143,7 +174,7 @@ def print_status(runs: list[Run], reports: Path, jobs: int, planned: int = 250) 
         done = epochs(r, reports)
         counts[state] = counts.get(state, 0) + 1
         progress = f"{done[0]}/{done[1]}" if done else ""
-        rows.append([r.model, r.scene, r.seed, state, progress, _duration(left[r])])
+        rows.append([r.folder or r.model, r.scene, r.seed, state, progress, _duration(left[r])])
         if doc:
             rows[-1].append(where)
     headers = ["model", "scene", "seed", "status", "epochs", "left"] + (["where"] if doc else [])

@@ -345,7 +345,7 @@ def _drive(ray, runs, reports, data_root, epochs, retries, device, results, poll
             _say(run, "running elsewhere:")
             return
         shipped = None if results == "shared" else _files(run.dir(reports))
-        cell = (run.model, run.scene, run.seed)
+        cell = (run.model, run.scene, run.seed, run.folder, run.sets)
         wait_s = 0.0 if attempts == 1 else RETRY_WAIT_S
         gen = task.remote(
             cell, str(reports), state.id, data_root, flags, results, shipped, poll_s, wait_s

@@ -32,7 +32,7 @@ def state_path(reports: Path) -> Path:
 
 
 def run_key(run: Run) -> str:
-    return f"{run.model}/{run.scene}/seed{run.seed}"
+    return f"{run.folder or run.model}/{run.scene}/seed{run.seed}"
 
 
 def _now() -> str:

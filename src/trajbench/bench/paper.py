@@ -34,6 +34,7 @@ from trajbench.bench.paper_jobs import (
     find_runs,
     train_seed_of,
 )
+from trajbench.bench.spec_jobs import RowInfo, keeps_builtin, own_run_folders, row_infos
 from trajbench.bench.timing import load_timing, render_timing
 from trajbench.bench.weights import OFFICIAL
 from trajbench.datasets.cache import file_sha256
@@ -64,7 +65,8 @@ MODEL_LABELS: Mapping[str, str] = {
     "constant_velocity_sampled": "Constant velocity, sampled heading (25 deg)",
 }
 BASELINES = ("constant_velocity", "constant_velocity_sampled")
-KINDS = ("official", "trained", "baseline", "other")
+# "spec": a benchmark spec's own row (bench.spec_jobs), labelled and placed by the spec
+KINDS = ("official", "trained", "baseline", "spec", "other")
 ROBOT_SCENARIOS = ("S2-S4", "S2", "S3", "S4", "S1")
 ROBOT_LABELS = {
     "S2-S4": "S2-S4 (all robot runs)",
@@ -98,6 +100,11 @@ class Row:
     model: str
     label: str
     results: list[EvalResult]
+    tables: tuple[str, ...] | None = None  # a spec's own row: the tables it enters
+    order: int = 0  # a spec's own row: its place in the spec
+
+    def enters(self, table: str) -> bool:
+        return self.tables is None or table in self.tables
 
     @property
     def train_seeds(self) -> list[int]:
@@ -162,6 +169,8 @@ def _seed_count(results: Sequence[EvalResult]) -> str:
 
 def _row_order(row: Row) -> tuple:
     kind = KINDS.index(row.kind)
+    if row.kind == "spec":
+        return (kind, row.order, row.label)
     if row.kind == "trained" and row.model in TRAINED_MODELS:
         return (kind, TRAINED_MODELS.index(row.model), row.label)
     if row.kind == "baseline" and row.model in BASELINES:
@@ -169,16 +178,34 @@ def _row_order(row: Row) -> tuple:
     return (kind, len(TRAINED_MODELS), row.label)
 
 
-def build_rows(results: Sequence[EvalResult]) -> list[Row]:
-    """Results grouped into rows, in table order (official, trained, baselines, other)."""
+def _job_name(result: EvalResult) -> str | None:
+    job = result.config.get("paper_job") if isinstance(result.config, dict) else None
+    return job.get("name") if isinstance(job, dict) else None
+
+
+def build_rows(
+    results: Sequence[EvalResult], own: Mapping[str, RowInfo] | None = None
+) -> list[Row]:
+    """Results grouped into rows, in table order (official, trained, baselines, a spec's
+    own rows, other). ``own``: job name -> how a spec's own row shows (``spec_jobs``)."""
+    own = own or {}
     groups: dict[tuple[str, str], list[EvalResult]] = {}
     for r in results:
+        info = own.get(_job_name(r) or "")
+        if info is not None:
+            groups.setdefault(("spec", info.name), []).append(r)
+            continue
         kind = result_kind(r)
         ident = r.model if kind != "other" else default_row_label(r)
         groups.setdefault((kind, ident), []).append(r)
-    rows = [
-        Row(k, rs[0].model, _row_label(k, rs[0].model, rs), rs) for (k, _), rs in groups.items()
-    ]
+    rows = []
+    for (k, _), rs in groups.items():
+        if k == "spec":
+            info = own[_job_name(rs[0]) or ""]
+            label = f"{info.label}, trained ({_seed_count(rs)})" if info.trained else info.label
+            rows.append(Row(k, rs[0].model, label, rs, info.tables, info.order))
+        else:
+            rows.append(Row(k, rs[0].model, _row_label(k, rs[0].model, rs), rs))
     return sorted(rows, key=_row_order)
 
 
@@ -345,6 +372,7 @@ class Inputs:
     paired: list[dict[str, Any]] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
     unplanned: list[Path] = field(default_factory=list)
+    spec: Any = None  # the BenchmarkSpec of the rows (None: the paper's)
 
     @property
     def all_results(self) -> list[EvalResult]:
@@ -354,16 +382,18 @@ class Inputs:
         return next((r for r in self.eth if r.kind == kind and r.model == model), None)
 
 
-def read_inputs(reports: Path, *, unfinished: bool = False) -> Inputs:
+def read_inputs(reports: Path, *, unfinished: bool = False, spec: Any = None) -> Inputs:
     """What the report is made from: only the result files the plan names
-    (``paper_jobs.expected_results``; ``unfinished`` as in ``paper --unfinished``);
-    every other file is listed in ``unplanned``."""
+    (``paper_jobs.expected_results``; ``unfinished`` as in ``paper --unfinished``;
+    ``spec``: a ``BenchmarkSpec``'s rows, None: the paper's); every other file is listed
+    in ``unplanned``."""
     notes: list[str] = []
     unplanned: list[Path] = []
-    expected = expected_results(reports, unfinished=unfinished)
+    expected = expected_results(reports, unfinished=unfinished, spec=spec)
+    own = row_infos(spec, reports, unfinished=unfinished)
     results = reports / "results"
-    eth = build_rows(load_results(results / "eth_ucy", expected["eth_ucy"], unplanned))
-    robot = build_rows(load_results(results / "robot", expected["robot"], unplanned))
+    eth = build_rows(load_results(results / "eth_ucy", expected["eth_ucy"], unplanned), own)
+    robot = build_rows(load_results(results / "robot", expected["robot"], unplanned), own)
     latent = load_latent(results / "latent", expected["latent"], unplanned)
     timing = load_timing(reports / "timing" / "timing.json")
     paired = load_paired(results / "paired", expected["paired"], unplanned)
@@ -390,8 +420,8 @@ def read_inputs(reports: Path, *, unfinished: bool = False) -> Inputs:
             notes.append(f"evaluation {doc['protocol']}/{doc['job']} failed: {doc['error']}")
         except (OSError, KeyError, TypeError, json.JSONDecodeError) as e:
             notes.append(f"skipped unreadable failure record {path.name}: {e}")
-    runs = find_runs(reports)
-    return Inputs(reports, eth, robot, latent, timing, runs, paired, notes, unplanned)
+    runs = find_runs(reports, exclude=own_run_folders(spec))
+    return Inputs(reports, eth, robot, latent, timing, runs, paired, notes, unplanned, spec)
 
 
 # ---------------------------------------------------------------------------- tables
@@ -426,9 +456,11 @@ def _missing_trained_note(rows: Sequence[Row], models: Sequence[str]) -> list[st
 
 
 def table1(inp: Inputs) -> Table:
-    rows = {r.label: r.results for r in inp.eth}
-    notes = _missing_trained_note(inp.eth, TRAINED_MODELS)
-    if inp.eth_row("official", "social_stgcnn") is None:
+    rows = {r.label: r.results for r in inp.eth if r.enters("table1_compare")}
+    kept = [m for m in TRAINED_MODELS if keeps_builtin(inp.spec, m)]
+    notes = _missing_trained_note(inp.eth, kept)
+    official = keeps_builtin(inp.spec, "social_stgcnn.official")
+    if official and inp.eth_row("official", "social_stgcnn") is None:
         notes.append("No result of the official Social-STGCNN checkpoints yet.")
     trained = [r for r in inp.eth if r.kind == "trained"]
     if trained:
@@ -536,7 +568,7 @@ def robot(inp: Inputs) -> Table:
             reported[row.label] = "CVAE"
     present = {s.scene for r in inp.all_results if r.protocol == "robot" for s in r.scenes}
     table = tables.robot_table(
-        {r.label: r.results for r in inp.robot},
+        {r.label: r.results for r in inp.robot if r.enters("robot")},
         scenarios=[s for s in ROBOT_SCENARIOS if s in present],
         scenario_labels=ROBOT_LABELS,
         reported_columns=reported,
@@ -557,7 +589,9 @@ def _has_probabilistic(row: Row) -> bool:
 
 
 def probabilistic(inp: Inputs) -> Table:
-    rows = {r.label: r.results for r in inp.eth if _has_probabilistic(r)}
+    rows = {
+        r.label: r.results for r in inp.eth if r.enters("probabilistic") and _has_probabilistic(r)
+    }
     title = "Probabilistic metrics per model and scene."
     if not rows:
         return placeholder_table("probabilistic", title, "no result holds probabilistic metrics")
@@ -571,7 +605,7 @@ def probabilistic(inp: Inputs) -> Table:
 
 
 def best_of_k(inp: Inputs) -> Table:
-    rows = {r.label: r.results for r in inp.eth}
+    rows = {r.label: r.results for r in inp.eth if r.enters("table1_compare")}
     if not rows:
         return placeholder_table(
             "best_of_k", "Best-of-K: per-agent against joint minimum.", "no ETH/UCY results yet"

@@ -39,6 +39,12 @@ def register(sub) -> None:
     p.add_argument("--data-root", default=None, help="data folder (default $TRAJBENCH_DATA)")
     p.add_argument("--reports", default="reports", help="reports folder to read (default reports)")
     p.add_argument("--out", default=None, help="write renderings here (default: --reports)")
+    p.add_argument(
+        "--spec",
+        default=None,
+        help="benchmark spec (TOML) of the report's rows (default: <reports>/paper.toml, "
+        "the paper's own rows; see docs/plugins.md)",
+    )
     p.add_argument("--recompute", action="store_true", help="re-run stale evaluations first")
     p.add_argument("--force", action="store_true", help="with --recompute: re-run every job")
     p.add_argument("--only", default=None, help=f"comma-separated steps: {', '.join(STEPS)}")
@@ -105,6 +111,19 @@ def dry_run(plan: paper_jobs.Plan, reports: Path, data_root: Path) -> None:
         print(f"note: {note}")
 
 
+def load_paper_spec(path: str | None, reports: Path):
+    """``--spec``, else ``<reports>/paper.toml``, else None (the built-in rows: the same)."""
+    from trajbench.bench.spec import SpecError, load_spec
+    from trajbench.bench.spec_jobs import checked, default_spec
+
+    try:
+        if path is None:
+            return default_spec(reports)
+        return checked(load_spec(path, check_models=True))
+    except SpecError as e:
+        raise SystemExit(f"trajbench paper: {e}") from None
+
+
 def run(args) -> int:
     if args.threads:
         import torch
@@ -116,6 +135,7 @@ def run(args) -> int:
     needs_data = {"results", "latent", "timing"} & set(steps) or args.dry_run
     data_root = resolve_data_root(args.data_root, must_exist=bool(needs_data))
     data = data_root if data_root.is_dir() else None
+    spec = load_paper_spec(args.spec, reports)
     status = 0
     if {"results", "latent"} & set(steps) or args.dry_run:
         plan = paper_jobs.plan_jobs(
@@ -126,6 +146,7 @@ def run(args) -> int:
             rows=[g for value in args.rows for g in value.split(",") if g],
             latent="latent" in steps or args.dry_run,
             unfinished=args.unfinished,
+            spec=spec,
         )
         if "results" not in steps and not args.dry_run:
             plan.jobs, plan.paired = [], []
@@ -148,7 +169,7 @@ def run(args) -> int:
         from trajbench.bench.timing import run_timing
 
         run_timing(reports / "timing", data_root=data_root)
-    inp = paper.read_inputs(reports, unfinished=args.unfinished)
+    inp = paper.read_inputs(reports, unfinished=args.unfinished, spec=spec)
     for path in inp.unplanned:
         print(f"warning: unplanned result {path} is not used", file=sys.stderr)
     built = paper.build_tables(inp)

@@ -131,11 +131,14 @@ def _model_order(model: str) -> tuple[int, str]:
     return (TRAINED_MODELS.index(model) if model in TRAINED_MODELS else len(TRAINED_MODELS), model)
 
 
-def find_runs(reports: Path, *, unfinished: bool = False) -> list[Run]:
+def find_runs(
+    reports: Path, *, unfinished: bool = False, exclude: frozenset[str] = frozenset()
+) -> list[Run]:
     """Every finished ``runs/<model>/<scene>/seed<k>/best/``, grouped by (model, seed).
 
     A run still training (or stopped before its last epoch) is left out unless
-    ``unfinished``: its ``best/`` is a moving target.
+    ``unfinished``: its ``best/`` is a moving target. ``exclude``: folders that are no
+    model's (a benchmark spec's own trained rows, see ``spec_jobs``).
     """
     root = reports / "runs"
     found: dict[tuple[str, int], dict[str, Path]] = {}
@@ -144,6 +147,7 @@ def find_runs(reports: Path, *, unfinished: bool = False) -> list[Run]:
             seed_dir, scene_dir, model_dir = best.parent, best.parent.parent, best.parents[2]
             m = _SEED_DIR.match(seed_dir.name)
             ok = m and scene_dir.name in SCENES and (best / "weights.pt").is_file()
+            ok = ok and model_dir.name not in exclude
             if ok and (unfinished or run_finished(seed_dir)):
                 key = (model_dir.name, int(m.group(1)))
                 found.setdefault(key, {})[scene_dir.name] = best
@@ -173,6 +177,7 @@ class Job:
     protocol: str
     spec: EvalSpec
     train_seed: int | None = None
+    predictions: Path | None = None  # a spec's predictions row: scored with FilePredictions
 
     def path(self, reports: Path) -> Path:
         return reports / "results" / self.protocol / f"{self.name}.json"
@@ -284,22 +289,30 @@ def plan_jobs(
     rows: Sequence[str] = (),
     latent: bool = True,
     unfinished: bool = False,
+    spec: Any = None,
 ) -> Plan:
     """The jobs for the reports folder. ``metrics`` ("core", "all", or a comma list)
     replaces every job's default; ``rows`` keeps only job names matching a glob;
-    ``unfinished`` also evaluates runs that are still training (a preview)."""
+    ``unfinished`` also evaluates runs that are still training (a preview); ``spec`` (a
+    ``BenchmarkSpec``; None: the paper's rows) says which rows (``spec_jobs``)."""
+    from trajbench.bench import spec_jobs
+
+    bench_spec = spec  # the loop below names each EvalSpec ``spec``
     plan = Plan()
     eth_all = _metrics(metrics or ALL)
     robot_metrics = _metrics(metrics or CORE)
     core = _metrics(CORE)
     prob = list_metrics("probabilistic")
     official = _official_available(data_root)
-    runs = find_runs(reports, unfinished=unfinished)
+    runs = _spec_runs(reports, unfinished, spec)
+    own = spec_jobs.own_jobs(spec, reports, unfinished=unfinished)
 
-    def add(name: str, protocol: str, spec: EvalSpec, train_seed: int | None = None) -> None:
+    def add(name: str, protocol: str, job: EvalSpec, train_seed: int | None = None) -> None:
         if not selected(rows, name):
             return
-        plan.jobs.append(Job(name, protocol, spec, train_seed))
+        if not spec_jobs.keeps_builtin(bench_spec, name.removesuffix(PROB_SUFFIX)):
+            return
+        plan.jobs.append(Job(name, protocol, job, train_seed))
 
     for protocol in protocols:
         metric_set = eth_all if protocol == "eth_ucy" else robot_metrics
@@ -352,6 +365,24 @@ def plan_jobs(
                 overrides=run.overrides(),
             )
             add(run.name, protocol, spec, run.seed)
+        for job in own:
+            if robot and not spec_jobs.robot_ok(job):
+                continue
+            if not job.scenes:
+                plan.notes.append(f"{job.name}: no prediction files in {job.predictions}")
+                continue
+            if selected(rows, job.name, job.row.name):
+                eval_spec = EvalSpec(
+                    job.model,
+                    spec_jobs.weights_of(job, reports),
+                    scenes=SCENES if robot else job.scenes,
+                    seeds=job.row.seeds,
+                    metrics=metric_set,
+                    overrides=spec_jobs.overrides_of(job),
+                )
+                plan.jobs.append(
+                    Job(job.name, protocol, eval_spec, job.train_seed, job.predictions)
+                )
     if latent:
         for run in runs:
             if run.model in LATENT_MODELS:
@@ -361,6 +392,15 @@ def plan_jobs(
                         plan.latent.append(job)
     plan.paired = paired_jobs(runs, rows)
     return plan
+
+
+def _spec_runs(reports: Path, unfinished: bool, spec: Any) -> list[Run]:
+    """The runs found, less a spec's own rows' folders and the paper rows it leaves out."""
+    from trajbench.bench import spec_jobs
+
+    exclude = spec_jobs.own_run_folders(spec)
+    runs = find_runs(reports, unfinished=unfinished, exclude=exclude)
+    return [r for r in runs if spec_jobs.keeps_builtin(spec, r.model)]
 
 
 def paired_jobs(runs: Sequence[Run], rows: Sequence[str] = ()) -> list[PairedJob]:
@@ -390,15 +430,24 @@ class Expected:
     model_b: str | None = None
 
 
-def expected_results(reports: Path, *, unfinished: bool = False) -> dict[str, dict[str, Expected]]:
+def expected_results(
+    reports: Path, *, unfinished: bool = False, spec: Any = None
+) -> dict[str, dict[str, Expected]]:
     """Every result file ``paper`` may read, by folder (protocol, latent, paired) and job
     name: the union of what ``plan_jobs`` can write for the finished runs under
     ``reports`` (with ``unfinished``, the runs still training too: a preview), whatever
-    the data root. Any other file there is unplanned."""
-    runs = find_runs(reports, unfinished=unfinished)
+    the data root, for ``spec``'s rows (None: the paper's). Any other file there is
+    unplanned."""
+    from trajbench.bench import spec_jobs
+
+    runs = _spec_runs(reports, unfinished, spec)
+    own = spec_jobs.own_jobs(spec, reports, unfinished=unfinished)
     out: dict[str, dict[str, Expected]] = {p: {} for p in (*PROTOCOLS, "latent", "paired")}
     for protocol in PROTOCOLS:
         names = out[protocol]
+        for job in own:
+            if protocol != "robot" or spec_jobs.robot_ok(job):
+                names[job.name] = Expected(job.model, job.train_seed)
         names["social_stgcnn.official"] = Expected("social_stgcnn")
         names["constant_velocity"] = Expected("constant_velocity")
         names["constant_velocity_sampled"] = Expected("constant_velocity_sampled")
@@ -407,6 +456,10 @@ def expected_results(reports: Path, *, unfinished: bool = False) -> dict[str, di
         for run in runs:
             if protocol != "robot" or list(run.checkpoints) == list(SCENES):
                 names[run.name] = Expected(run.model, run.seed)
+        for builtin in [
+            n for n in names if not spec_jobs.keeps_builtin(spec, n.removesuffix(PROB_SUFFIX))
+        ]:
+            del names[builtin]
     for run in runs:
         if run.model in LATENT_MODELS:
             for scene in run.checkpoints:
@@ -421,6 +474,10 @@ def expected_results(reports: Path, *, unfinished: bool = False) -> dict[str, di
 
 def checkpoint_digests(job: Job, data_root: Path) -> dict[str, str]:
     """sha256 of each scene's checkpoint file (weights.pt of a checkpoint folder)."""
+    if job.predictions is not None:  # the prediction files' bytes decide the result
+        from trajbench.models.file_predictions import prediction_file
+
+        return {s: file_sha256(prediction_file(job.predictions, s)) for s in job.spec.scenes}
     if job.spec.weights is None:
         return {}
     scenes = SCENES if job.protocol == "robot" else job.spec.scenes
@@ -570,13 +627,37 @@ def run_job(job: Job, data_root: Path, digests: dict[str, str], progress: Callab
 
         result = run_robot(job.spec, data_root, include_robot=True, progress=progress)
     else:
+        spec = job.spec if job.predictions is None else _predictions_spec(job, data_root)
         stats: dict = {}
-        keep = stats if "ece" in job.spec.metrics else None
-        result = run_eval(job.spec, data_root, progress=progress, keep_stats=keep)
+        keep = stats if "ece" in spec.metrics else None
+        result = run_eval(spec, data_root, progress=progress, keep_stats=keep)
         _calibration_curves(result, stats)
+        if job.predictions is not None:  # as `trajbench eval --predictions` records it
+            result.config["predictions"] = str(job.predictions)
+            result.provenance["model_source"] = {
+                "predictions": str(job.predictions),
+                "version": spec.predictor.meta.version or None,
+            }
+            result.weights = f"predictions:{job.predictions}"
     result.config["checkpoint_sha256"] = digests
     result.config["paper_job"] = {"name": job.name, "train_seed": job.train_seed}
     return result
+
+
+def _predictions_spec(job: Job, data_root: Path) -> EvalSpec:
+    """The job's spec with its folder's ``FilePredictions`` as the predictor."""
+    from dataclasses import replace
+
+    from trajbench.models.file_predictions import FilePredictions
+
+    spec = job.spec
+    windows = {s: load_split(data_root, s, spec.split, strict=spec.strict) for s in spec.scenes}
+    predictor = FilePredictions(job.predictions, windows)
+    options = dict(spec.options)
+    if predictor.meta.has_gaussian:
+        # a file holds K samples; metrics that draw more (kde_nll) draw them from its Gaussians
+        options.setdefault("draw_source", "gaussian")
+    return replace(spec, predictor=predictor, options=options, model=predictor.meta.name)
 
 
 def run_latent_job(job: LatentJob, data_root: Path, reports: Path) -> None:

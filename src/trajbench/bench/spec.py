@@ -20,6 +20,8 @@ label = "Tiny MLP (plugin)"    # optional
 tables = ["table1_compare", "probabilistic"]
 options = {hidden = 32}        # model options (also the runs' model_kwargs)
 seeds = [0, 1, 2, 3, 4]        # sampling seeds of the evaluation (default [0])
+scenes = ["eth", "hotel"]      # scenes evaluated (default: all five; a trained row: its
+                               # runs' scenes; a predictions row: the folder's files)
 [row.train]
 scenes = ["eth", "hotel"]      # default: all five
 seeds = [0, 1, 2]              # training seeds (default [0])
@@ -46,7 +48,8 @@ else:  # pragma: no cover
 
 TABLES = ("table1_compare", "table2_latent", "table3_encoders", "robot", "probabilistic")
 ROW_KEYS = (
-    "name", "model", "label", "weights", "predictions", "tables", "options", "seeds", "train"
+    "name", "model", "label", "weights", "predictions", "tables", "options", "seeds", "scenes",
+    "train",
 )  # fmt: skip
 TRAIN_KEYS = ("scenes", "seeds", "config")
 TOP_KEYS = ("reference", "row")
@@ -76,6 +79,7 @@ class SpecRow:
     seeds: tuple[int, ...] = (0,)
     train: TrainPlan | None = None
     predictions: str | None = None  # a folder of prediction files (eval --predictions)
+    scenes: tuple[str, ...] | None = None  # evaluated scenes (None: see the module doc)
 
     def run_dir(self, reports: Path, scene: str, seed: int) -> Path:
         return Path(reports) / "runs" / self.name / scene / f"seed{seed}"
@@ -292,6 +296,14 @@ def _row(raw: Any, where: str) -> SpecRow:
                 "(model, options, scenes and seeds are row keys)"
             )
         train = TrainPlan(scenes, _int_list(t.get("seeds", [0]), "train.seeds", where), config)
+    scenes = None
+    if "scenes" in raw:
+        scenes = raw["scenes"]
+        if not (isinstance(scenes, list) and scenes and all(s in SCENES for s in scenes)):
+            raise SpecError(
+                f"{where}: scenes must be a non-empty list of {', '.join(SCENES)}, got {scenes!r}"
+            )
+        scenes = tuple(scenes)
     return SpecRow(
         name=raw["name"],
         model=raw["model"],
@@ -302,4 +314,5 @@ def _row(raw: Any, where: str) -> SpecRow:
         seeds=_int_list(raw.get("seeds", [0]), "seeds", where),
         train=train,
         predictions=raw.get("predictions"),
+        scenes=scenes,
     )

@@ -1,0 +1,118 @@
+"""Benchmark specs wired into ``paper --spec`` and ``campaign run/status --spec``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import tomllib
+from synthetic_root import synthetic_root
+
+from trajbench.bench import paper, paper_jobs
+from trajbench.bench.campaign import paper_grid
+from trajbench.bench.cli import main as cli_main
+from trajbench.bench.spec import SpecError, load_spec, parse_spec
+from trajbench.bench.spec_jobs import campaign_runs, checked
+
+ROOT = Path(__file__).resolve().parents[1]
+REPORTS = ROOT / "reports"
+DESCRIPTION = "Social-STGCNN, faithful port of the official implementation"
+
+
+def _jobs(plan: paper_jobs.Plan) -> list:
+    return [(j.name, j.protocol, j.spec.config(), j.train_seed) for j in plan.jobs] + [
+        ("latent", j.name) for j in plan.latent
+    ] + [("paired", j.name) for j in plan.paired]  # fmt: skip
+
+
+def test_the_default_spec_plans_todays_jobs_and_rows(tmp_path: Path):
+    spec = checked(load_spec(REPORTS / "paper.toml", check_models=True))
+    for protocols in (("eth_ucy", "robot"), ("eth_ucy",)):
+        plain = paper_jobs.plan_jobs(REPORTS, tmp_path, protocols=protocols)
+        with_spec = paper_jobs.plan_jobs(REPORTS, tmp_path, protocols=protocols, spec=spec)
+        assert _jobs(with_spec) == _jobs(plain) and with_spec.notes == plain.notes
+    assert paper_jobs.expected_results(REPORTS, spec=spec) == paper_jobs.expected_results(REPORTS)
+    rows = [(r.kind, r.label) for r in paper.read_inputs(REPORTS, spec=spec).eth]
+    assert rows == [(r.kind, r.label) for r in paper.read_inputs(REPORTS).eth]
+
+
+def test_the_default_spec_trains_the_paper_grid():
+    runs = campaign_runs(load_spec(REPORTS / "paper.toml"), REPORTS)
+    assert {(r.model, r.scene, r.seed) for r in runs} == {
+        (r.model, r.scene, r.seed) for r in paper_grid(3)
+    }
+    assert all(r.folder is None and r.sets == () for r in runs)
+
+
+def row(**extra):
+    return {"name": "mine", "model": "constant_velocity", "tables": ["table1_compare"], **extra}
+
+
+@pytest.mark.parametrize(
+    "doc, message",
+    [
+        ({"row": [row(name="spp_cvae")]}, "the paper's row of spp_cvae"),
+        ({"row": [row(tables=["table2_latent"])]}, "table2_latent show the paper's own models"),
+    ],
+)
+def test_rows_paper_cannot_honour_are_named(doc, message):
+    with pytest.raises(SpecError, match=message):
+        checked(parse_spec(doc))
+
+
+def test_an_untrainable_row_is_refused():
+    spec = parse_spec({"row": [row(train={"config": {"epochs": 2}})]})
+    with pytest.raises(SpecError, match="row 'mine': model constant_velocity is not trainable"):
+        campaign_runs(spec, Path("reports"))
+
+
+TINY = """
+[[row]]
+name = "tiny"
+model = "social_stgcnn"
+tables = ["table1_compare"]
+[row.train]
+scenes = ["eth"]
+config = {epochs = 2, batch_size = 4}
+
+[[row]]
+name = "cv"
+model = "constant_velocity"
+scenes = ["eth"]
+tables = ["table1_compare", "probabilistic"]
+"""
+
+
+def test_campaign_trains_a_spec_and_paper_shows_it(tmp_path: Path, monkeypatch, capsys):
+    monkeypatch.setenv("TRAJBENCH_CACHE", str(tmp_path / "cache"))
+    data = synthetic_root(tmp_path / "data")
+    spec = tmp_path / "tiny.toml"
+    spec.write_text(TINY)
+    reports = tmp_path / "reports"
+    common = ["--spec", str(spec), "--reports", str(reports)]
+    assert cli_main(["campaign", "status", *common]) == 0
+    assert "tiny    | eth     |      0 | new" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="--models: unknown nope"):
+        cli_main(["campaign", "run", *common, "--models", "nope"])
+    args = ["campaign", "run", *common, "--data-root", str(data), "--jobs", "1"]
+    assert cli_main(args) == 0, (reports / "runs/tiny/eth/seed0/stdout.log").read_text()
+    run = reports / "runs" / "tiny" / "eth" / "seed0"
+    config = tomllib.loads((run / "config.toml").read_text())
+    assert (config["model"], config["epochs"], config["batch_size"]) == ("social_stgcnn", 2, 4)
+    assert (run / "best" / "weights.pt").is_file()
+    capsys.readouterr()
+    assert cli_main(["campaign", "status", *common]) == 0
+    assert "tiny    | eth     |      0 | done" in capsys.readouterr().out
+
+    # the spec's rows only (none of the paper's), each in the tables it lists
+    paper_args = ["paper", *common, "--data-root", str(data), "--no-progress"]
+    assert cli_main([*paper_args, "--recompute", "--only", "results,tables"]) == 0
+    names = sorted(p.name for p in (reports / "results" / "eth_ucy").glob("*.json"))
+    assert names == ["cv.json", "tiny.seed0.json"]
+    table = (reports / "tables" / "table1_compare.md").read_text()
+    assert f"{DESCRIPTION} [config differs: batch_size=4, epochs=2], trained (1 seed)" in table
+    assert "constant velocity (last observed displacement)" in table
+    assert "No trained runs" not in table and "No result of the official" not in table
+    prob = (reports / "tables" / "probabilistic.md").read_text()
+    assert "constant velocity (last" in prob and DESCRIPTION not in prob
+    assert "warning: unplanned" not in capsys.readouterr().err

@@ -12,17 +12,12 @@ import subprocess
 import sys
 import textwrap
 from pathlib import Path
-from types import SimpleNamespace
 
 import pytest
 from synthetic_root import synthetic_root
 
 import trajbench
 from trajbench.bench.cli import main as cli_main
-from trajbench.bench.spec import load_spec
-from trajbench.protocols.results import EvalResult
-from trajbench.reports.render import to_markdown
-from trajbench.reports.tables import comparison_table
 
 pytestmark = pytest.mark.skipif(
     importlib.util.find_spec("trajbench_example_plugin") is None,
@@ -56,6 +51,7 @@ SPEC = """
 [[row]]
 name = "example_drift"
 model = "example_drift"
+scenes = ["eth"]
 tables = ["table1_compare"]
 
 [[row]]
@@ -156,20 +152,22 @@ def test_walkthrough(root: Path, tmp_path: Path, capsys):
         assert ext["scenes"][0]["metrics"][m] == pytest.approx(cv.scenes[0].metrics[m], abs=1e-4)
     assert ext["scenes"][0]["metrics"]["nll"] is not None  # the file's Gaussians are scored
 
-    # 6. entered in a spec and shown in Table I (the pure writer `trajbench paper` uses)
+    # 6. entered in a spec, trained by the campaign and shown in Table I by `paper --spec`
     spec_file = tmp_path / "bench.toml"
-    spec_file.write_text(SPEC.format(run_dir=run_dir, preds=preds))
-    spec = load_spec(spec_file, check_models=True)
-    results = {"example_drift": drift, "example_mlp": mlp, "external": ext}
-    rows = {}
-    for row in spec.rows_for("table1_compare"):
-        result = EvalResult.from_dict(results[row.name])
-        # a predictions row is labelled by its folder's meta.json (the result's model name)
-        meta = SimpleNamespace(description=result.model) if row.predictions else None
-        rows[spec.label(row, meta)] = [result]
-    table = to_markdown(comparison_table(rows, reported=None, scenes=("eth",)))
-    assert "Tiny MLP (plugin) [config differs: batch_size=4, epochs=2]" in table
+    spec_file.write_text(SPEC.format(preds=preds))
+    reports = tmp_path / "reports"
+    spec = ["--spec", spec_file, "--reports", reports]
+    assert run("campaign", "run", *spec, *data, "--jobs", "1") == 0
+    assert (reports / "runs" / "example_mlp" / "eth" / "seed0" / "best" / "weights.pt").is_file()
+    assert (
+        run("paper", *spec, *data, "--recompute", "--only", "results,tables", "--no-progress") == 0
+    )
+    assert "unplanned" not in capsys.readouterr().err
+    table = (reports / "tables" / "table1_compare.md").read_text()
+    assert "Tiny MLP (plugin) [config differs: batch_size=4, epochs=2], trained (1 seed)" in table
     assert "external_cv" in table and "constant velocity + random-walk noise" in table
+    prob = (reports / "tables" / "probabilistic.md").read_text()
+    assert "Tiny MLP (plugin)" in prob and "external_cv" not in prob
 
     # 7. as a pandas table, with provenance
     df = trajbench.load_results(res)

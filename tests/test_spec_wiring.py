@@ -12,7 +12,7 @@ from trajbench.bench import paper, paper_jobs
 from trajbench.bench.campaign import paper_grid
 from trajbench.bench.cli import main as cli_main
 from trajbench.bench.spec import SpecError, load_spec, parse_spec
-from trajbench.bench.spec_jobs import campaign_runs, checked
+from trajbench.bench.spec_jobs import builtin_labels, campaign_runs, checked
 
 ROOT = Path(__file__).resolve().parents[1]
 REPORTS = ROOT / "reports"
@@ -116,3 +116,21 @@ def test_campaign_trains_a_spec_and_paper_shows_it(tmp_path: Path, monkeypatch, 
     prob = (reports / "tables" / "probabilistic.md").read_text()
     assert "constant velocity (last" in prob and DESCRIPTION not in prob
     assert "warning: unplanned" not in capsys.readouterr().err
+
+
+def test_a_paper_row_takes_the_specs_label_and_is_marked_off_the_reference():
+    doc = {
+        "row": [
+            {"name": "social_stgcnn", "model": "social_stgcnn", "tables": ["table1_compare"],
+             "train": {"config": {"epochs": 3}}},
+            {"name": "constant_velocity", "model": "constant_velocity", "label": "CV",
+             "tables": ["table1_compare"]},
+        ]
+    }  # fmt: skip
+    labels = builtin_labels(checked(parse_spec(doc)))
+    assert labels == {
+        ("trained", "social_stgcnn"): f"{DESCRIPTION} [config differs: epochs=3]",
+        ("baseline", "constant_velocity"): "CV",
+    }
+    (run,) = [r for r in campaign_runs(parse_spec(doc), Path("r")) if r.scene == "eth"]
+    assert run.folder is None and run.sets == ("epochs=3",)

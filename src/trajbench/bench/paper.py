@@ -34,7 +34,13 @@ from trajbench.bench.paper_jobs import (
     find_runs,
     train_seed_of,
 )
-from trajbench.bench.spec_jobs import RowInfo, keeps_builtin, own_run_folders, row_infos
+from trajbench.bench.spec_jobs import (
+    RowInfo,
+    builtin_labels,
+    keeps_builtin,
+    own_run_folders,
+    row_infos,
+)
 from trajbench.bench.timing import load_timing, render_timing
 from trajbench.bench.weights import OFFICIAL
 from trajbench.datasets.cache import file_sha256
@@ -112,7 +118,13 @@ class Row:
 
 
 def model_label(model: str) -> str:
-    return MODEL_LABELS.get(model, model)
+    """The paper's name of a model, else its ``ModelMeta.description``, else its name."""
+    if model in MODEL_LABELS:
+        return MODEL_LABELS[model]
+    try:
+        return create_model(model).meta.description or model
+    except (KeyError, ValueError, TypeError):
+        return model
 
 
 def result_kind(result: EvalResult) -> str:
@@ -123,13 +135,16 @@ def result_kind(result: EvalResult) -> str:
     return "trained" if train_seed_of(result) is not None else "other"
 
 
-def _row_label(kind: str, model: str, results: Sequence[EvalResult]) -> str:
+def _row_label(
+    kind: str, model: str, results: Sequence[EvalResult], given: str | None = None
+) -> str:
+    """``given``: a spec's label of the row (the official row's whole label)."""
     if kind == "official":
-        return f"{model_label(model)}, official checkpoints"
+        return given or f"{model_label(model)}, official checkpoints"
     if kind == "trained":
-        return f"{model_label(model)}, trained ({_seed_count(results)})"
+        return f"{given or model_label(model)}, trained ({_seed_count(results)})"
     if kind == "baseline":
-        return model_label(model)
+        return given or model_label(model)
     return default_row_label(results[0])
 
 
@@ -184,11 +199,14 @@ def _job_name(result: EvalResult) -> str | None:
 
 
 def build_rows(
-    results: Sequence[EvalResult], own: Mapping[str, RowInfo] | None = None
+    results: Sequence[EvalResult],
+    own: Mapping[str, RowInfo] | None = None,
+    labels: Mapping[tuple[str, str], str] | None = None,
 ) -> list[Row]:
     """Results grouped into rows, in table order (official, trained, baselines, a spec's
-    own rows, other). ``own``: job name -> how a spec's own row shows (``spec_jobs``)."""
-    own = own or {}
+    own rows, other). ``own``: job name -> how a spec's own row shows; ``labels``: (kind,
+    model) -> a spec's label of a paper row (``spec_jobs``)."""
+    own, labels = own or {}, labels or {}
     groups: dict[tuple[str, str], list[EvalResult]] = {}
     for r in results:
         info = own.get(_job_name(r) or "")
@@ -205,7 +223,8 @@ def build_rows(
             label = f"{info.label}, trained ({_seed_count(rs)})" if info.trained else info.label
             rows.append(Row(k, rs[0].model, label, rs, info.tables, info.order))
         else:
-            rows.append(Row(k, rs[0].model, _row_label(k, rs[0].model, rs), rs))
+            label = _row_label(k, rs[0].model, rs, labels.get((k, rs[0].model)))
+            rows.append(Row(k, rs[0].model, label, rs))
     return sorted(rows, key=_row_order)
 
 
@@ -391,9 +410,10 @@ def read_inputs(reports: Path, *, unfinished: bool = False, spec: Any = None) ->
     unplanned: list[Path] = []
     expected = expected_results(reports, unfinished=unfinished, spec=spec)
     own = row_infos(spec, reports, unfinished=unfinished)
+    labels = builtin_labels(spec)
     results = reports / "results"
-    eth = build_rows(load_results(results / "eth_ucy", expected["eth_ucy"], unplanned), own)
-    robot = build_rows(load_results(results / "robot", expected["robot"], unplanned), own)
+    eth = build_rows(load_results(results / "eth_ucy", expected["eth_ucy"], unplanned), own, labels)
+    robot = build_rows(load_results(results / "robot", expected["robot"], unplanned), own, labels)
     latent = load_latent(results / "latent", expected["latent"], unplanned)
     timing = load_timing(reports / "timing" / "timing.json")
     paired = load_paired(results / "paired", expected["paired"], unplanned)

@@ -218,6 +218,21 @@ class _Meta:
     description: str
 
 
+def builtin_labels(spec: BenchmarkSpec | None) -> dict[tuple[str, str], str]:
+    """(row kind, model) -> the label a spec gives a paper row (its ``label``, else the
+    model's ``ModelMeta.description``, marked where its training config departs); the
+    paper's rows without a spec keep ``paper.MODEL_LABELS``."""
+    out: dict[tuple[str, str], str] = {}
+    for row in [] if spec is None else spec.rows:
+        if row.name not in BUILTIN:
+            continue
+        kind = "official" if row.name.endswith(".official") else "trained"
+        if row.train is None and kind == "trained":
+            kind = "baseline"
+        out[(kind, row.model)] = spec.label(row)
+    return out
+
+
 # ---------------------------------------------------------------------------- campaign
 
 

@@ -367,6 +367,11 @@ def plan_jobs(
             add(run.name, protocol, spec, run.seed)
         for job in own:
             if robot and not spec_jobs.robot_ok(job):
+                if "robot" in job.row.tables and selected(rows, job.name, job.row.name):
+                    plan.notes.append(
+                        f"{job.name}: robot protocol skipped, it needs all five leave-one-out "
+                        "checkpoints and a model (not prediction files)"
+                    )
                 continue
             if not job.scenes:
                 plan.notes.append(f"{job.name}: no prediction files in {job.predictions}")

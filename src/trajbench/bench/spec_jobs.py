@@ -41,7 +41,7 @@ def default_spec(reports: Path) -> BenchmarkSpec | None:
     """``<reports>/paper.toml`` when there is one, else None: the built-in rows, which
     are the same rows (tests/test_spec_wiring.py checks they plan the same jobs)."""
     path = Path(reports) / SPEC_FILE
-    return checked(load_spec(path)) if path.is_file() else None
+    return checked(load_spec(path, check_models=True)) if path.is_file() else None
 
 
 def checked(spec: BenchmarkSpec) -> BenchmarkSpec:

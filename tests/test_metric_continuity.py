@@ -21,6 +21,7 @@ import pytest
 import torch
 from helpers import random_windows
 
+from trajbench.models.base import call_predict
 from trajbench.models.registry import _REGISTRY, create_model, list_models
 from trajbench.protocols.evaluate import evaluate_windows
 from trajbench.protocols.metric_registry import list_metrics
@@ -61,8 +62,8 @@ class Perturbed:
     def __getattr__(self, name):
         return getattr(self.__dict__["model"], name)
 
-    def predict(self, batch, *, num_samples, generator):
-        p = self.model.predict(batch, num_samples=num_samples, generator=generator)
+    def predict(self, batch, *, num_samples, noise):
+        p = call_predict(self.model, batch, num_samples=num_samples, noise=noise)
         g = torch.Generator().manual_seed(1234)
         sign = torch.randint(0, 2, p.samples.shape, generator=g).to(p.samples.dtype) * 2 - 1
         return dataclasses.replace(p, samples=p.samples * (1 + self.rel * sign))

@@ -92,7 +92,7 @@ def dry_run(plan: paper_jobs.Plan, reports: Path, data_root: Path) -> None:
             state = f"cannot run: {e}"
         cfg = job.spec
         print(
-            f"{job.protocol}/{job.name}: {state}  ({len(cfg.scenes)} scenes, "
+            f"{job.where}/{job.name}: {state}  ({len(cfg.scenes)} scenes, "
             f"seeds {list(cfg.seeds)}, {len(cfg.metrics)} metrics)"
         )
     for job in plan.latent:

@@ -6,7 +6,11 @@ Layout (the contract with the training campaign), under the reports folder:
   config.toml); not every (model, scene, seed) needs to exist.
 - ``results/eth_ucy/<job>.json``, ``results/robot/<job>.json``: one ``EvalResult`` per
   job; ``results/latent/<model>.seed<k>.<scene>.json``: CVAE latent diagnostics;
-  ``results/paired/<A>_vs_<B>.seed<k>.json``: paired bootstrap CIs of A - B (``PAIRED``).
+  ``results/paired/<A>_vs_<B>.seed<k>.json``: paired bootstrap CIs of A - B (``PAIRED``);
+  ``results/spread_matched/<job>.json`` and ``results/qmc/<job>.json``: the same ETH/UCY
+  rows (``sampling_jobs``) at the temperature chosen on validation
+  (``bench.temperature``) and under the quasi-Monte Carlo sampler, in folders of their
+  own so they never pool into the default rows.
 
 Jobs: the official Social-STGCNN checkpoints (5 sampling seeds), the constant-velocity
 baselines, and every training run found (one sampling seed, the scenes that exist). The
@@ -61,6 +65,17 @@ LATENT_MODELS = ("cvae_stgcnn.z20", "spp_cvae", "cvae_stgcnn.z10", "cvae_stgcnn.
 # have: the paper's central claim is that the CVAE lowers FDE against Social-STGCNN, and
 # the SPP ablation is set against the same baseline.
 PAIRED = (("cvae_stgcnn.z20", "social_stgcnn"), ("spp_cvae", "social_stgcnn"))
+# Sampling variants of the ETH/UCY rows (issue 18 item 4), each in its own results folder:
+# spread-matched best-of-K (temperature chosen per scene on val, test read once) and the
+# scrambled-Sobol sampler. The rows: the official checkpoints, the baseline with a spread
+# to scale, and every finished run of these trained models.
+SPREAD = "spread_matched"
+QMC = "qmc"
+SAMPLING_FOLDERS = (SPREAD, QMC)
+SAMPLING_MODELS = ("social_stgcnn", "cvae_stgcnn.z20")
+SAMPLING_BASELINES = ("constant_velocity_sampled",)
+# spread-matched: best-of-K and the calibration metrics at the chosen temperature
+SPREAD_METRICS = ("ade", "fde", "ade_joint", "fde_joint", "nll", "kde_nll", "kde_degenerate", "ece")
 SAMPLING_SEEDS = (0, 1, 2, 3, 4)
 CORE = "core"
 ALL = "all"
@@ -69,6 +84,8 @@ _SEED_DIR = re.compile(r"seed(\d+)$")
 _SEED_IN_SPEC = re.compile(r"/seed(\d+)/")
 # What decides a result; a stored result with the same values is not recomputed.
 MATCH_KEYS = ("model", "scenes", "split", "k", "seeds", "metrics", "strict", "overrides")
+# results made before the sampler was recorded used i.i.d. normals
+DEFAULT_SAMPLER = "mc"
 
 
 # ---------------------------------------------------------------------------- runs
@@ -167,15 +184,31 @@ def train_seed_of(result: EvalResult) -> int | None:
 
 @dataclass(frozen=True)
 class Job:
-    """One evaluation: ``results/<protocol>/<name>.json`` made from ``spec``."""
+    """One evaluation: ``results/<folder>/<name>.json`` made from ``spec``; the folder is
+    the protocol's unless the job is a sampling variant (``SAMPLING_FOLDERS``). A
+    spread-matched job (``grid`` set) chooses its temperature on val from ``grid`` by
+    ``criterion`` before it reads ``spec.split``."""
 
     name: str
     protocol: str
     spec: EvalSpec
     train_seed: int | None = None
+    folder: str | None = None
+    grid: tuple[float, ...] | None = None
+    criterion: str | None = None
+
+    @property
+    def where(self) -> str:
+        return self.folder or self.protocol
 
     def path(self, reports: Path) -> Path:
-        return reports / "results" / self.protocol / f"{self.name}.json"
+        return reports / "results" / self.where / f"{self.name}.json"
+
+    def temperature(self) -> dict[str, Any] | None:
+        """What decides a spread-matched result beyond its spec (not the chosen values)."""
+        if self.grid is None:
+            return None
+        return {"grid": [float(t) for t in self.grid], "criterion": self.criterion}
 
 
 @dataclass(frozen=True)
@@ -284,10 +317,13 @@ def plan_jobs(
     rows: Sequence[str] = (),
     latent: bool = True,
     unfinished: bool = False,
+    sampling: bool = True,
 ) -> Plan:
     """The jobs for the reports folder. ``metrics`` ("core", "all", or a comma list)
-    replaces every job's default; ``rows`` keeps only job names matching a glob;
-    ``unfinished`` also evaluates runs that are still training (a preview)."""
+    replaces every job's default; ``rows`` keeps only job names matching a glob (a
+    sampling variant also matches ``<folder>/<name>``, e.g. ``qmc/*``); ``unfinished``
+    also evaluates runs that are still training (a preview); ``sampling`` adds the
+    spread-matched and QMC variants of the ETH/UCY rows (``sampling_jobs``)."""
     plan = Plan()
     eth_all = _metrics(metrics or ALL)
     robot_metrics = _metrics(metrics or CORE)
@@ -360,7 +396,76 @@ def plan_jobs(
                     if selected(rows, run.name, job.name):
                         plan.latent.append(job)
     plan.paired = paired_jobs(runs, rows)
+    if sampling and "eth_ucy" in protocols:
+        plan.jobs += sampling_jobs(reports, runs, official is not None, metrics, rows)
     return plan
+
+
+def _sampling_rows(
+    reports: Path, runs: Sequence[Run], official: bool
+) -> list[tuple[str, EvalSpec, int | None]]:
+    """(name, spec of its model and weights, training seed) of every row with sampling
+    variants: the official checkpoints, ``SAMPLING_BASELINES``, the ``SAMPLING_MODELS``
+    runs."""
+    out: list[tuple[str, EvalSpec, int | None]] = []
+    if official:
+        out.append(("social_stgcnn.official", EvalSpec("social_stgcnn", OFFICIAL), None))
+    out += [(m, EvalSpec(m), None) for m in SAMPLING_BASELINES]
+    return out + [
+        (
+            r.name,
+            EvalSpec(
+                r.model,
+                r.weights_spec(reports),
+                scenes=list(r.checkpoints),
+                overrides=r.overrides(),
+            ),
+            r.seed,
+        )
+        for r in runs
+        if r.model in SAMPLING_MODELS
+    ]
+
+
+def sampling_jobs(
+    reports: Path,
+    runs: Sequence[Run],
+    official: bool,
+    metrics: str | None = None,
+    rows: Sequence[str] = (),
+    *,
+    grid: Sequence[float] | None = None,
+    criterion: str | None = None,
+) -> list[Job]:
+    """The spread-matched and QMC jobs of the rows of ``_sampling_rows``. The official
+    checkpoints and the baseline keep their default row's sampling seeds; a run has one.
+    ``metrics`` replaces the defaults (spread-matched: ``SPREAD_METRICS``, QMC: core)."""
+    from trajbench.bench.temperature import DEFAULT_CRITERION, DEFAULT_GRID
+
+    grid = tuple(float(t) for t in (grid or DEFAULT_GRID))
+    criterion = criterion or DEFAULT_CRITERION
+    jobs = []
+    for name, spec, train_seed in _sampling_rows(reports, runs, official):
+        seeds = (0,) if train_seed is not None else SAMPLING_SEEDS
+        variants = (
+            (SPREAD, _metrics(metrics or ",".join(SPREAD_METRICS)), "mc", grid),
+            (QMC, _metrics(metrics or CORE), "qmc", None),
+        )
+        for folder, metric_set, sampler, job_grid in variants:
+            if not selected(rows, name, f"{folder}/{name}"):
+                continue
+            job_spec = EvalSpec(
+                spec.model,
+                spec.weights,
+                scenes=spec.scenes,
+                seeds=seeds,
+                metrics=metric_set,
+                sampler=sampler,
+                overrides=dict(spec.overrides),
+            )
+            crit = criterion if job_grid is not None else None
+            jobs.append(Job(name, "eth_ucy", job_spec, train_seed, folder, job_grid, crit))
+    return jobs
 
 
 def paired_jobs(runs: Sequence[Run], rows: Sequence[str] = ()) -> list[PairedJob]:
@@ -396,7 +501,8 @@ def expected_results(reports: Path, *, unfinished: bool = False) -> dict[str, di
     ``reports`` (with ``unfinished``, the runs still training too: a preview), whatever
     the data root. Any other file there is unplanned."""
     runs = find_runs(reports, unfinished=unfinished)
-    out: dict[str, dict[str, Expected]] = {p: {} for p in (*PROTOCOLS, "latent", "paired")}
+    folders = (*PROTOCOLS, "latent", "paired", *SAMPLING_FOLDERS)
+    out: dict[str, dict[str, Expected]] = {p: {} for p in folders}
     for protocol in PROTOCOLS:
         names = out[protocol]
         names["social_stgcnn.official"] = Expected("social_stgcnn")
@@ -413,6 +519,9 @@ def expected_results(reports: Path, *, unfinished: bool = False) -> dict[str, di
                 out["latent"][f"{run.name}.{scene}"] = Expected(run.model, run.seed, scene)
     for job in paired_jobs(runs):
         out["paired"][job.name] = Expected(job.a.model, job.a.seed, model_b=job.b.model)
+    for name, spec, train_seed in _sampling_rows(reports, runs, official=True):
+        for folder in SAMPLING_FOLDERS:
+            out[folder][name] = Expected(spec.model, train_seed)
     return out
 
 
@@ -441,7 +550,10 @@ def job_data_files(job: Job, data_root: Path) -> list[Path]:
         from trajbench.datasets.pamela import pamela_files
 
         return pamela_files(data_root / "pamela")
-    return [f for s in job.spec.scenes for f in split_files(data_root, s, job.spec.split)]
+    splits = ("val", job.spec.split) if job.grid is not None else (job.spec.split,)
+    # spread-matched reads val (to choose) before its split; its provenance has both
+    files = [f for s in job.spec.scenes for sp in splits for f in split_files(data_root, s, sp)]
+    return list(dict.fromkeys(files))
 
 
 def data_digests(job: Job, data_root: Path) -> dict[str, str]:
@@ -468,9 +580,12 @@ def _key(
     digests: dict[str, str],
     data: dict[str, str] | None,
     made_with: dict[str, int] = CURRENT_VERSIONS,
+    temperature: dict[str, Any] | None = None,
 ) -> str:
     key = {k: cfg.get(k) for k in MATCH_KEYS}
     key["metrics"] = sorted(key["metrics"] or [])  # registration order is import order
+    key["sampler"] = cfg.get("sampler") or DEFAULT_SAMPLER
+    key["temperature"] = temperature
     # the data files' bytes decide a result as much as the checkpoint's (issue 16)
     return _canonical(
         {
@@ -484,7 +599,15 @@ def _key(
 
 
 def job_key(job: Job, digests: dict[str, str], data: dict[str, str]) -> str:
-    return _key(job.spec.config(), job.protocol, digests, data)
+    return _key(job.spec.config(), job.protocol, digests, data, temperature=job.temperature())
+
+
+def stored_temperature(config: dict[str, Any]) -> dict[str, Any] | None:
+    """The grid and criterion a spread-matched result was chosen with (None: default)."""
+    t = config.get("temperature")
+    if not isinstance(t, dict):
+        return None
+    return {"grid": [float(x) for x in t.get("grid") or []], "criterion": t.get("criterion")}
 
 
 def stored_key(result: EvalResult) -> str:
@@ -494,6 +617,7 @@ def stored_key(result: EvalResult) -> str:
         result.config.get("checkpoint_sha256", {}),
         result.provenance.get("data_sha256"),
         versions(result.provenance),
+        stored_temperature(result.config),
     )
 
 
@@ -549,9 +673,13 @@ def _window_count(job: Job, data_root: Path, cache: dict) -> int:
     if job.protocol == "eth_ucy":
         n = 0
         for s in job.spec.scenes:
-            if s not in cache:
-                cache[s] = len(load_split(data_root, s, job.spec.split))
-            n += cache[s]
+            if (s, job.spec.split) not in cache:
+                cache[(s, job.spec.split)] = len(load_split(data_root, s, job.spec.split))
+            n += cache[(s, job.spec.split)]
+            if job.grid is not None:  # the validation sweep
+                if (s, "val") not in cache:
+                    cache[(s, "val")] = len(load_split(data_root, s, "val"))
+                n += cache[(s, "val")] * len(job.grid)
         return n * len(job.spec.seeds)
     if "robot" not in cache:
         from trajbench.bench.robot_eval import robot_rows
@@ -572,10 +700,24 @@ def run_job(job: Job, data_root: Path, digests: dict[str, str], progress: Callab
     else:
         stats: dict = {}
         keep = stats if "ece" in job.spec.metrics else None
-        result = run_eval(job.spec, data_root, progress=progress, keep_stats=keep)
+        if job.grid is not None:
+            from trajbench.bench.temperature import spread_matched_eval
+
+            result = spread_matched_eval(
+                job.spec,
+                data_root,
+                grid=job.grid,
+                criterion=job.criterion or "fde",
+                progress=progress,
+                keep_stats=keep,
+            )
+        else:
+            result = run_eval(job.spec, data_root, progress=progress, keep_stats=keep)
         _calibration_curves(result, stats)
     result.config["checkpoint_sha256"] = digests
     result.config["paper_job"] = {"name": job.name, "train_seed": job.train_seed}
+    if job.folder is not None:
+        result.config["paper_job"]["folder"] = job.folder
     return result
 
 
@@ -711,7 +853,7 @@ def recompute(
             continue
         path = job.path(reports)
         if not force and is_current(path, job_key(job, digests, data)):
-            summary.skipped.append(f"{job.protocol}/{job.name}")
+            summary.skipped.append(f"{job.where}/{job.name}")
         else:
             reason = unreadable_reason(path)
             if reason is not None:
@@ -721,20 +863,20 @@ def recompute(
     total = sum(_window_count(j, data_root, counts) for j, _ in todo)
     with tqdm(total=total, unit="win", disable=not progress, file=sys.stderr) as bar:
         for job, digests in todo:
-            bar.set_description(f"{job.protocol}/{job.name}")
-            failure = failure_path(reports, job.protocol, job.name)
+            bar.set_description(f"{job.where}/{job.name}")
+            failure = failure_path(reports, job.where, job.name)
             try:
                 result = run_job(job, data_root, digests, bar.update)
                 result.save(job.path(reports))
             except (FileNotFoundError, ValueError, KeyError, RuntimeError) as e:
                 error = f"{type(e).__name__}: {e}"
-                summary.failed.append((f"{job.protocol}/{job.name}", error))
+                summary.failed.append((f"{job.where}/{job.name}", error))
                 # kept for the report, so a missing row says why; cleared on success
-                record = {"job": job.name, "protocol": job.protocol, "error": error}
+                record = {"job": job.name, "protocol": job.where, "error": error}
                 atomic_write_json(failure, record)
                 continue
             failure.unlink(missing_ok=True)
-            summary.ran.append(f"{job.protocol}/{job.name}")
+            summary.ran.append(f"{job.where}/{job.name}")
             bar.write(f"wrote {job.path(reports)}")
         doc_jobs = [("latent", j, latent_is_current, run_latent_job) for j in plan.latent]
         doc_jobs += [("paired", j, paired_is_current, run_paired_job) for j in plan.paired]

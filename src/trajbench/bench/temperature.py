@@ -19,7 +19,7 @@ temperature closest to 1.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -80,6 +80,7 @@ def select_temperature(
     *,
     grid: Sequence[float] = DEFAULT_GRID,
     criterion: str = DEFAULT_CRITERION,
+    progress: Callable[[int], None] | None = None,
 ) -> TemperatureChoice:
     """Evaluate ``spec``'s model on ``scene``'s validation split at every temperature of
     ``grid`` and return the best by ``criterion``. Reads the validation split only."""
@@ -95,7 +96,7 @@ def select_temperature(
             metrics=[metric.name],
             overrides={**spec.overrides, option: float(t)},
         )
-        result = run_eval(trial, data_root, windows_by_scene={scene: windows})
+        result = run_eval(trial, data_root, windows_by_scene={scene: windows}, progress=progress)
         value = result.scenes[0].metrics[metric.name]
         values[str(float(t))] = value if value is not None and math.isfinite(value) else None
     scored = [(float(t), v) for t, v in values.items() if v is not None]
@@ -112,20 +113,25 @@ def spread_matched_eval(
     *,
     grid: Sequence[float] = DEFAULT_GRID,
     criterion: str = DEFAULT_CRITERION,
+    progress: Callable[[int], None] | None = None,
+    keep_stats: dict | None = None,
 ) -> EvalResult:
     """Per scene: choose the temperature on validation, then evaluate ``spec`` (its split,
     normally test, read once) at it. The result records every choice in
-    ``config["temperature"]`` and each scene's ``extra["temperature"]``."""
+    ``config["temperature"]`` and each scene's ``extra["temperature"]``; ``progress`` and
+    ``keep_stats`` as in ``run_eval`` (the stats of the final evaluation only)."""
     scenes_out, checksums, choices = [], {}, {}
     for scene in spec.scenes:
-        choice = select_temperature(spec, scene, data_root, grid=grid, criterion=criterion)
+        choice = select_temperature(
+            spec, scene, data_root, grid=grid, criterion=criterion, progress=progress
+        )
         choices[scene] = choice
         val_files = scene_data.split_files(data_root, scene, "val")
         checksums.update(scene_data.data_checksums(val_files, root=data_root))
         final = replace(
             spec, scenes=[scene], overrides={**spec.overrides, choice.option: choice.temperature}
         )
-        result = run_eval(final, data_root)
+        result = run_eval(final, data_root, progress=progress, keep_stats=keep_stats)
         checksums.update(result.provenance.get("data_sha256", {}))
         scene_result = result.scenes[0]
         scene_result.extra = {**scene_result.extra, "temperature": choice.to_dict()}

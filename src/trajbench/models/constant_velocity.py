@@ -19,9 +19,17 @@ from trajbench.models.registry import register_model
 
 
 class ConstantVelocity:
-    def __init__(self, heading_std_deg: float = 0.0):
-        self.heading_std = math.radians(heading_std_deg)
+    def __init__(self, heading_std_deg: float = 0.0, heading_scale: float = 1.0):
+        if not heading_scale > 0:
+            raise ValueError(f"heading_scale must be > 0, got {heading_scale!r}")
+        self.heading_std = math.radians(heading_std_deg) * float(heading_scale)
         sampled = heading_std_deg > 0
+        # the sampled variant's temperature for spread-matched best-of-K
+        # (trajbench.bench.temperature): the heading std x t
+        self.temperature_option = "heading_scale" if sampled else None
+        variant: dict = {"heading_std_deg": heading_std_deg}
+        if heading_scale != 1.0:
+            variant["heading_scale"] = float(heading_scale)
         self.meta = ModelMeta(
             name="constant_velocity_sampled" if sampled else "constant_velocity",
             description=(
@@ -30,7 +38,7 @@ class ConstantVelocity:
                 else "constant velocity (last observed displacement)"
             ),
             paper="Schöller et al., RA-L 2020",
-            variant={"heading_std_deg": heading_std_deg},
+            variant=variant,
         )
 
     def predict(
@@ -60,8 +68,8 @@ def constant_velocity(weights: str | None = None) -> ConstantVelocity:
 
 @register_model("constant_velocity_sampled")
 def constant_velocity_sampled(
-    weights: str | None = None, heading_std_deg: float = 25.0
+    weights: str | None = None, heading_std_deg: float = 25.0, heading_scale: float = 1.0
 ) -> ConstantVelocity:
     if weights is not None:
         raise ValueError("constant_velocity_sampled has no weights; drop --weights")
-    return ConstantVelocity(heading_std_deg)
+    return ConstantVelocity(heading_std_deg, heading_scale)

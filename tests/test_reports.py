@@ -171,6 +171,41 @@ PAIRED_DOCS = [
 ]
 
 
+def _spread(result: EvalResult, chosen: dict[str, float]) -> EvalResult:
+    result.config["temperature"] = {
+        "protocol": "spread_matched",
+        "option": "sigma_scale",
+        "selected_on": "val",
+        "criterion": "fde",
+        "grid": [0.75, 1.0, 1.5, 2.0],
+        "chosen": chosen,
+    }
+    return result
+
+
+def sampling_rows() -> list[tables.SamplingRow]:
+    """Synthetic default / spread-matched / QMC results: two rows, the second with two
+    training seeds that chose different temperatures on one scene, and no QMC."""
+    off = _result("social_stgcnn", "official", 0.4125, std=0.0071, extra=PROB)
+    off_spread = _spread(
+        _result("social_stgcnn", "official", 0.4375, std=0.005, extra=PROB),
+        dict.fromkeys(SCENES, 2.0),
+    )
+    off_qmc = _result("social_stgcnn", "official", 0.4, std=0.003)
+    cvae = [_result("cvae", f"seed{i}", 0.3975 + 0.02 * i, seed=i, extra=PROB) for i in range(2)]
+    cvae_spread = [
+        _spread(
+            _result("cvae", f"seed{i}", 0.4 + 0.02 * i, seed=i, extra={**PROB, "ece": 0.01}),
+            {**dict.fromkeys(SCENES, 1.5), "eth": 1.5 + i},
+        )
+        for i in range(2)
+    ]
+    return [
+        tables.SamplingRow("Social-STGCNN", [off], [off_spread], [off_qmc]),
+        tables.SamplingRow("CVAE", cvae, cvae_spread, []),
+    ]
+
+
 def all_tables() -> dict[str, render.Table]:
     r = rows()
     eth = {k: v for k, v in r.items() if k != "cv"}
@@ -200,6 +235,7 @@ def all_tables() -> dict[str, render.Table]:
         tables.probabilistic_table(r, scenes=("eth", "hotel")),
         tables.best_of_k_table(r),
         tables.paired_table(PAIRED_DOCS, label={"cvae": "CVAE", "stgcnn": "STGCNN"}.get),
+        tables.sampling_table(sampling_rows()),
         tables.timing_table(timing, machine=MACHINE, ratios=[("cvae_stgcnn.z20", "social_stgcnn")]),
     ]
     return {t.key: t for t in built}

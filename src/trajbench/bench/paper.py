@@ -27,6 +27,10 @@ from trajbench.atomic import atomic_write_text
 from trajbench.bench.list_cmd import parameter_count
 from trajbench.bench.paper_jobs import (
     LATENT_MODELS,
+    QMC,
+    SAMPLING_BASELINES,
+    SAMPLING_MODELS,
+    SPREAD,
     TRAINED_MODELS,
     Expected,
     Run,
@@ -82,6 +86,7 @@ TABLE_ORDER = (
     "probabilistic",
     "paired_bootstrap",
     "best_of_k",
+    "sampling",
     "latent_diagnostics",
     "latent_scenes",
 )
@@ -277,11 +282,15 @@ def _planned_paths(folder: Path, expected: Mapping[str, Expected], unplanned: li
 
 
 def load_results(
-    folder: Path, expected: Mapping[str, Expected], unplanned: list[Path]
+    folder: Path,
+    expected: Mapping[str, Expected],
+    unplanned: list[Path],
+    protocol: str | None = None,
 ) -> list[EvalResult]:
     """The planned ``EvalResult`` files in ``folder`` (a missing one: no row, its table says
-    so); an unreadable or impossible one raises ``ResultError``."""
-    protocol = folder.name
+    so); an unreadable or impossible one raises ``ResultError``. Their protocol is the
+    folder's name unless given (the sampling folders hold ETH/UCY results)."""
+    protocol = protocol or folder.name
     return [
         load_result(p, protocol, n, e) for n, p, e in _planned_paths(folder, expected, unplanned)
     ]
@@ -332,6 +341,30 @@ def load_paired(
     return out
 
 
+def load_sampling(
+    folder: Path, expected: Mapping[str, Expected], unplanned: list[Path]
+) -> list[EvalResult]:
+    """The planned results of a sampling folder (``SPREAD`` or ``QMC``): ETH/UCY results
+    that must record the spread-matched choice, or the QMC sampler."""
+    results = load_results(folder, expected, unplanned, protocol="eth_ucy")
+    for r in results:
+        name = (r.config.get("paper_job") or {}).get("name")
+        temperature = r.config.get("temperature")
+        if folder.name == SPREAD and not (
+            isinstance(temperature, dict) and isinstance(temperature.get("chosen"), dict)
+        ):
+            raise ResultError(
+                f"{folder / f'{name}.json'}: no config.temperature.chosen; expected a "
+                f"spread-matched result (`trajbench spread-match`); {_FIX}"
+            )
+        if folder.name == QMC and (r.config.get("sampler") != "qmc" or temperature):
+            raise ResultError(
+                f"{folder / f'{name}.json'}: sampler {r.config.get('sampler')!r}; expected "
+                f"'qmc' at temperature 1 (`trajbench eval --sampler qmc`); {_FIX}"
+            )
+    return results
+
+
 @dataclass
 class Inputs:
     """Everything the report is made from."""
@@ -345,6 +378,8 @@ class Inputs:
     paired: list[dict[str, Any]] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
     unplanned: list[Path] = field(default_factory=list)
+    spread: list[Row] = field(default_factory=list)  # results/spread_matched
+    qmc: list[Row] = field(default_factory=list)  # results/qmc
 
     @property
     def all_results(self) -> list[EvalResult]:
@@ -367,6 +402,8 @@ def read_inputs(reports: Path, *, unfinished: bool = False) -> Inputs:
     latent = load_latent(results / "latent", expected["latent"], unplanned)
     timing = load_timing(reports / "timing" / "timing.json")
     paired = load_paired(results / "paired", expected["paired"], unplanned)
+    spread = build_rows(load_sampling(results / SPREAD, expected[SPREAD], unplanned))
+    qmc = build_rows(load_sampling(results / QMC, expected[QMC], unplanned))
     for path in unplanned:
         notes.append(
             f"unplanned result {path.relative_to(reports).as_posix()} is not used: no job "
@@ -391,7 +428,7 @@ def read_inputs(reports: Path, *, unfinished: bool = False) -> Inputs:
         except (OSError, KeyError, TypeError, json.JSONDecodeError) as e:
             notes.append(f"skipped unreadable failure record {path.name}: {e}")
     runs = find_runs(reports)
-    return Inputs(reports, eth, robot, latent, timing, runs, paired, notes, unplanned)
+    return Inputs(reports, eth, robot, latent, timing, runs, paired, notes, unplanned, spread, qmc)
 
 
 # ---------------------------------------------------------------------------- tables
@@ -579,6 +616,61 @@ def best_of_k(inp: Inputs) -> Table:
     return tables.best_of_k_table(rows)
 
 
+def _with_seeds(results: Sequence[EvalResult], seeds: set) -> list[EvalResult]:
+    return [r for r in results if train_seed_of(r) in seeds]
+
+
+def sampling(inp: Inputs) -> Table:
+    """Each row of ``SAMPLING_MODELS`` / ``SAMPLING_BASELINES`` / the official checkpoints
+    that has a spread-matched or QMC result, beside its default results."""
+    title = "Each model under default, spread-matched and QMC sampling (ETH/UCY test)."
+    keys = [("official", "social_stgcnn")]
+    keys += [("trained", m) for m in SAMPLING_MODELS]
+    keys += [("baseline", m) for m in SAMPLING_BASELINES]
+
+    def find(rows: Sequence[Row], kind: str, model: str) -> Row | None:
+        return next((r for r in rows if r.kind == kind and r.model == model), None)
+
+    rows, notes = [], []
+    for kind, model in keys:
+        spread, qmc = find(inp.spread, kind, model), find(inp.qmc, kind, model)
+        if spread is None and qmc is None:
+            continue
+        default = find(inp.eth, kind, model)
+        default_results = default.results if default else []
+        label = (spread or qmc).label
+        if kind == "trained":
+            # the same training seeds in every column, so the columns compare like with like
+            seeds = {train_seed_of(r) for row in (spread, qmc) if row for r in row.results}
+            default_results = _with_seeds(default_results, seeds)
+            shown = ", ".join(str(s) for s in sorted(seeds))
+            label = f"{model_label(model)}, trained (seed{'s' if len(seeds) > 1 else ''} {shown})"
+            for name, row in (("spread-matched", spread), ("QMC", qmc)):
+                have = {train_seed_of(r) for r in row.results} if row else set()
+                if have != seeds:
+                    got = ", ".join(str(s) for s in sorted(have)) or "none"
+                    notes.append(f"{label}: {name} has training seeds {got} only.")
+        rows.append(
+            tables.SamplingRow(
+                label, default_results, spread.results if spread else [], qmc.results if qmc else []
+            )
+        )
+    if not rows:
+        return placeholder_table(
+            "sampling",
+            title,
+            "no spread-matched or QMC results yet (results/spread_matched, results/qmc: "
+            "`trajbench paper --recompute`)",
+        )
+    present = {s.scene for row in rows for r in (*row.spread, *row.qmc) for s in r.scenes}
+    scenes = [s for s in paper_numbers.SCENES if s in present]
+    notes.append(
+        "Trained rows: the default columns use the same training seeds as the "
+        "spread-matched and QMC ones."
+    )
+    return _with_notes(tables.sampling_table(rows, scenes=scenes), notes)
+
+
 # Latent diagnostics summary: (key in LatentDiagnostics, header, digits)
 _LATENT_COLUMNS = (
     ("kl_total", "KL(q‖p) (nats)", 2),
@@ -750,6 +842,7 @@ BUILDERS: Mapping[str, Callable[[Inputs], Table]] = {
     "probabilistic": probabilistic,
     "paired_bootstrap": paired,
     "best_of_k": best_of_k,
+    "sampling": sampling,
     "latent_diagnostics": latent_table,
     "latent_scenes": latent_scenes_table,
 }
@@ -831,6 +924,13 @@ def provenance_text(inp: Inputs) -> str:
         parts.append(results_provenance_markdown(results, title="Evaluation results"))
     else:
         parts += ["### Evaluation results", "", "None yet.", ""]
+    variants = [r for row in (*inp.spread, *inp.qmc) for r in row.results]
+    if variants:
+        parts.append(
+            results_provenance_markdown(
+                variants, title="Spread-matched and QMC results (results/spread_matched, qmc)"
+            )
+        )
     parts += ["### Latent diagnostics", ""]
     if inp.latent:
         lines = [

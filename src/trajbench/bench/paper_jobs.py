@@ -321,7 +321,7 @@ def plan_jobs(
 ) -> Plan:
     """The jobs for the reports folder. ``metrics`` ("core", "all", or a comma list)
     replaces every job's default; ``rows`` keeps only job names matching a glob (a
-    sampling variant also matches ``<folder>/<name>``, e.g. ``qmc/*``); ``unfinished``
+    sampling variant is named ``<folder>/<name>``, e.g. ``qmc/*``); ``unfinished``
     also evaluates runs that are still training (a preview); ``sampling`` adds the
     spread-matched and QMC variants of the ETH/UCY rows (``sampling_jobs``)."""
     plan = Plan()
@@ -452,7 +452,9 @@ def sampling_jobs(
             (QMC, _metrics(metrics or CORE), "qmc", None),
         )
         for folder, metric_set, sampler, job_grid in variants:
-            if not selected(rows, name, f"{folder}/{name}"):
+            # named with their folder: `--rows 'qmc/*'`, `--rows '*cvae*'`; a bare row name
+            # keeps selecting the default job only
+            if not selected(rows, f"{folder}/{name}"):
                 continue
             job_spec = EvalSpec(
                 spec.model,

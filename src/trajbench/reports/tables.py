@@ -683,3 +683,112 @@ def paired_table(docs: Sequence[Mapping[str, Any]], label: Callable[[str], str] 
         records=tuple(records),
         wide=True,
     )
+
+
+# ---------------------------------------------------------------------------- sampling
+
+
+@dataclass(frozen=True)
+class SamplingRow:
+    """One model under the three samplings: its default results, its spread-matched ones
+    (``config["temperature"]`` records the choice) and its QMC ones."""
+
+    label: str
+    default: Sequence[EvalResult]
+    spread: Sequence[EvalResult]
+    qmc: Sequence[EvalResult]
+
+
+# (metric, header, digits): the scene averages beside ADE / FDE
+SAMPLING_PROB = (("nll", "NLL AVG", 2), ("kde_nll", "KDE-NLL AVG", 2), ("ece", "ECE AVG", 3))
+
+
+def _chosen(result: EvalResult) -> Mapping[str, Any]:
+    t = result.config.get("temperature") if isinstance(result.config, Mapping) else None
+    return t.get("chosen", {}) if isinstance(t, Mapping) else {}
+
+
+def _temperature_text(values: Sequence[float]) -> str:
+    """``×2`` when every result chose the same; else each, in result order."""
+    if not values:
+        return "—"
+    if len(set(values)) == 1:
+        return f"×{values[0]:g}"
+    return " / ".join(f"×{v:g}" for v in values)
+
+
+def _grid_text(results: Sequence[EvalResult]) -> str:
+    protocols = {
+        (tuple(t.get("grid") or ()), t.get("criterion"), t.get("selected_on"))
+        for r in results
+        if isinstance(t := r.config.get("temperature"), Mapping)
+    }
+    parts = []
+    for grid, criterion, split in sorted(protocols, key=str):
+        grid_text = ", ".join(f"{g:g}" for g in grid)
+        parts.append(f"{{{grid_text}}} by {split} {criterion}")
+    return "; ".join(parts) or "none recorded"
+
+
+def sampling_table(
+    rows: Sequence[SamplingRow],
+    *,
+    scenes: Sequence[str] = SCENES,
+    metrics: tuple[str, str] = ("ade", "fde"),
+    key: str = "sampling",
+) -> Table:
+    """Each model under default, spread-matched and QMC sampling: ADE / FDE per scene and
+    AVG, the calibration averages, and the temperature each scene's checkpoint chose."""
+    header = (
+        "Model",
+        "Sampling",
+        *(scene_label(s) for s in scenes),
+        "AVG",
+        *(h for _, h, _ in SAMPLING_PROB),
+    )
+    records: list[Record] = []
+    groups = []
+    for row in rows:
+        lines = []
+        variants = (("default", row.default), ("spread-matched", row.spread), ("QMC", row.qmc))
+        for name, results in variants:
+            where = f"{row.label} [{name}]"
+            cells = _pair_cells(where, results, scenes, metrics, records)
+            prob = []
+            for metric, _, digits in SAMPLING_PROB:
+                cell = average(results, scenes, metric)
+                records.append(Record.of(where, AVG, metric, cell))
+                prob.append(fmt_cell(cell, digits))
+            lines.append((row.label if not lines else "", name, *cells, *prob))
+        temps = []
+        for s in scenes:
+            values = [float(v) for r in row.spread if (v := _chosen(r).get(s)) is not None]
+            temps.append(_temperature_text(values))
+            for v in values:
+                records.append(Record(f"{row.label} [spread-matched]", s, "temperature", v))
+        lines.append(("", "temperature (val)", *temps, "", *("" for _ in SAMPLING_PROB)))
+        groups.append(tuple(lines))
+    spread = [r for row in rows for r in row.spread]
+    notes = (
+        "Cells: ADE / FDE in metres, best-of-K (K as in each result, 20 by default), lower "
+        "is better; ± as in Table I. NLL, KDE-NLL (nats) and ECE: mean over the scenes, at "
+        "the row's sampling; — where not evaluated, n/a where undefined for the model.",
+        "default: the model as trained, i.i.d. normals. spread-matched: the sampling "
+        "temperature (σ × t for Social-STGCNN, the prior's std × t for the CVAEs, the "
+        "heading noise × t for the sampled constant velocity) chosen per checkpoint and "
+        f"scene from the grid {_grid_text(spread)}, on the validation split only; the test "
+        "split is read once, at the chosen temperature. QMC: temperature 1, normals from a "
+        "scrambled Sobol sequence per window (through the normal inverse CDF).",
+        "temperature (val): the chosen t per scene; one per training seed, in seed order, "
+        "where they differ.",
+    )
+    return Table(
+        key=key,
+        title="Each model under default, spread-matched and QMC sampling (ETH/UCY test).",
+        header=header,
+        groups=tuple(groups),
+        align=("l", "l", *("r" * (len(header) - 2))),
+        notes=notes,
+        records=tuple(records),
+        wide=True,
+    )

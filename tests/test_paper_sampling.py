@@ -97,7 +97,7 @@ def test_recompute_writes_spread_matched_and_qmc_results_and_renders_them(
     data, reports = tmp_path / "data", tmp_path / "reports"
     _data(data)
     args = ["paper", "--reports", str(reports), "--data-root", str(data), "--recompute",
-            "--only", "results,tables", "--protocols", "eth_ucy", "--rows",
+            "--only", "results,tables,readme", "--protocols", "eth_ucy", "--rows",
             "constant_velocity_sampled,*/constant_velocity_sampled", "--metrics", "ade,fde",
             "--no-progress"]  # fmt: skip
     assert main(args) == 0
@@ -117,6 +117,9 @@ def test_recompute_writes_spread_matched_and_qmc_results_and_renders_them(
     table = (reports / "tables" / "sampling.md").read_text("utf-8")
     assert "| Constant velocity, sampled heading (25 deg) | default " in table
     assert "temperature (val)" in table and "on the validation split only" in table
+    readme = (reports / "README.md").read_text("utf-8")
+    assert "## Default, spread-matched and QMC sampling" in readme
+    assert "Spread-matched and QMC results" in (reports / "provenance.md").read_text("utf-8")
     records = json.loads((reports / "tables" / "sampling.json").read_text("utf-8"))["records"]
     chosen = {r["column"]: r["value"] for r in records if r["metric"] == "temperature"}
     assert chosen == t["chosen"]

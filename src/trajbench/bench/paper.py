@@ -1027,6 +1027,15 @@ def readme_text(
         parts += [comparison.rstrip(), ""]
     else:
         parts += ["_Not written yet: `reports/comparison.md` is included here verbatim._", ""]
+    sampled = by_key.get("sampling")
+    if sampled is not None and sampled.header != ("Status",):
+        # the check of the comparison's obvious alternative: best-of-K at matched spread
+        parts += [
+            "## Default, spread-matched and QMC sampling",
+            "",
+            to_markdown(sampled).rstrip(),
+            "",
+        ]
     parts += ["## Tables", ""]
     for t in built:
         status = " — _not generated, see the file_" if t.header == ("Status",) else ""

@@ -189,14 +189,14 @@ def sampling_rows() -> list[tables.SamplingRow]:
     off = _result("social_stgcnn", "official", 0.4125, std=0.0071, extra=PROB)
     off_spread = _spread(
         _result("social_stgcnn", "official", 0.4375, std=0.005, extra=PROB),
-        dict.fromkeys(SCENES, 2.0),
+        {**dict.fromkeys(SCENES, 1.5), "eth": 1.0},
     )
     off_qmc = _result("social_stgcnn", "official", 0.4, std=0.003)
     cvae = [_result("cvae", f"seed{i}", 0.3975 + 0.02 * i, seed=i, extra=PROB) for i in range(2)]
     cvae_spread = [
         _spread(
             _result("cvae", f"seed{i}", 0.4 + 0.02 * i, seed=i, extra={**PROB, "ece": 0.01}),
-            {**dict.fromkeys(SCENES, 1.5), "eth": 1.5 + i},
+            {**dict.fromkeys(SCENES, 1.5), "eth": 1.5 + 0.5 * i},  # seed 1: the grid's end
         )
         for i in range(2)
     ]

@@ -730,6 +730,18 @@ def _grid_text(results: Sequence[EvalResult]) -> str:
     return "; ".join(parts) or "none recorded"
 
 
+def _edge_choices(results: Sequence[EvalResult]) -> tuple[int, int] | None:
+    """(choices at the smallest or largest temperature of their grid, all choices)."""
+    at_edge = total = 0
+    for r in results:
+        t = r.config.get("temperature")
+        grid = [float(g) for g in (t.get("grid") or [])] if isinstance(t, Mapping) else []
+        for v in _chosen(r).values():
+            total += 1
+            at_edge += bool(grid) and float(v) in (min(grid), max(grid)) and len(grid) > 1
+    return (at_edge, total) if at_edge else None
+
+
 def sampling_table(
     rows: Sequence[SamplingRow],
     *,
@@ -769,7 +781,7 @@ def sampling_table(
         lines.append(("", "temperature (val)", *temps, "", *("" for _ in SAMPLING_PROB)))
         groups.append(tuple(lines))
     spread = [r for row in rows for r in row.spread]
-    notes = (
+    notes = [
         "Cells: ADE / FDE in metres, best-of-K (K as in each result, 20 by default), lower "
         "is better; ± as in Table I. NLL, KDE-NLL (nats) and ECE: mean over the scenes, at "
         "the row's sampling; — where not evaluated, n/a where undefined for the model.",
@@ -781,14 +793,20 @@ def sampling_table(
         "scrambled Sobol sequence per window (through the normal inverse CDF).",
         "temperature (val): the chosen t per scene; one per training seed, in seed order, "
         "where they differ.",
-    )
+    ]
+    edge = _edge_choices(spread)
+    if edge:
+        notes.append(
+            f"{edge[0]} of {edge[1]} choices are at an end of the grid, where the validation "
+            "criterion was still improving: a wider grid could move those rows further."
+        )
     return Table(
         key=key,
         title="Each model under default, spread-matched and QMC sampling (ETH/UCY test).",
         header=header,
         groups=tuple(groups),
         align=("l", "l", *("r" * (len(header) - 2))),
-        notes=notes,
+        notes=tuple(notes),
         records=tuple(records),
         wide=True,
     )

@@ -134,3 +134,14 @@ def test_recompute_writes_spread_matched_and_qmc_results_and_renders_them(
 def test_sampling_table_placeholder_without_results(tmp_path: Path) -> None:
     table = paper.sampling(paper.read_inputs(tmp_path))
     assert table.header == ("Status",) and "spread-matched" in table.notes[0]
+
+
+def test_sampled_constant_velocity_has_a_heading_temperature() -> None:
+    base = create_model("constant_velocity_sampled")
+    hot = create_model("constant_velocity_sampled", heading_scale=2.0)
+    assert base.temperature_option == "heading_scale"
+    assert hot.heading_std == pytest.approx(2 * base.heading_std)
+    assert base.meta.variant == {"heading_std_deg": 25.0}  # unchanged at t = 1
+    assert create_model("constant_velocity").temperature_option is None
+    with pytest.raises(ValueError, match="heading_scale must be > 0"):
+        create_model("constant_velocity_sampled", heading_scale=0.0)

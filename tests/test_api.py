@@ -54,7 +54,10 @@ def test_evalspec_takes_metric_sets_and_scene_strings():
         ({"k": 0}, "k must be an integer >= 1"),
         ({"seeds": 0}, "seeds must be an integer >= 1"),
         ({"protocol": "nuscenes"}, "protocol must be one of eth_ucy, robot"),
-        ({"heading_stdd": 1.0}, "takes no option heading_stdd; it takes: heading_std_deg"),
+        (
+            {"heading_stdd": 1.0},
+            "takes no option heading_stdd; it takes: heading_scale, heading_std_deg",
+        ),
     ],
 )
 def test_evaluate_checks_arguments_like_the_cli(root, kwargs, message):

@@ -410,7 +410,10 @@ def test_eval_scores_the_val_split_with_model_options(tmp_path: Path, capsys, mo
     ade = [o["scenes"][0]["metrics"]["ade"] for o in outs]
     assert ade[1] < ade[0]
     assert cli_main([*args, "--model-option", "heading_stdd=1.0"]) == 2
-    assert "takes no option heading_stdd; it takes: heading_std_deg" in capsys.readouterr().err
+    assert (
+        "takes no option heading_stdd; it takes: heading_scale, heading_std_deg"
+        in capsys.readouterr().err
+    )
 
 
 DIVERGING = "test_train.diverging_standin"

@@ -27,6 +27,10 @@ from trajbench.atomic import atomic_write_text
 from trajbench.bench.list_cmd import parameter_count
 from trajbench.bench.paper_jobs import (
     LATENT_MODELS,
+    QMC,
+    SAMPLING_BASELINES,
+    SAMPLING_MODELS,
+    SPREAD,
     TRAINED_MODELS,
     Expected,
     Run,
@@ -90,6 +94,7 @@ TABLE_ORDER = (
     "probabilistic",
     "paired_bootstrap",
     "best_of_k",
+    "sampling",
     "latent_diagnostics",
     "latent_scenes",
 )
@@ -323,11 +328,15 @@ def _planned_paths(folder: Path, expected: Mapping[str, Expected], unplanned: li
 
 
 def load_results(
-    folder: Path, expected: Mapping[str, Expected], unplanned: list[Path]
+    folder: Path,
+    expected: Mapping[str, Expected],
+    unplanned: list[Path],
+    protocol: str | None = None,
 ) -> list[EvalResult]:
     """The planned ``EvalResult`` files in ``folder`` (a missing one: no row, its table says
-    so); an unreadable or impossible one raises ``ResultError``."""
-    protocol = folder.name
+    so); an unreadable or impossible one raises ``ResultError``. Their protocol is the
+    folder's name unless given (the sampling folders hold ETH/UCY results)."""
+    protocol = protocol or folder.name
     return [
         load_result(p, protocol, n, e) for n, p, e in _planned_paths(folder, expected, unplanned)
     ]
@@ -378,6 +387,30 @@ def load_paired(
     return out
 
 
+def load_sampling(
+    folder: Path, expected: Mapping[str, Expected], unplanned: list[Path]
+) -> list[EvalResult]:
+    """The planned results of a sampling folder (``SPREAD`` or ``QMC``): ETH/UCY results
+    that must record the spread-matched choice, or the QMC sampler."""
+    results = load_results(folder, expected, unplanned, protocol="eth_ucy")
+    for r in results:
+        name = (r.config.get("paper_job") or {}).get("name")
+        temperature = r.config.get("temperature")
+        if folder.name == SPREAD and not (
+            isinstance(temperature, dict) and isinstance(temperature.get("chosen"), dict)
+        ):
+            raise ResultError(
+                f"{folder / f'{name}.json'}: no config.temperature.chosen; expected a "
+                f"spread-matched result (`trajbench spread-match`); {_FIX}"
+            )
+        if folder.name == QMC and (r.config.get("sampler") != "qmc" or temperature):
+            raise ResultError(
+                f"{folder / f'{name}.json'}: sampler {r.config.get('sampler')!r}; expected "
+                f"'qmc' at temperature 1 (`trajbench eval --sampler qmc`); {_FIX}"
+            )
+    return results
+
+
 @dataclass
 class Inputs:
     """Everything the report is made from."""
@@ -392,6 +425,8 @@ class Inputs:
     notes: list[str] = field(default_factory=list)
     unplanned: list[Path] = field(default_factory=list)
     spec: Any = None  # the BenchmarkSpec of the rows (None: the paper's)
+    spread: list[Row] = field(default_factory=list)  # results/spread_matched
+    qmc: list[Row] = field(default_factory=list)  # results/qmc
 
     @property
     def all_results(self) -> list[EvalResult]:
@@ -417,6 +452,8 @@ def read_inputs(reports: Path, *, unfinished: bool = False, spec: Any = None) ->
     latent = load_latent(results / "latent", expected["latent"], unplanned)
     timing = load_timing(reports / "timing" / "timing.json")
     paired = load_paired(results / "paired", expected["paired"], unplanned)
+    spread = build_rows(load_sampling(results / SPREAD, expected[SPREAD], unplanned))
+    qmc = build_rows(load_sampling(results / QMC, expected[QMC], unplanned))
     for path in unplanned:
         notes.append(
             f"unplanned result {path.relative_to(reports).as_posix()} is not used: no job "
@@ -441,7 +478,9 @@ def read_inputs(reports: Path, *, unfinished: bool = False, spec: Any = None) ->
         except (OSError, KeyError, TypeError, json.JSONDecodeError) as e:
             notes.append(f"skipped unreadable failure record {path.name}: {e}")
     runs = find_runs(reports, exclude=own_run_folders(spec))
-    return Inputs(reports, eth, robot, latent, timing, runs, paired, notes, unplanned, spec)
+    return Inputs(
+        reports, eth, robot, latent, timing, runs, paired, notes, unplanned, spec, spread, qmc
+    )
 
 
 # ---------------------------------------------------------------------------- tables
@@ -633,6 +672,61 @@ def best_of_k(inp: Inputs) -> Table:
     return tables.best_of_k_table(rows)
 
 
+def _with_seeds(results: Sequence[EvalResult], seeds: set) -> list[EvalResult]:
+    return [r for r in results if train_seed_of(r) in seeds]
+
+
+def sampling(inp: Inputs) -> Table:
+    """Each row of ``SAMPLING_MODELS`` / ``SAMPLING_BASELINES`` / the official checkpoints
+    that has a spread-matched or QMC result, beside its default results."""
+    title = "Each model under default, spread-matched and QMC sampling (ETH/UCY test)."
+    keys = [("official", "social_stgcnn")]
+    keys += [("trained", m) for m in SAMPLING_MODELS]
+    keys += [("baseline", m) for m in SAMPLING_BASELINES]
+
+    def find(rows: Sequence[Row], kind: str, model: str) -> Row | None:
+        return next((r for r in rows if r.kind == kind and r.model == model), None)
+
+    rows, notes = [], []
+    for kind, model in keys:
+        spread, qmc = find(inp.spread, kind, model), find(inp.qmc, kind, model)
+        if spread is None and qmc is None:
+            continue
+        default = find(inp.eth, kind, model)
+        default_results = default.results if default else []
+        label = (spread or qmc).label
+        if kind == "trained":
+            # the same training seeds in every column, so the columns compare like with like
+            seeds = {train_seed_of(r) for row in (spread, qmc) if row for r in row.results}
+            default_results = _with_seeds(default_results, seeds)
+            shown = ", ".join(str(s) for s in sorted(seeds))
+            label = f"{model_label(model)}, trained (seed{'s' if len(seeds) > 1 else ''} {shown})"
+            for name, row in (("spread-matched", spread), ("QMC", qmc)):
+                have = {train_seed_of(r) for r in row.results} if row else set()
+                if have != seeds:
+                    got = ", ".join(str(s) for s in sorted(have)) or "none"
+                    notes.append(f"{label}: {name} has training seeds {got} only.")
+        rows.append(
+            tables.SamplingRow(
+                label, default_results, spread.results if spread else [], qmc.results if qmc else []
+            )
+        )
+    if not rows:
+        return placeholder_table(
+            "sampling",
+            title,
+            "no spread-matched or QMC results yet (results/spread_matched, results/qmc: "
+            "`trajbench paper --recompute`)",
+        )
+    present = {s.scene for row in rows for r in (*row.spread, *row.qmc) for s in r.scenes}
+    scenes = [s for s in paper_numbers.SCENES if s in present]
+    notes.append(
+        "Trained rows: the default columns use the same training seeds as the "
+        "spread-matched and QMC ones."
+    )
+    return _with_notes(tables.sampling_table(rows, scenes=scenes), notes)
+
+
 # Latent diagnostics summary: (key in LatentDiagnostics, header, digits)
 _LATENT_COLUMNS = (
     ("kl_total", "KL(q‖p) (nats)", 2),
@@ -804,6 +898,7 @@ BUILDERS: Mapping[str, Callable[[Inputs], Table]] = {
     "probabilistic": probabilistic,
     "paired_bootstrap": paired,
     "best_of_k": best_of_k,
+    "sampling": sampling,
     "latent_diagnostics": latent_table,
     "latent_scenes": latent_scenes_table,
 }
@@ -885,6 +980,13 @@ def provenance_text(inp: Inputs) -> str:
         parts.append(results_provenance_markdown(results, title="Evaluation results"))
     else:
         parts += ["### Evaluation results", "", "None yet.", ""]
+    variants = [r for row in (*inp.spread, *inp.qmc) for r in row.results]
+    if variants:
+        parts.append(
+            results_provenance_markdown(
+                variants, title="Spread-matched and QMC results (results/spread_matched, qmc)"
+            )
+        )
     parts += ["### Latent diagnostics", ""]
     if inp.latent:
         lines = [
@@ -981,6 +1083,15 @@ def readme_text(
         parts += [comparison.rstrip(), ""]
     else:
         parts += ["_Not written yet: `reports/comparison.md` is included here verbatim._", ""]
+    sampled = by_key.get("sampling")
+    if sampled is not None and sampled.header != ("Status",):
+        # the check of the comparison's obvious alternative: best-of-K at matched spread
+        parts += [
+            "## Default, spread-matched and QMC sampling",
+            "",
+            to_markdown(sampled).rstrip(),
+            "",
+        ]
     parts += ["## Tables", ""]
     for t in built:
         status = " — _not generated, see the file_" if t.header == ("Status",) else ""

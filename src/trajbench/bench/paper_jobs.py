@@ -434,7 +434,11 @@ def plan_jobs(
                         plan.latent.append(job)
     plan.paired = paired_jobs(runs, rows)
     if sampling and "eth_ucy" in protocols:
-        plan.jobs += sampling_jobs(reports, runs, official is not None, metrics, rows)
+        plan.jobs += [  # the variants of the rows the spec keeps
+            j
+            for j in sampling_jobs(reports, runs, official is not None, metrics, rows)
+            if spec_jobs.keeps_builtin(bench_spec, j.name)
+        ]
     return plan
 
 

@@ -145,12 +145,55 @@ def _row_label(
 ) -> str:
     """``given``: a spec's label of the row (the official row's whole label)."""
     if kind == "official":
-        return given or f"{model_label(model)}, official checkpoints"
-    if kind == "trained":
-        return f"{given or model_label(model)}, trained ({_seed_count(results)})"
-    if kind == "baseline":
-        return given or model_label(model)
-    return default_row_label(results[0])
+        label = given or f"{model_label(model)}, official checkpoints"
+    elif kind == "trained":
+        label = f"{given or model_label(model)}, trained ({_seed_count(results)})"
+    elif kind == "baseline":
+        label = given or model_label(model)
+    else:
+        label = default_row_label(results[0])
+    return label + vintage(results)
+
+
+def vintage(results: Sequence[EvalResult]) -> str:
+    """A mark for rows made before the current data pipeline or evaluation protocol:
+    checkpoints trained on older model inputs, or results evaluated by older code. Empty
+    for a current row."""
+    from trajbench.bench.paper_jobs import CURRENT_VERSIONS, versions
+
+    marks = []
+    trained = [v for r in results if (v := _trained_pipeline(r)) is not None]
+    if trained and min(trained) < CURRENT_VERSIONS["data_pipeline"]:
+        marks.append(f"trained on data pipeline {min(trained)}")
+    made = [versions(r.provenance) for r in results]
+    if any(m["data_pipeline"] < CURRENT_VERSIONS["data_pipeline"] for m in made) or any(
+        m["eval_protocol"] < CURRENT_VERSIONS["eval_protocol"] for m in made
+    ):
+        marks.append("evaluated by older code")
+    return f" [{'; '.join(marks)}]" if marks else ""
+
+
+def _trained_pipeline(result: EvalResult) -> int | None:
+    """The oldest data pipeline the result's checkpoints were trained on (their meta.json;
+    a checkpoint without the field predates it: 1), or None where none can be read."""
+    from trajbench.bench.paper_jobs import versions
+
+    found = []
+    for sc in result.scenes:
+        weights = (sc.extra or {}).get("weights")
+        if not isinstance(weights, str) or weights == OFFICIAL:
+            continue
+        path = Path(weights)
+        for meta in (path / "meta.json", path.parent / "meta.json"):
+            try:
+                with open(meta, encoding="utf-8") as f:
+                    doc = json.load(f)
+            except (OSError, ValueError):
+                continue
+            if isinstance(doc, dict) and "provenance" in doc:
+                found.append(versions(doc.get("provenance"))["data_pipeline"])
+            break
+    return min(found) if found else None
 
 
 def _seeds_per_scene(results: Sequence[EvalResult]) -> dict[str, set]:

@@ -104,6 +104,8 @@ def _prov() -> dict:
         "commit": "0" * 40,
         "dirty": False,
         "trajbench_version": "0.1.0",
+        "data_pipeline": 2,
+        "eval_protocol": 2,
         "torch_version": "2.13.0+cpu",
         "machine": {"cpu": "Test CPU", "cpu_count": 2, "torch_threads": 2},
         "seeds": [0],

@@ -165,7 +165,7 @@ def vintage(results: Sequence[EvalResult]) -> str:
     trained = [v for r in results if (v := _trained_pipeline(r)) is not None]
     if trained and min(trained) < CURRENT_VERSIONS["data_pipeline"]:
         marks.append(f"trained on data pipeline {min(trained)}")
-    made = [versions(r.provenance) for r in results]
+    made = [versions(r.provenance) for r in results if r.provenance]  # {}: made by hand
     if any(m["data_pipeline"] < CURRENT_VERSIONS["data_pipeline"] for m in made) or any(
         m["eval_protocol"] < CURRENT_VERSIONS["eval_protocol"] for m in made
     ):

@@ -44,8 +44,8 @@ def test_a_symlinked_output_is_written_through(tmp_path: Path) -> None:
 
 
 def test_a_bad_output_is_refused_before_the_evaluation(tmp_path: Path, monkeypatch, capsys):
-    from trajbench.bench import eval_cmd
-    from trajbench.bench.cli import main
+    from trajbench.cli import eval_cmd
+    from trajbench.cli.cli import main
 
     def no_work(*a, **kw):
         raise AssertionError("evaluated before checking --output")

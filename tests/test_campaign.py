@@ -7,10 +7,10 @@ from pathlib import Path
 
 import pytest
 
-from trajbench.bench import campaign
-from trajbench.bench.campaign import Run, epochs, paper_grid, status
-from trajbench.bench.cli import main
-from trajbench.bench.runlock import run_lock
+from trajbench.cli.cli import main
+from trajbench.train import campaign
+from trajbench.train.campaign import Run, epochs, paper_grid, status
+from trajbench.train.runlock import run_lock
 
 
 def _state(reports: Path, run: Run, done: int, planned: int = 250) -> None:
@@ -147,7 +147,7 @@ def test_a_failed_run_is_retried_a_bounded_number_of_times_a_diverged_one_never(
 
 
 def test_status_shows_a_ray_campaigns_queued_running_and_failed_runs(tmp_path: Path, capsys):
-    from trajbench.bench.campaign_state import CampaignState, load_state
+    from trajbench.train.campaign_state import CampaignState, load_state
 
     runs = [Run("social_stgcnn", s, 0) for s in ("eth", "hotel", "univ", "zara1", "zara2")]
     queued, live, failed, done, diverged = runs

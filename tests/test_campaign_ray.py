@@ -18,11 +18,11 @@ from types import SimpleNamespace
 import pytest
 import torch
 
-from trajbench.bench.campaign import Run, command, differing_weights, train_flags
-from trajbench.bench.campaign_state import load_state
-from trajbench.bench.cli import main
-from trajbench.bench.train import STATE_FILE
+from trajbench.cli.cli import main
 from trajbench.models.checkpoint import load_meta
+from trajbench.train.campaign import Run, command, differing_weights, train_flags
+from trajbench.train.campaign_state import load_state
+from trajbench.train.train import STATE_FILE
 
 ray = pytest.importorskip("ray", reason="the Ray extra is not installed (pip install -e '.[ray]')")
 pytestmark = pytest.mark.ray
@@ -35,7 +35,7 @@ HOOK = """
 import json, os, sys
 _config = os.environ.get("TB_TEST_KILL_CONFIG")
 _argv = getattr(sys, "orig_argv", [])
-if _config and os.path.isfile(_config) and "trajbench.bench.cli" in _argv and "train" in _argv:
+if _config and os.path.isfile(_config) and "trajbench.cli.cli" in _argv and "train" in _argv:
     _cfg = json.load(open(_config))
     _cell = [_argv[_argv.index(f) + 1] for f in ("--model", "--scene", "--seed") if f in _argv]
     if _cell == _cfg["run"]:
@@ -110,7 +110,7 @@ def reference(cluster) -> Path:
     reports = cluster.root / "local"
     for run in GRID:
         argv = command(run, reports, str(cluster.data), False, train_flags(EPOCHS))
-        assert argv[1:4] == ["-m", "trajbench.bench.cli", "train"]
+        assert argv[1:4] == ["-m", "trajbench.cli.cli", "train"]
         assert main(argv[3:]) == 0
     return reports
 
@@ -137,7 +137,7 @@ def _assert_resumed_on_a_worker(run_dir: Path) -> None:
 
 
 def test_tiny_grid_survives_a_killed_worker_bitwise(cluster, reference, capsys):
-    from trajbench.bench.campaign_ray import run_campaign_ray
+    from trajbench.train.campaign_ray import run_campaign_ray
 
     reports = cluster.root / "ray"
     marker = _arm_kill(cluster, reports)
@@ -167,7 +167,7 @@ def test_tiny_grid_survives_a_killed_worker_bitwise(cluster, reference, capsys):
 def test_without_a_shared_folder_results_are_shipped_back(cluster, reference):
     """Each attempt trains in a scratch folder on its worker; the driver's copy, written
     epoch by epoch, is what the retry resumes from after the kill."""
-    from trajbench.bench.campaign_ray import run_campaign_ray
+    from trajbench.train.campaign_ray import run_campaign_ray
 
     reports = cluster.root / "ray-ship"
     marker = _arm_kill(cluster, reports)

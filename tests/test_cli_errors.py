@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from trajbench.bench.cli import main
+from trajbench.cli.cli import main
 from trajbench.models.checkpoint import save_checkpoint
 from trajbench.models.registry import create_model
 
@@ -205,7 +205,7 @@ def test_a_bad_entry_in_a_split_folder_is_an_error(kind, env, capsys, monkeypatc
 
 def test_metric_options_list_matches_the_protocols() -> None:
     """The known options are exactly those the metrics read (``option(ctx, "name", ...)``)."""
-    from trajbench.bench.args import METRIC_OPTIONS
+    from trajbench.cli.args import METRIC_OPTIONS
 
     used = set()
     for path in SRC.glob("*.py"):
@@ -216,7 +216,7 @@ def test_metric_options_list_matches_the_protocols() -> None:
 def test_a_closed_pipe_is_not_a_traceback() -> None:
     """`trajbench list | head -1`: the reader goes away; no BrokenPipeError traceback."""
     child = (
-        "import sys; from trajbench.bench import cli, list_cmd\n"
+        "import sys; from trajbench.cli import cli, list_cmd\n"
         "list_cmd.list_models = lambda: ['constant_velocity'] * 2000\n"
         "sys.exit(cli.main(['list']))\n"
     )

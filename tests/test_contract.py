@@ -136,7 +136,7 @@ def test_nan_on_a_real_agent_names_the_window():
 
 
 def test_contract_errors_reach_the_user_as_one_line(capsys, monkeypatch):
-    from trajbench.bench import cli, eval_cmd
+    from trajbench.cli import cli, eval_cmd
 
     def fail(args):
         _eval(Swapped("swap"))

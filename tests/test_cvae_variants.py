@@ -228,9 +228,9 @@ def test_variants_train_their_own_loss_under_the_default_packing(name, kwargs, t
     with the variant's own loss: equal to one window per pass through
     ``model.training_loss``. A fast path that recomputes the paper's loss itself, without
     the ``kl_loss`` / ``window_kl`` hooks or the bounded heads, fails here."""
-    from trajbench.bench.config import TrainConfig
-    from trajbench.bench.train import TrainData, train
     from trajbench.models.checkpoint import load_state_dict
+    from trajbench.train.config import TrainConfig
+    from trajbench.train.train import TrainData, train
 
     windows = random_windows([2, 3, 4, 2, 3, 5, 2, 4, 3, 2], seed=9)
     data = TrainData.from_windows(windows[:8], windows[8:])

@@ -15,7 +15,7 @@ import torch
 from test_pamela import write_traj
 from test_paper import _synthetic_data
 
-from trajbench.bench.cli import main
+from trajbench.cli.cli import main
 from trajbench.datasets.pamela import load_pamela
 from trajbench.datasets.scenes import load_split, split_files
 

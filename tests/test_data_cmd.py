@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from trajbench.bench import cli
-from trajbench.bench.cli import main
+from trajbench.cli import cli
+from trajbench.cli.cli import main
 from trajbench.datasets import fetch as fetch_mod
 from trajbench.datasets.fetch import FetchError, ManifestEntry, fetch, load_manifest, verify
 from trajbench.datasets.scenes import resolve_data_root
@@ -26,7 +26,7 @@ URL = "https://example.invalid/"
 @pytest.fixture(autouse=True)
 def only_data_command(monkeypatch):
     """Keep these tests independent of the other sub-command modules."""
-    monkeypatch.setattr(cli, "COMMANDS", {"data": "trajbench.bench.data_cmd"})
+    monkeypatch.setattr(cli, "COMMANDS", {"data": "trajbench.cli.data_cmd"})
 
 
 @pytest.fixture

@@ -8,13 +8,13 @@ import pytest
 import torch
 from helpers import random_windows
 
-from trajbench.bench.campaign import Run, command, train_flags
-from trajbench.bench.cli import main as cli_main
-from trajbench.bench.config import ConfigError, TrainConfig
 from trajbench.bench.device import DeviceError, resolve_device
 from trajbench.bench.provenance import provenance
 from trajbench.bench.run_eval import EvalSpec, run_eval
-from trajbench.bench.train import TrainData, Trainer, train
+from trajbench.cli.cli import main as cli_main
+from trajbench.train.campaign import Run, command, train_flags
+from trajbench.train.config import ConfigError, TrainConfig
+from trajbench.train.train import TrainData, Trainer, train
 
 no_cuda = pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
 

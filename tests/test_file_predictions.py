@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from synthetic_root import synthetic_root
 
-from trajbench.bench.cli import main as cli_main
+from trajbench.cli.cli import main as cli_main
 from trajbench.datasets.export import window_id
 from trajbench.datasets.scenes import load_split
 from trajbench.models.file_predictions import FilePredictions, PredictionFileError

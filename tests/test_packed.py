@@ -13,11 +13,11 @@ import pytest
 import torch
 from helpers import random_windows
 
-from trajbench.bench.config import TrainConfig
-from trajbench.bench.train import TrainData, Trainer, WindowStore, train
 from trajbench.datasets.batch import TrajBatch, collate
 from trajbench.models import packed
 from trajbench.models.registry import create_model
+from trajbench.train.config import TrainConfig
+from trajbench.train.train import TrainData, Trainer, WindowStore, train
 
 MODELS = ["social_stgcnn", "cvae_stgcnn.z10", "spp_cvae"]
 EPOCH = 3  # w_KL > 0, so the KL term's gradient is checked too

@@ -18,10 +18,10 @@ import pytest
 import torch
 
 from trajbench.atomic import atomic_write_json
-from trajbench.bench import paper, paper_figures, paper_jobs
-from trajbench.bench.cli import main
+from trajbench.cli.cli import main
 from trajbench.models.checkpoint import save_checkpoint
 from trajbench.models.registry import create_model
+from trajbench.paper import paper, paper_figures, paper_jobs
 from trajbench.protocols.results import EvalResult, SceneResult
 from trajbench.reports.paper_numbers import SCENES
 

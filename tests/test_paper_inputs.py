@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 from test_paper import _checkpoint, _result
 
-from trajbench.bench.cli import main
+from trajbench.cli.cli import main
 
 SPEC = "reports/runs/cvae_stgcnn.z20/{scene}/seed%d/best"
 

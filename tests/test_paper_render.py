@@ -8,8 +8,8 @@ from pathlib import Path
 
 from test_paper_inputs import _reports
 
-from trajbench.bench import paper
-from trajbench.bench.cli import main
+from trajbench.cli.cli import main
+from trajbench.paper import paper
 
 
 def _render(reports: Path) -> int:
@@ -48,7 +48,7 @@ def test_a_render_killed_midway_leaves_the_old_set(tmp_path: Path, monkeypatch) 
 
 
 def test_an_interrupted_swap_is_finished_by_the_next_run(tmp_path: Path) -> None:
-    from trajbench.bench import staging
+    from trajbench.paper import staging
 
     out = tmp_path / "out"
     stage = staging.new_stage(out)

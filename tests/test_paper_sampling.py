@@ -10,10 +10,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from trajbench.bench import paper, paper_jobs
-from trajbench.bench.cli import main
+from trajbench.cli.cli import main
 from trajbench.models.checkpoint import save_checkpoint
 from trajbench.models.registry import create_model
+from trajbench.paper import paper, paper_jobs
 from trajbench.protocols.results import EvalResult
 
 SCENES = ("eth", "hotel", "univ", "zara1", "zara2")

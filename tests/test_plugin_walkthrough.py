@@ -17,7 +17,7 @@ import pytest
 from synthetic_root import synthetic_root
 
 import trajbench
-from trajbench.bench.cli import main as cli_main
+from trajbench.cli.cli import main as cli_main
 
 pytestmark = pytest.mark.skipif(
     importlib.util.find_spec("trajbench_example_plugin") is None,

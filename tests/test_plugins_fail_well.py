@@ -9,8 +9,8 @@ import pytest
 import torch
 from helpers import random_windows
 
-from trajbench.bench.cli import main as cli_main
 from trajbench.bench.provenance import provenance
+from trajbench.cli.cli import main as cli_main
 from trajbench.models.base import ModelMeta, Prediction, to_absolute
 from trajbench.models.checkpoint import save_checkpoint
 from trajbench.models.registry import (

@@ -10,15 +10,15 @@ import pytest
 import torch
 from helpers import random_windows
 
-from trajbench.bench.cli import main
-from trajbench.bench.config import TrainConfig
-from trajbench.bench.refit_prior import RefitConfig, prior_parameters, refit_prior, sha256_file
 from trajbench.bench.run_eval import EvalSpec
 from trajbench.bench.temperature import parse_grid, select_temperature, spread_matched_eval
-from trajbench.bench.train import TrainData, train
+from trajbench.cli.cli import main
 from trajbench.datasets import scenes as scene_data
 from trajbench.models.checkpoint import load_state_dict, save_checkpoint
 from trajbench.models.registry import create_model
+from trajbench.train.config import TrainConfig
+from trajbench.train.refit_prior import RefitConfig, prior_parameters, refit_prior, sha256_file
+from trajbench.train.train import TrainData, train
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -206,8 +206,8 @@ def test_cvae_temperature_option_and_grid_parsing():
 
 
 def test_refit_as_run_is_a_row_of_its_own(tmp_path: Path):
-    from trajbench.bench.paper_jobs import find_runs
-    from trajbench.bench.refit_prior import as_run_dir
+    from trajbench.paper.paper_jobs import find_runs
+    from trajbench.train.refit_prior import as_run_dir
 
     runs = tmp_path / "reports" / "runs"
     windows = random_windows([2, 3, 4, 2, 3, 5, 2, 4], seed=6)

@@ -10,9 +10,9 @@ from pathlib import Path
 import pytest
 from test_train import small_config, synthetic_data
 
-from trajbench.bench import campaign
-from trajbench.bench.cli import main
-from trajbench.bench.train import train
+from trajbench.cli.cli import main
+from trajbench.train import campaign
+from trajbench.train.train import train
 
 # a stand-in for a second `trajbench train` holding the run: flock on run.lock, then sleep
 HOLDER = """

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from trajbench.bench.campaign import paper_grid
-from trajbench.bench.spec import SpecError, load_spec, parse_spec
+from trajbench.paper.spec import SpecError, load_spec, parse_spec
+from trajbench.train.campaign import paper_grid
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -8,11 +8,11 @@ import pytest
 import tomllib
 from synthetic_root import synthetic_root
 
-from trajbench.bench import paper, paper_jobs
-from trajbench.bench.campaign import paper_grid
-from trajbench.bench.cli import main as cli_main
-from trajbench.bench.spec import SpecError, load_spec, parse_spec
-from trajbench.bench.spec_jobs import builtin_labels, campaign_runs, checked
+from trajbench.cli.cli import main as cli_main
+from trajbench.paper import paper, paper_jobs
+from trajbench.paper.spec import SpecError, load_spec, parse_spec
+from trajbench.paper.spec_jobs import builtin_labels, campaign_runs, checked
+from trajbench.train.campaign import paper_grid
 
 ROOT = Path(__file__).resolve().parents[1]
 REPORTS = ROOT / "reports"

@@ -18,9 +18,15 @@ import torch
 from helpers import random_windows
 from torch import nn
 
-from trajbench.bench.cli import main as cli_main
-from trajbench.bench.config import ConfigError, TrainConfig, parse_assignment
-from trajbench.bench.train import (
+from trajbench.cli.cli import main as cli_main
+from trajbench.datasets.batch import collate
+from trajbench.models.base import BivariateGaussian, ModelMeta
+from trajbench.models.checkpoint import load_meta, load_state_dict
+from trajbench.models.layers import STGCNBlock, masked
+from trajbench.models.losses import bivariate_nll
+from trajbench.models.registry import create_model, list_models, register_model
+from trajbench.train.config import ConfigError, TrainConfig, parse_assignment
+from trajbench.train.train import (
     STATE_FILE,
     OrderedRunningStats,
     TrainData,
@@ -29,12 +35,6 @@ from trajbench.bench.train import (
     pack,
     train,
 )
-from trajbench.datasets.batch import collate
-from trajbench.models.base import BivariateGaussian, ModelMeta
-from trajbench.models.checkpoint import load_meta, load_state_dict
-from trajbench.models.layers import STGCNBlock, masked
-from trajbench.models.losses import bivariate_nll
-from trajbench.models.registry import create_model, list_models, register_model
 
 TESTS_DIR = Path(__file__).resolve().parent
 STANDIN = "test_train.noisy_standin"
@@ -234,7 +234,7 @@ import os, sys, time
 from pathlib import Path
 sys.path.insert(0, {tests!r})
 import test_train as T
-from trajbench.bench.train import train
+from trajbench.train.train import train
 
 marker, kill_at = Path({marker!r}), {kill_at!r}
 
@@ -432,8 +432,8 @@ if DIVERGING not in list_models():
 
 
 def test_a_diverging_run_stops_is_marked_and_is_not_resumed(tmp_path: Path):
-    from trajbench.bench.campaign import Run, status
-    from trajbench.bench.train import DIVERGED_FILE, TrainingDiverged
+    from trajbench.train.campaign import Run, status
+    from trajbench.train.train import DIVERGED_FILE, TrainingDiverged
 
     run_dir = tmp_path / "runs" / DIVERGING / "eth" / "seed0"
     cfg = small_config(run_dir, model=DIVERGING, epochs=6)

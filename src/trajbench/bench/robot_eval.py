@@ -121,7 +121,7 @@ def run_robot(
 
 
 def run_robot_cmd(args) -> int:
-    from trajbench.bench.eval_cmd import result_table, spec_from_args
+    from trajbench.cli.eval_cmd import result_table, spec_from_args
     from trajbench.datasets.scenes import resolve_data_root
 
     data_root = resolve_data_root(args.data_root)

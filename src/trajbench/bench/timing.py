@@ -8,14 +8,14 @@
   GPU); mean ± std over the rounds' per-call times.
 - **Throughput**: windows/s of ``predict(K=20)`` over the ETH val split in batches of
   128 windows sorted by agent count (as the evaluation packs them), graphs prebuilt.
-- **Training epoch**: ``trajbench.bench.train.Trainer.train_epoch`` on the ETH train
+- **Training epoch**: ``trajbench.train.train.Trainer.train_epoch`` on the ETH train
   split with the paper's config (batches of 128, SGD), after one warm-up epoch; the
   per-epoch validation pass is not included. CPU only.
 
 ``run_timing(out_dir)`` writes ``timing.json`` (every number, the machine, torch version
 and thread count) and renders ``timing.md`` / ``timing.tex`` with
 ``reports.tables.timing_table``. ``python -m trajbench.bench.timing --out reports/timing``
-runs it; ``benchmarks/bench_models.py`` is the pytest-benchmark view of the same
+runs it; ``bench/bench_models.py`` is the pytest-benchmark view of the same
 measurements.
 """
 
@@ -37,9 +37,9 @@ import torch
 
 from trajbench.atomic import atomic_write_json, atomic_write_text
 from trajbench.bench.device import device_info, resolve_device
-from trajbench.bench.list_cmd import parameter_count
 from trajbench.bench.provenance import git_commit, machine
 from trajbench.bench.weights import resolve_weights
+from trajbench.cli.list_cmd import parameter_count
 from trajbench.datasets.batch import TrajBatch, collate
 from trajbench.datasets.scenes import load_split, resolve_data_root
 from trajbench.datasets.window import Window
@@ -173,8 +173,8 @@ def make_trainer(
     ``Trainer.run``."""
     if not getattr(create_model(name).meta, "trainable", False):
         return None
-    from trajbench.bench.config import TrainConfig
-    from trajbench.bench.train import TrainData, Trainer
+    from trajbench.train.config import TrainConfig
+    from trajbench.train.train import TrainData, Trainer
 
     out = Path(tempfile.gettempdir()) / "trajbench-timing" / name
     dev = None if torch.device(device).type == "cpu" else str(device)
@@ -382,7 +382,7 @@ def run_timing(
             "latency": "predict(num_samples=1), batch 1, 10 warm-up calls, 10 rounds of 20",
             "throughput_split": f"ETH val ({len(val)} windows)",
             "train_split": f"ETH train ({len(train)} windows)",
-            "train_note": "Training: trajbench.bench.train.Trainer.train_epoch with the "
+            "train_note": "Training: trajbench.train.train.Trainer.train_epoch with the "
             "paper's config (shuffle, packed steps, SGD), validation not included; "
             "train_epoch_bucket_s is the bucketed trainer of before issue 15, same run.",
         },

@@ -14,7 +14,7 @@ paper's models (``cvae_stgcnn.z*`` and ``spp_cvae`` stay exactly as they are):
   sum.
 * ``cvae_stgcnn.z10/z20/z30.refit_prior`` - the paper's CVAE exactly (same class, same
   weights layout), under a name of its own for checkpoints whose prior was refitted by
-  ``trajbench refit-prior`` (``trajbench.bench.refit_prior``), so that their results
+  ``trajbench refit-prior`` (``trajbench.train.refit_prior``), so that their results
   form their own rows.
 * ``spp_cvae.kl_agent`` - the SPP latent is one vector per *scene*, so the paper-style
   KL (summed over units, averaged over the latent's agents) is per scene, while the NLL

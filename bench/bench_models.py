@@ -9,7 +9,7 @@ benchmark also stores the parameter count, the torch version and the thread coun
   after warm-up: the paper's "inference time per step";
 - throughput: ``predict(K=20)`` over the ETH val split in batches of 128 (windows/s in
   ``extra_info``);
-- training: one ``trajbench.bench.train.Trainer.train_epoch`` on the ETH train split
+- training: one ``trajbench.train.train.Trainer.train_epoch`` on the ETH train split
   with the paper's config (after a warm-up epoch), for trainable models.
 
 ``TRAJBENCH_BENCH_THREADS=1`` pins torch to one thread (advisable on a busy machine).
@@ -23,7 +23,7 @@ import pytest
 import torch
 
 from trajbench.bench import timing
-from trajbench.bench.list_cmd import parameter_count
+from trajbench.cli.list_cmd import parameter_count
 from trajbench.datasets.scenes import load_split
 from trajbench.models.registry import list_models
 

@@ -2,7 +2,7 @@
 
 ``--spec FILE`` trains a benchmark spec's ``[row.train]`` rows instead (any trainable
 registered model; an own row's runs in ``runs/<row>/<scene>/seed<k>/``, see
-``bench.spec_jobs``); ``--models`` then names rows or models, ``--seeds`` does not apply.
+``paper.spec_jobs``); ``--models`` then names rows or models, ``--seeds`` does not apply.
 """
 
 from __future__ import annotations
@@ -11,8 +11,9 @@ from pathlib import Path
 
 from tabulate import tabulate
 
-from trajbench.bench.args import positive_int
-from trajbench.bench.campaign import (
+from trajbench.cli.args import positive_int
+from trajbench.datasets.scenes import SCENES
+from trajbench.train.campaign import (
     ETH_ONLY,
     FULL,
     Run,
@@ -23,8 +24,7 @@ from trajbench.bench.campaign import (
     status,
     time_left,
 )
-from trajbench.bench.campaign_state import is_live, load_state, shown
-from trajbench.datasets.scenes import SCENES
+from trajbench.train.campaign_state import is_live, load_state, shown
 
 
 def register(sub) -> None:
@@ -90,8 +90,8 @@ def select(args) -> list[Run]:
 
 
 def _spec_runs(args) -> list[Run]:
-    from trajbench.bench.spec import SpecError, load_spec
-    from trajbench.bench.spec_jobs import campaign_runs, checked, select_runs
+    from trajbench.paper.spec import SpecError, load_spec
+    from trajbench.paper.spec_jobs import campaign_runs, checked, select_runs
 
     if args.scenes:
         unknown = sorted(set(args.scenes.split(",")) - set(SCENES))
@@ -118,7 +118,7 @@ def run(args) -> int:
         return compare(runs, reports, args.against)
     common = dict(jobs=args.jobs, data_root=args.data_root, epochs=args.epochs)
     if args.executor == "ray":
-        from trajbench.bench.campaign_ray import run_campaign_ray  # Ray only if asked for
+        from trajbench.train.campaign_ray import run_campaign_ray  # Ray only if asked for
 
         finished = run_campaign_ray(
             runs,

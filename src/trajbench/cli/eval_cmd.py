@@ -8,18 +8,18 @@ import sys
 from tabulate import tabulate
 from tqdm import tqdm
 
-from trajbench.bench.args import (
+from trajbench.bench.device import resolve_device
+from trajbench.bench.run_eval import EvalSpec, average_row, parse_scenes, run_eval
+from trajbench.cli.args import (
     check_metric_options,
     check_output,
     check_sample_memory,
     positive_int,
 )
-from trajbench.bench.config import parse_assignment
-from trajbench.bench.device import resolve_device
-from trajbench.bench.run_eval import EvalSpec, average_row, parse_scenes, run_eval
 from trajbench.datasets.scenes import load_split, resolve_data_root
 from trajbench.protocols.metric_registry import resolve_metrics
 from trajbench.protocols.results import EvalResult
+from trajbench.train.config import parse_assignment
 
 
 def add_common(p: argparse.ArgumentParser, *, model_required: bool = True) -> None:

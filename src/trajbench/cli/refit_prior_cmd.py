@@ -13,7 +13,7 @@ import argparse
 import json
 import sys
 
-from trajbench.bench.refit_prior import RefitConfig, as_run_dir, refit_prior
+from trajbench.train.refit_prior import RefitConfig, as_run_dir, refit_prior
 
 
 def register(sub) -> None:

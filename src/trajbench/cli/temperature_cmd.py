@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import argparse
 
-from trajbench.bench.eval_cmd import add_common, result_table, spec_from_args
 from trajbench.bench.temperature import (
     DEFAULT_CRITERION,
     DEFAULT_GRID,
     parse_grid,
     spread_matched_eval,
 )
+from trajbench.cli.eval_cmd import add_common, result_table, spec_from_args
 from trajbench.datasets.scenes import resolve_data_root
 
 

@@ -134,8 +134,8 @@ def checkpoint_model_kwargs(path: Path) -> dict[str, Any]:
 
 def run_finished(run_dir: Path) -> bool:
     """Whether a campaign run is done (``campaign.status``): not running, all epochs."""
-    from trajbench.bench.campaign import Run as CampaignRun
-    from trajbench.bench.campaign import status
+    from trajbench.train.campaign import Run as CampaignRun
+    from trajbench.train.campaign import status
 
     model, scene, seed = run_dir.parents[1].name, run_dir.parent.name, run_dir.name
     m = _SEED_DIR.match(seed)
@@ -332,7 +332,7 @@ def plan_jobs(
     ``BenchmarkSpec``; None: the paper's rows) says which rows (``spec_jobs``);
     ``sampling`` adds the spread-matched and QMC variants of the ETH/UCY rows
     (``sampling_jobs``)."""
-    from trajbench.bench import spec_jobs
+    from trajbench.paper import spec_jobs
 
     bench_spec = spec  # the loop below names each EvalSpec ``spec``
     plan = Plan()
@@ -444,7 +444,7 @@ def plan_jobs(
 
 def _spec_runs(reports: Path, unfinished: bool, spec: Any) -> list[Run]:
     """The runs found, less a spec's own rows' folders and the paper rows it leaves out."""
-    from trajbench.bench import spec_jobs
+    from trajbench.paper import spec_jobs
 
     exclude = spec_jobs.own_run_folders(spec)
     runs = find_runs(reports, unfinished=unfinished, exclude=exclude)
@@ -555,7 +555,7 @@ def expected_results(
     ``reports`` (with ``unfinished``, the runs still training too: a preview), whatever
     the data root, for ``spec``'s rows (None: the paper's). Any other file there is
     unplanned."""
-    from trajbench.bench import spec_jobs
+    from trajbench.paper import spec_jobs
 
     runs = _spec_runs(reports, unfinished, spec)
     own = spec_jobs.own_jobs(spec, reports, unfinished=unfinished)
@@ -816,7 +816,7 @@ def _predictions_spec(job: Job, data_root: Path) -> EvalSpec:
 
 def run_latent_job(job: LatentJob, data_root: Path, reports: Path) -> None:
     """Latent diagnostics of the run's checkpoint; written to ``results/latent``."""
-    from trajbench.bench.latent_cmd import measure
+    from trajbench.cli.latent_cmd import measure
 
     cfg = job.config()
     diag = measure(
@@ -845,7 +845,7 @@ def run_paired_job(
     job: PairedJob, data_root: Path, reports: Path, progress: Callable | None = None
 ) -> None:
     """The paired bootstrap of ``job``; written to ``results/paired``."""
-    from trajbench.bench.compare_cmd import Side, compare_models
+    from trajbench.cli.compare_cmd import Side, compare_models
 
     cfg = job.config()
     rows = compare_models(

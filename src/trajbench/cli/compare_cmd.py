@@ -18,10 +18,10 @@ from tabulate import tabulate
 from tqdm import tqdm
 
 from trajbench.atomic import atomic_write_json
-from trajbench.bench.args import check_output, check_sample_memory, open_unit, positive_int
 from trajbench.bench.device import device_info, resolve_device
 from trajbench.bench.provenance import git_commit, machine
 from trajbench.bench.run_eval import EvalSpec, parse_scenes, run_eval
+from trajbench.cli.args import check_output, check_sample_memory, open_unit, positive_int
 from trajbench.datasets.scenes import load_split, resolve_data_root
 from trajbench.datasets.window import Window
 from trajbench.protocols.metric_registry import get_metric, resolve_metrics

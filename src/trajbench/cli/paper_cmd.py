@@ -19,10 +19,10 @@ import sys
 from pathlib import Path
 
 from trajbench.atomic import atomic_write_text
-from trajbench.bench import paper, paper_figures, paper_jobs, staging
-from trajbench.bench.args import positive_int
-from trajbench.bench.runlock import run_lock
+from trajbench.cli.args import positive_int
 from trajbench.datasets.scenes import resolve_data_root
+from trajbench.paper import paper, paper_figures, paper_jobs, staging
+from trajbench.train.runlock import run_lock
 
 STEPS = ("results", "latent", "timing", "tables", "figures", "readme")
 RENDER = ("tables", "figures", "readme")
@@ -113,8 +113,8 @@ def dry_run(plan: paper_jobs.Plan, reports: Path, data_root: Path) -> None:
 
 def load_paper_spec(path: str | None, reports: Path):
     """``--spec``, else ``<reports>/paper.toml``, else None (the built-in rows: the same)."""
-    from trajbench.bench.spec import SpecError, load_spec
-    from trajbench.bench.spec_jobs import checked, default_spec
+    from trajbench.paper.spec import SpecError, load_spec
+    from trajbench.paper.spec_jobs import checked, default_spec
 
     try:
         if path is None:
@@ -175,7 +175,7 @@ def run(args) -> int:
     built = paper.build_tables(inp)
     if not set(RENDER) & set(steps):
         return status
-    # the renderings go to a stage and are swapped in whole (see bench.staging); one
+    # the renderings go to a stage and are swapped in whole (see paper.staging); one
     # render at a time per folder
     with run_lock(out):
         stage = staging.new_stage(out)

@@ -24,8 +24,12 @@ from pathlib import Path
 from typing import Any
 
 from trajbench.atomic import atomic_write_text
-from trajbench.bench.list_cmd import parameter_count
-from trajbench.bench.paper_jobs import (
+from trajbench.bench.timing import load_timing, render_timing
+from trajbench.bench.weights import OFFICIAL
+from trajbench.cli.list_cmd import parameter_count
+from trajbench.datasets.cache import file_sha256
+from trajbench.models.registry import create_model
+from trajbench.paper.paper_jobs import (
     LATENT_MODELS,
     QMC,
     SAMPLING_BASELINES,
@@ -38,17 +42,13 @@ from trajbench.bench.paper_jobs import (
     find_runs,
     train_seed_of,
 )
-from trajbench.bench.spec_jobs import (
+from trajbench.paper.spec_jobs import (
     RowInfo,
     builtin_labels,
     keeps_builtin,
     own_run_folders,
     row_infos,
 )
-from trajbench.bench.timing import load_timing, render_timing
-from trajbench.bench.weights import OFFICIAL
-from trajbench.datasets.cache import file_sha256
-from trajbench.models.registry import create_model
 from trajbench.protocols.results import EvalResult
 from trajbench.reports import paper_numbers, tables
 from trajbench.reports.cells import UNDEFINED, Cell, default_row_label, fmt_cell
@@ -75,7 +75,7 @@ MODEL_LABELS: Mapping[str, str] = {
     "constant_velocity_sampled": "Constant velocity, sampled heading (25 deg)",
 }
 BASELINES = ("constant_velocity", "constant_velocity_sampled")
-# "spec": a benchmark spec's own row (bench.spec_jobs), labelled and placed by the spec
+# "spec": a benchmark spec's own row (paper.spec_jobs), labelled and placed by the spec
 KINDS = ("official", "trained", "baseline", "spec", "other")
 ROBOT_SCENARIOS = ("S2-S4", "S2", "S3", "S4", "S1")
 ROBOT_LABELS = {
@@ -159,7 +159,7 @@ def vintage(results: Sequence[EvalResult]) -> str:
     """A mark for rows made before the current data pipeline or evaluation protocol:
     checkpoints trained on older model inputs, or results evaluated by older code. Empty
     for a current row."""
-    from trajbench.bench.paper_jobs import CURRENT_VERSIONS, versions
+    from trajbench.paper.paper_jobs import CURRENT_VERSIONS, versions
 
     marks = []
     trained = [v for r in results if (v := _trained_pipeline(r)) is not None]
@@ -176,7 +176,7 @@ def vintage(results: Sequence[EvalResult]) -> str:
 def _trained_pipeline(result: EvalResult) -> int | None:
     """The oldest data pipeline the result's checkpoints were trained on (their meta.json;
     a checkpoint without the field predates it: 1), or None where none can be read."""
-    from trajbench.bench.paper_jobs import versions
+    from trajbench.paper.paper_jobs import versions
 
     found = []
     for sc in result.scenes:

@@ -45,9 +45,10 @@ import torch
 from torch import nn
 
 from trajbench.atomic import atomic_write_json, atomic_write_text
-from trajbench.bench.config import TrainConfig
 from trajbench.bench.provenance import provenance
-from trajbench.bench.train import (
+from trajbench.models.checkpoint import WEIGHTS_FILE, load_meta, load_state_dict, save_checkpoint
+from trajbench.train.config import TrainConfig
+from trajbench.train.train import (
     TrainData,
     WindowStore,
     build_model,
@@ -55,7 +56,6 @@ from trajbench.bench.train import (
     load_data,
     pack,
 )
-from trajbench.models.checkpoint import WEIGHTS_FILE, load_meta, load_state_dict, save_checkpoint
 
 PRIOR_MODULES = ("prior_encoder", "prior_heads")
 OUT_NAME = "refit_prior"

@@ -18,8 +18,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from trajbench.bench.device import resolve_device
-from trajbench.bench.runlock import is_locked
 from trajbench.datasets.scenes import SCENES
+from trajbench.train.runlock import is_locked
 
 FULL = ("social_stgcnn", "cvae_stgcnn.z20", "spp_cvae")
 ETH_ONLY = ("cvae_stgcnn.z10", "cvae_stgcnn.z30")
@@ -30,7 +30,7 @@ class Run:
     model: str
     scene: str
     seed: int
-    # a benchmark spec's own row (bench.spec_jobs): its runs/ folder (default: the model)
+    # a benchmark spec's own row (paper.spec_jobs): its runs/ folder (default: the model)
     # and the ``--set KEY=VALUE`` flags of its training config
     folder: str | None = None
     sets: tuple[str, ...] = ()
@@ -134,7 +134,7 @@ def command(
     cmd = [
         sys.executable,
         "-m",
-        "trajbench.bench.cli",
+        "trajbench.cli.cli",
         "train",
         "--model",
         run.model,

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from trajbench.atomic import atomic_write_json
-from trajbench.bench.campaign import Run
+from trajbench.train.campaign import Run
 
 STATE_FILE = "campaign_state.json"
 HEARTBEAT_S = 10.0

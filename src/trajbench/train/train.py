@@ -41,10 +41,8 @@ from torch import nn
 from tqdm import tqdm
 
 from trajbench.atomic import atomic_write_bytes, atomic_write_text
-from trajbench.bench.config import ConfigError, TrainConfig
 from trajbench.bench.device import resolve_device
 from trajbench.bench.provenance import provenance, worker
-from trajbench.bench.runlock import run_lock
 from trajbench.datasets.batch import TrajBatch, collate
 from trajbench.datasets.window import Window
 from trajbench.models import packed
@@ -52,6 +50,8 @@ from trajbench.models.checkpoint import load_meta, save_checkpoint
 from trajbench.models.layers import WindowBatchNorm2d
 from trajbench.models.packed import PackedStore
 from trajbench.models.registry import create_model, list_models
+from trajbench.train.config import ConfigError, TrainConfig
+from trajbench.train.runlock import run_lock
 
 log = logging.getLogger("trajbench.train")
 

@@ -38,8 +38,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from trajbench.bench.config import ConfigError, TrainConfig
 from trajbench.datasets.scenes import SCENES
+from trajbench.train.config import ConfigError, TrainConfig
 
 if sys.version_info >= (3, 11):
     import tomllib

@@ -26,7 +26,7 @@ made every loop slower (OpenMP threads spin-wait while other processes hold the 
 medians over the repeats; on a loaded machine the CPU time is the steadier of the two
 (``loadavg_before``/``loadavg_after`` say how loaded it was).
 
-``python benchmarks/bench_train.py [--threads N] [--json FILE]`` prints the numbers;
+``python bench/bench_train.py [--threads N] [--json FILE]`` prints the numbers;
 ``measure_train_epoch()`` returns them; under pytest-benchmark (``tox -e bench``) each
 loop is a benchmark.
 """
@@ -47,13 +47,13 @@ from typing import Any
 import pytest
 import torch
 
-from trajbench.bench.config import TrainConfig
 from trajbench.bench.provenance import machine
-from trajbench.bench.train import TrainData, Trainer, WindowStore, load_data
 from trajbench.datasets.batch import TrajBatch, collate
 from trajbench.datasets.window import Window
 from trajbench.models.base import BivariateGaussian
 from trajbench.models.losses import bivariate_nll
+from trajbench.train.config import TrainConfig
+from trajbench.train.train import TrainData, Trainer, WindowStore, load_data
 
 TESTS_DIR = Path(__file__).resolve().parents[1] / "tests"
 BATCH = 128

@@ -15,12 +15,12 @@ from typing import Any
 from tabulate import tabulate
 
 from trajbench.atomic import atomic_write_json
-from trajbench.bench.args import check_output, positive_int
-from trajbench.bench.config import parse_assignment
 from trajbench.bench.provenance import provenance
 from trajbench.bench.run_eval import parse_scenes
 from trajbench.bench.weights import load_model, resolve_weights
+from trajbench.cli.args import check_output, positive_int
 from trajbench.datasets.scenes import data_checksums, load_split, resolve_data_root, split_files
+from trajbench.train.config import parse_assignment
 
 # what the printed table shows: (key in LatentDiagnostics, header, digits)
 SHOWN = (

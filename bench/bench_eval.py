@@ -35,7 +35,7 @@ def test_eval_process(benchmark, data_root):
     cmd = [
         sys.executable,
         "-m",
-        "trajbench.bench.cli",
+        "trajbench.cli.cli",
         "eval",
         "--model",
         "social_stgcnn",

@@ -12,10 +12,10 @@ import argparse
 import sys
 from pathlib import Path
 
-from trajbench.bench.args import positive_int
-from trajbench.bench.config import TrainConfig, parse_assignment
 from trajbench.bench.weights import load_model
+from trajbench.cli.args import positive_int
 from trajbench.models.checkpoint import load_meta
+from trajbench.train.config import TrainConfig, parse_assignment
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -69,8 +69,8 @@ def resolve_config(args: argparse.Namespace) -> TrainConfig:
 
 
 def run(args: argparse.Namespace) -> int:
-    from trajbench.bench.runlock import RunLocked
-    from trajbench.bench.train import TrainingDiverged, train
+    from trajbench.train.runlock import RunLocked
+    from trajbench.train.train import TrainingDiverged, train
 
     config = resolve_config(args)
     load_model(config.model, None, config.model_kwargs)  # bad model_kwargs: one line, now

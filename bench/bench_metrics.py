@@ -8,8 +8,8 @@ constant-velocity baseline (sample-only: KDE-HDR coverage). Each metric is timed
 through ``evaluate_windows`` (K = 20, 1000 KDE samples); ``predict`` is the K-sample
 prediction alone, included in every other row.
 
-    pytest benchmarks/bench_metrics.py --benchmark-enable    # pytest-benchmark
-    python benchmarks/bench_metrics.py [--json PATH]         # a table of seconds
+    pytest bench/bench_metrics.py --benchmark-enable    # pytest-benchmark
+    python bench/bench_metrics.py [--json PATH]         # a table of seconds
 """
 
 from __future__ import annotations

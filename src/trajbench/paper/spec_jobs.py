@@ -1,4 +1,4 @@
-"""A benchmark spec (``bench.spec``) as paper jobs, expected results, row labels and
+"""A benchmark spec (``paper.spec``) as paper jobs, expected results, row labels and
 campaign runs: what ``trajbench paper --spec`` and ``trajbench campaign run --spec`` use.
 
 A spec row named like one of the paper's own rows (``BUILTIN``) is that row: the
@@ -18,8 +18,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from trajbench.bench.spec import BenchmarkSpec, SpecError, SpecRow, load_spec
 from trajbench.datasets.scenes import SCENES
+from trajbench.paper.spec import BenchmarkSpec, SpecError, SpecRow, load_spec
 
 # The paper's own rows (reports/paper.toml) and the model each one evaluates.
 BUILTIN = {
@@ -116,7 +116,7 @@ class OwnJob:
 
 
 def row_run_done(row: SpecRow, scene: str, seed: int, reports: Path) -> bool:
-    from trajbench.bench.campaign import Run, status
+    from trajbench.train.campaign import Run, status
 
     return status(Run(row.model, scene, seed, folder=row.name), reports) == "done"
 
@@ -163,7 +163,7 @@ def overrides_of(job: OwnJob) -> dict[str, Any]:
     """Model options: a trained row's checkpoints' ``model_kwargs``, else the row's."""
     if job.checkpoints is None:
         return dict(job.row.options)
-    from trajbench.bench.paper_jobs import Run
+    from trajbench.paper.paper_jobs import Run
 
     return Run(job.row.model, job.train_seed or 0, job.checkpoints).overrides()
 
@@ -256,10 +256,10 @@ def campaign_runs(spec: BenchmarkSpec, reports: Path) -> list:
     """The spec's training runs as campaign runs (most needed first): a paper row in
     ``runs/<model>/``, an own row in ``runs/<row>/``; each with the ``--set`` flags that
     make its config (reference < row's train.config) from ``trajbench train``'s defaults."""
-    from trajbench.bench.campaign import Run
-    from trajbench.bench.config import TrainConfig
-    from trajbench.bench.spec import RUN_KEYS
     from trajbench.models.registry import create_model
+    from trajbench.paper.spec import RUN_KEYS
+    from trajbench.train.campaign import Run
+    from trajbench.train.config import TrainConfig
 
     where = spec.path or "spec"
     trainable: dict[str, bool] = {}

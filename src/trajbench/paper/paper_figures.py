@@ -32,8 +32,6 @@ import numpy as np
 import torch
 
 from trajbench.atomic import atomic_write_json
-from trajbench.bench.paper import CVAE, FigureEntry, Inputs, Row, latent_groups, model_label
-from trajbench.bench.paper_jobs import Run
 from trajbench.bench.weights import OFFICIAL, resolve_weights
 from trajbench.datasets.batch import collate
 from trajbench.datasets.scenes import load_split
@@ -41,6 +39,8 @@ from trajbench.datasets.window import DT, Window
 from trajbench.models.base import call_predict
 from trajbench.models.noise import SALT_SAMPLES, WindowNoise, window_key
 from trajbench.models.registry import create_model
+from trajbench.paper.paper import CVAE, FigureEntry, Inputs, Row, latent_groups, model_label
+from trajbench.paper.paper_jobs import Run
 from trajbench.reports import figures
 from trajbench.reports.cells import scene_label
 from trajbench.reports.paper_numbers import SCENES

@@ -36,10 +36,10 @@ from pathlib import Path
 from typing import Any
 
 from trajbench.atomic import atomic_write_bytes
-from trajbench.bench.campaign import Run, command, epochs, retryable, running, status, train_flags
-from trajbench.bench.campaign_state import HEARTBEAT_S, CampaignState, load_state
 from trajbench.bench.provenance import WORKER_ENV
-from trajbench.bench.train import STATE_FILE
+from trajbench.train.campaign import Run, command, epochs, retryable, running, status, train_flags
+from trajbench.train.campaign_state import HEARTBEAT_S, CampaignState, load_state
+from trajbench.train.train import STATE_FILE
 
 EXTRA_HINT = "pip install -e '.[ray]'"
 RESULTS = ("auto", "shared", "ship")

@@ -11,18 +11,18 @@ import warnings
 # command -> module with ``register(subparsers)``; only the invoked one is imported, so
 # ``trajbench eval`` does not pay for matplotlib or scipy.stats that ``paper`` needs
 COMMANDS = {
-    "list": "trajbench.bench.list_cmd",
-    "eval": "trajbench.bench.eval_cmd",
-    "data": "trajbench.bench.data_cmd",
-    "train": "trajbench.bench.train_cmd",
-    "campaign": "trajbench.bench.campaign_cmd",
-    "compare": "trajbench.bench.compare_cmd",
-    "spread-match": "trajbench.bench.temperature_cmd",
-    "refit-prior": "trajbench.bench.refit_prior_cmd",
-    "latent": "trajbench.bench.latent_cmd",
-    "paper": "trajbench.bench.paper_cmd",
-    "check": "trajbench.bench.check_cmd",
-    "export-windows": "trajbench.bench.export_cmd",
+    "list": "trajbench.cli.list_cmd",
+    "eval": "trajbench.cli.eval_cmd",
+    "data": "trajbench.cli.data_cmd",
+    "train": "trajbench.cli.train_cmd",
+    "campaign": "trajbench.cli.campaign_cmd",
+    "compare": "trajbench.cli.compare_cmd",
+    "spread-match": "trajbench.cli.temperature_cmd",
+    "refit-prior": "trajbench.cli.refit_prior_cmd",
+    "latent": "trajbench.cli.latent_cmd",
+    "paper": "trajbench.cli.paper_cmd",
+    "check": "trajbench.cli.check_cmd",
+    "export-windows": "trajbench.cli.export_cmd",
 }
 
 

@@ -202,14 +202,20 @@ def run_eval(
             if keep_stats is not None:
                 keep_stats[(scene, seed)] = ev.stats
         scenes_out.append(summarise(scene, runs, {"weights": path}))
-    config = spec.config()
+    return eth_ucy_result(spec, scenes_out, spec.config(), checksums)
+
+
+def eth_ucy_result(
+    spec: EvalSpec, scenes: list[SceneResult], config: dict, checksums: dict[str, str]
+) -> EvalResult:
+    """The stored form of an ETH/UCY evaluation of ``spec`` (with its provenance)."""
     return EvalResult(
         model=spec.model,
         weights=str(spec.weights),
         protocol="eth_ucy",
         k=spec.k,
         seeds=list(spec.seeds),
-        scenes=scenes_out,
+        scenes=scenes,
         config=config,
         provenance=provenance(
             config=config, data_sha256=checksums, seeds=list(spec.seeds), device=spec.device

@@ -24,8 +24,7 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from trajbench.bench.provenance import provenance
-from trajbench.bench.run_eval import EvalSpec, run_eval
+from trajbench.bench.run_eval import EvalSpec, eth_ucy_result, run_eval
 from trajbench.datasets import scenes as scene_data
 from trajbench.models.registry import create_model
 from trajbench.protocols.metric_registry import get_metric
@@ -145,16 +144,7 @@ def spread_matched_eval(
         "grid": [float(t) for t in grid],
         "chosen": {s: c.temperature for s, c in choices.items()},
     }
-    return EvalResult(
-        model=spec.model,
-        weights=str(spec.weights),
-        protocol="eth_ucy",
-        k=spec.k,
-        seeds=list(spec.seeds),
-        scenes=scenes_out,
-        config=config,
-        provenance=provenance(config=config, data_sha256=checksums, seeds=list(spec.seeds)),
-    )
+    return eth_ucy_result(spec, scenes_out, config, checksums)
 
 
 __all__ = [

@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -51,6 +50,7 @@ from trajbench.train.config import TrainConfig
 from trajbench.train.train import (
     TrainData,
     WindowStore,
+    _finite,
     build_model,
     derive_seed,
     load_data,
@@ -264,13 +264,3 @@ def _val_kl(model, store: WindowStore, batch_size: int) -> float:
         idx = order[s : s + batch_size]
         total += float(_mean_kl(model, store.batch(idx))) * idx.numel()
     return total / len(store)
-
-
-def _finite(obj: Any) -> Any:
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_finite(v) for v in obj]
-    return obj

@@ -10,6 +10,7 @@ still has one seed of every cell.
 from __future__ import annotations
 
 import json
+import shutil
 import statistics
 import subprocess
 import sys
@@ -18,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from trajbench.bench.device import resolve_device
+from trajbench.datasets import PIPELINE_VERSION
 from trajbench.datasets.scenes import SCENES
 from trajbench.train.runlock import is_locked
 
@@ -53,6 +55,22 @@ def paper_grid(seeds: int = 3) -> list[Run]:
     return runs
 
 
+TO_TRAIN = ("new", "partial", "stale")
+
+
+def retire(run: Run, reports: Path) -> Path:
+    """Move a stale run's folder to ``<reports>/runs/.retired/`` (git keeps the committed
+    copy; the folder is ignored) so that the run trains again from its first epoch."""
+    src = run.dir(reports)
+    dst = reports / "runs" / ".retired" / src.relative_to(reports / "runs")
+    dst = dst.with_name(f"{dst.name}.pipeline{trained_pipeline(run, reports)}")
+    if dst.exists():
+        shutil.rmtree(dst)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    src.rename(dst)
+    return dst
+
+
 def running(run: Run, reports: Path) -> bool:
     """Whether a live process holds this run's directory (``runlock``): the kernel drops
     the lock when the process ends, so a finished run is never "running" (a pid file's
@@ -61,11 +79,29 @@ def running(run: Run, reports: Path) -> bool:
     return is_locked(run.dir(reports))
 
 
+def trained_pipeline(run: Run, reports: Path) -> int | None:
+    """The data pipeline (``trajbench.datasets.PIPELINE_VERSION``) the run's epochs were
+    trained on, from its ``last/`` (else ``best/``) meta; 1 where the meta predates the
+    field, None where the run has no meta."""
+    for kind in ("last", "best"):
+        try:
+            with open(run.dir(reports) / kind / "meta.json") as f:
+                prov = json.load(f).get("provenance") or {}
+        except (OSError, ValueError, AttributeError):
+            continue
+        return int(prov.get("data_pipeline", 1))
+    return None
+
+
 def status(run: Run, reports: Path) -> str:
     """'done', 'running', 'partial' (resumable), 'diverged' (stopped on a non-finite
-    loss, not resumed) or 'new'."""
+    loss, not resumed), 'stale' (trained, diverged or begun on an older data pipeline:
+    ``campaign run`` retires it and trains it again from scratch) or 'new'."""
     if running(run, reports):
         return "running"
+    made_on = trained_pipeline(run, reports)
+    if made_on is not None and made_on < PIPELINE_VERSION:
+        return "stale"
     if (run.dir(reports) / "diverged.json").is_file():
         return "diverged"
     meta = run.dir(reports) / "last" / "meta.json"
@@ -120,8 +156,9 @@ def time_left(runs: list[Run], reports: Path, planned: int = 250) -> dict[Run, f
         if state in ("done", "diverged"):
             out[r] = 0.0
             continue
-        done, total = epochs(r, reports) or (0, planned)
-        own = logged[r][-20:]
+        fresh = state in ("new", "stale")
+        done, total = (0, planned) if fresh else (epochs(r, reports) or (0, planned))
+        own = [] if fresh else logged[r][-20:]
         times = own or pooled.get((r.model, r.scene)) or pooled.get((r.model,))
         out[r] = (total - done) * statistics.median(times) if times else None
     return out
@@ -183,7 +220,7 @@ def run_campaign(
         resolve_device(device)
     tries: dict[Run, int] = {}
     states = {r: status(r, reports) for r in runs}
-    todo = [r for r in runs if states[r] in ("new", "partial")]
+    todo = [r for r in runs if states[r] in TO_TRAIN]
     elsewhere = [r for r in runs if states[r] == "running"]
     done = sum(s == "done" for s in states.values())
     print(
@@ -200,8 +237,10 @@ def run_campaign(
             if now == "running":  # another campaign took it since this one started
                 elsewhere.append(run)
                 continue
-            if now not in ("new", "partial"):
+            if now not in TO_TRAIN:
                 continue
+            if now == "stale":
+                print(f"retire {retire(run, reports)} (trained on an older data pipeline)")
             out = run.dir(reports)
             out.mkdir(parents=True, exist_ok=True)
             resume = now == "partial"

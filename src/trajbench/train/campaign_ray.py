@@ -320,6 +320,9 @@ def _drive(ray, runs, reports, data_root, epochs, retries, device, results, poll
     todo = []
     for run in runs:
         now = status(run, reports)
+        if now == "stale":
+            print(f"retire {retire(run, reports)} (trained on an older data pipeline)")
+            now = "new"
         if now in ("new", "partial"):
             todo.append(run)
         else:

@@ -23,9 +23,8 @@ import pytest
 import torch
 
 from trajbench.bench import timing
-from trajbench.cli.list_cmd import parameter_count
 from trajbench.datasets.scenes import load_split
-from trajbench.models.registry import list_models
+from trajbench.models.registry import list_models, parameter_count
 
 MODELS = list_models()
 

@@ -104,7 +104,7 @@ def test_evaluate_seeds_varies_only_with_the_seed():
 
 
 def test_compare_rows_mark_the_better_model():
-    from trajbench.cli.compare_cmd import compare_rows
+    from trajbench.bench.compare import compare_rows
 
     a, b = paired_rows(200, 0.3, seed=6)  # A has larger errors
     args = {"bootstrap": 300, "seed": 0, "level": 0.95}

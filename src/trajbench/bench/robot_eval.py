@@ -8,10 +8,7 @@ robot) as a control. A model without weights is evaluated once.
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
-
-from tqdm import tqdm
 
 from trajbench.bench.provenance import provenance
 from trajbench.bench.run_eval import EvalSpec, build_model
@@ -118,22 +115,3 @@ def run_robot(
             device=spec.device,
         ),
     )
-
-
-def run_robot_cmd(args) -> int:
-    from trajbench.cli.eval_cmd import result_table, spec_from_args
-    from trajbench.datasets.scenes import resolve_data_root
-
-    data_root = resolve_data_root(args.data_root)
-    spec = spec_from_args(args)
-    with tqdm(unit="win", disable=args.no_progress, file=sys.stderr) as bar:
-        result = run_robot(
-            spec, data_root, include_robot=not args.no_robot_node, progress=bar.update
-        )
-    label = "without" if args.no_robot_node else "with"
-    print(f"{spec.model} on the robot set ({label} the robot node), K={spec.k}")
-    print(result_table(result, average=False))
-    if args.output:
-        result.save(args.output)
-        print(f"wrote {args.output}")
-    return 0

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import statistics
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -11,7 +11,6 @@ from typing import Any
 from trajbench.bench.device import resolve_device
 from trajbench.bench.provenance import provenance
 from trajbench.bench.weights import load_model, resolve_weights
-from trajbench.cli.args import unique
 from trajbench.datasets.scenes import SCENES, data_checksums, load_split, split_files
 from trajbench.datasets.window import Window
 from trajbench.models.registry import create_model
@@ -89,6 +88,16 @@ class EvalSpec:
 SPLIT_CHOICES = ("test", "val")
 SCENE_LIST = ", ".join(SCENES)
 PROTOCOL_CHOICES = ("eth_ucy", "robot")
+
+
+def unique(values: Iterable[str], flag: str) -> list[str]:
+    """The values, refusing a repeated one (it would count twice in an average)."""
+    out: list[str] = []
+    for v in values:
+        if v in out:
+            raise ValueError(f"{flag} names {v!r} twice; expected each at most once")
+        out.append(v)
+    return out
 
 
 def check_choice(name: str, value: Any, choices: Sequence[str]) -> None:

@@ -39,13 +39,12 @@ from trajbench.atomic import atomic_write_json, atomic_write_text
 from trajbench.bench.device import device_info, resolve_device
 from trajbench.bench.provenance import git_commit, machine
 from trajbench.bench.weights import resolve_weights
-from trajbench.cli.list_cmd import parameter_count
 from trajbench.datasets.batch import TrajBatch, collate
 from trajbench.datasets.scenes import load_split, resolve_data_root
 from trajbench.datasets.window import Window
 from trajbench.models.base import call_predict
 from trajbench.models.noise import WindowNoise
-from trajbench.models.registry import create_model, list_models
+from trajbench.models.registry import create_model, list_models, parameter_count
 from trajbench.protocols.evaluate import padding_order
 from trajbench.reports import paper_numbers
 from trajbench.reports.cells import Cell

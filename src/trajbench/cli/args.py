@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import argparse
 import os
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -114,13 +114,3 @@ def check_output(path: str | os.PathLike | None, flag: str = "--output") -> None
         raise ValueError(f"{flag} {p}: cannot write in {folder} (permission denied)")
     if p.exists() and not os.access(p, os.W_OK):
         raise ValueError(f"{flag} {p}: the file is not writable (permission denied)")
-
-
-def unique(values: Iterable[str], flag: str) -> list[str]:
-    """The values, refusing a repeated one (it would count twice in an average)."""
-    out: list[str] = []
-    for v in values:
-        if v in out:
-            raise ValueError(f"{flag} names {v!r} twice; expected each at most once")
-        out.append(v)
-    return out

@@ -132,8 +132,6 @@ def run(args) -> int:
     if args.protocol == "robot":
         if args.split != "test":
             raise SystemExit("--split applies to ETH/UCY; the robot protocol scores every window")
-        from trajbench.bench.robot_eval import run_robot_cmd
-
         if args.predictions:
             raise SystemExit("--predictions scores ETH/UCY windows; drop --protocol robot")
         return run_robot_cmd(args)
@@ -190,6 +188,24 @@ def run_predictions(args, data_root) -> int:
     result.weights = f"predictions:{args.predictions}"
     print(f"{spec.model} (predictions from {args.predictions})  split={spec.split}  K={spec.k}")
     print(result_table(result))
+    if args.output:
+        result.save(args.output)
+        print(f"wrote {args.output}")
+    return 0
+
+
+def run_robot_cmd(args) -> int:
+    from trajbench.bench.robot_eval import run_robot
+
+    data_root = resolve_data_root(args.data_root)
+    spec = spec_from_args(args)
+    with tqdm(unit="win", disable=args.no_progress, file=sys.stderr) as bar:
+        result = run_robot(
+            spec, data_root, include_robot=not args.no_robot_node, progress=bar.update
+        )
+    label = "without" if args.no_robot_node else "with"
+    print(f"{spec.model} on the robot set ({label} the robot node), K={spec.k}")
+    print(result_table(result, average=False))
     if args.output:
         result.save(args.output)
         print(f"wrote {args.output}")

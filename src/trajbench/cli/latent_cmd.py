@@ -2,24 +2,24 @@
 
 Is the latent used, does the prior matter, and how much does sampling from the prior
 lose against the recognition network (``trajbench.protocols.latent``)? The paper's
-latent table runs the same measurement (``paper_jobs.run_latent_job``); this command is
+latent table runs the same measurement (``bench.latent.measure``); this command is
 for any checkpoint, e.g. a validation-only experiment.
 """
 
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 from typing import Any
 
 from tabulate import tabulate
 
 from trajbench.atomic import atomic_write_json
+from trajbench.bench.latent import NoLatentError, measure
 from trajbench.bench.provenance import provenance
 from trajbench.bench.run_eval import parse_scenes
-from trajbench.bench.weights import load_model, resolve_weights
+from trajbench.bench.weights import resolve_weights
 from trajbench.cli.args import check_output, positive_int
-from trajbench.datasets.scenes import data_checksums, load_split, resolve_data_root, split_files
+from trajbench.datasets.scenes import data_checksums, resolve_data_root, split_files
 from trajbench.train.config import parse_assignment
 
 # what the printed table shows: (key in LatentDiagnostics, header, digits)
@@ -55,42 +55,6 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def measure(
-    model_name: str,
-    weights: str,
-    scene: str,
-    data_root: Path,
-    *,
-    split: str = "val",
-    num_samples: int = 20,
-    seed: int = 0,
-    batch_size: int = 128,
-    overrides: dict[str, Any] | None = None,
-) -> dict[str, Any]:
-    """``LatentDiagnostics.to_dict()`` of one checkpoint on one scene's split."""
-    import torch
-
-    from trajbench.datasets.batch import collate
-    from trajbench.protocols.evaluate import prediction_groups
-    from trajbench.protocols.latent import latent_diagnostics
-
-    model = load_model(model_name, weights, overrides)  # one-line errors (issue 16)
-    if not hasattr(model, "encode_posterior"):
-        raise SystemExit(f"{model_name} has no latent (encode_prior/encode_posterior/decode)")
-    windows = load_split(data_root, scene, split)
-    # evaluation's fixed prediction groups (all 20 frames' graphs: the posterior needs
-    # them), so the numbers do not depend on batch_size (kept for old command lines)
-    del batch_size
-    groups = (collate([windows[i] for i in g]) for g in prediction_groups(windows))
-    diag = latent_diagnostics(
-        model,
-        groups,
-        generator=torch.Generator().manual_seed(seed),
-        num_samples=num_samples,
-    )
-    return diag.to_dict()
-
-
 def _fmt(value: Any, digits: int) -> str:
     return "n/a" if value is None else f"{value:.{digits}f}"
 
@@ -106,17 +70,20 @@ def run(args: argparse.Namespace) -> int:
     out: dict[str, Any] = {}
     for scene in scenes:
         weights = resolve_weights(args.weights, scene, data_root)
-        out[scene] = measure(
-            args.model,
-            weights,
-            scene,
-            data_root,
-            split=args.split,
-            num_samples=args.samples,
-            seed=args.seed,
-            batch_size=args.batch_size,
-            overrides=overrides,
-        )
+        try:
+            out[scene] = measure(
+                args.model,
+                weights,
+                scene,
+                data_root,
+                split=args.split,
+                num_samples=args.samples,
+                seed=args.seed,
+                batch_size=args.batch_size,
+                overrides=overrides,
+            )
+        except NoLatentError as e:
+            raise SystemExit(str(e)) from None
     print(f"{args.model}  {args.weights}  split={args.split}  samples={args.samples}")
     rows = [[s, *(_fmt(d[k], n) for k, _, n in SHOWN)] for s, d in out.items()]
     print(tabulate(rows, headers=["scene", *(h for _, h, _ in SHOWN)], tablefmt="github"))

@@ -5,13 +5,14 @@ from __future__ import annotations
 from tabulate import tabulate
 
 from trajbench.datasets.scenes import SCENES
-from trajbench.models.registry import broken_plugins, create_model, list_models, model_source
+from trajbench.models.registry import (
+    broken_plugins,
+    create_model,
+    list_models,
+    model_source,
+    parameter_count,
+)
 from trajbench.protocols.metric_registry import get_metric, list_metrics
-
-
-def parameter_count(model) -> int:
-    params = getattr(model, "parameters", None)
-    return sum(p.numel() for p in params()) if params else 0
 
 
 def register(sub) -> None:

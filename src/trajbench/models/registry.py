@@ -259,3 +259,9 @@ def _check_options(name: str, params: dict | None, overrides: dict) -> None:
     if unknown:
         known = ", ".join(sorted(set(params) - {"weights"})) or "none"
         raise ValueError(f"model {name!r} takes no option {', '.join(unknown)}; it takes: {known}")
+
+
+def parameter_count(model: Any) -> int:
+    """Trainable and frozen parameters of a model; 0 for one without parameters."""
+    params = getattr(model, "parameters", None)
+    return sum(p.numel() for p in params()) if params else 0

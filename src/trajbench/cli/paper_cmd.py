@@ -5,9 +5,9 @@ checkpoint configs): a fresh clone gets byte-identical tables. ``--recompute`` f
 re-runs the evaluations whose stored result is missing or was made with other settings
 or other checkpoint bytes (see ``paper_jobs``). Steps, for ``--only``:
 
-- ``results``: the evaluations (ETH/UCY and the robot set) -> ``results/*/``, and the
-  paired bootstrap of CVAE z20 against Social-STGCNN per training seed -> ``results/paired/``
-- ``latent``: CVAE latent diagnostics -> ``results/latent/``
+- ``results``: the evaluations of the spec's rows (ETH/UCY, the robot set, sampling
+  variants) -> ``results/*/``, and its paired bootstraps -> ``results/paired/``
+- ``latent``: the latent diagnostics of its ``latent`` rows -> ``results/latent/``
 - ``timing``: ``bench.timing.run_timing`` -> ``timing/``
 - ``tables``, ``figures``, ``readme``: the renderings (``README.md``, ``provenance.md``)
 """
@@ -21,7 +21,7 @@ from pathlib import Path
 from trajbench.atomic import atomic_write_text
 from trajbench.cli.args import positive_int
 from trajbench.datasets.scenes import resolve_data_root
-from trajbench.paper import paper, paper_figures, paper_jobs, staging
+from trajbench.paper import paper, paper_figures, paper_jobs, plan, staging
 from trajbench.train.runlock import run_lock
 
 STEPS = ("results", "latent", "timing", "tables", "figures", "readme")
@@ -112,7 +112,7 @@ def dry_run(plan: paper_jobs.Plan, reports: Path, data_root: Path) -> None:
 
 
 def load_paper_spec(path: str | None, reports: Path):
-    """``--spec``, else ``<reports>/paper.toml``, else None (the built-in rows: the same)."""
+    """``--spec``, else ``<reports>/paper.toml``."""
     from trajbench.paper.spec import SpecError, load_spec
     from trajbench.paper.spec_jobs import checked, default_spec
 
@@ -138,7 +138,7 @@ def run(args) -> int:
     spec = load_paper_spec(args.spec, reports)
     status = 0
     if {"results", "latent"} & set(steps) or args.dry_run:
-        plan = paper_jobs.plan_jobs(
+        jobs = plan.plan_jobs(
             reports,
             data_root,
             protocols=[p.strip() for p in args.protocols.split(",") if p.strip()],
@@ -149,14 +149,14 @@ def run(args) -> int:
             spec=spec,
         )
         if "results" not in steps and not args.dry_run:
-            plan.jobs, plan.paired = [], []
+            jobs.jobs, jobs.paired = [], []
         if args.dry_run:
-            dry_run(plan, reports, data_root)
+            dry_run(jobs, reports, data_root)
             return 0
-        for note in plan.notes:
+        for note in jobs.notes:
             print(f"note: {note}", file=sys.stderr)
         summary = paper_jobs.recompute(
-            plan, reports, data_root, force=args.force, progress=not args.no_progress
+            jobs, reports, data_root, force=args.force, progress=not args.no_progress
         )
         print(
             f"evaluations: {len(summary.ran)} run, {len(summary.skipped)} already current, "

@@ -1,8 +1,8 @@
 """The figures of ``reports/``: inputs gathered here, drawn by ``trajbench.reports``.
 
-- ``qualitative``: Social-STGCNN (official ETH checkpoint) against the CVAE (the lowest
-  training seed's ETH checkpoint) on one ETH test window; the sampled constant-velocity
-  model stands in while no CVAE checkpoint exists. The window is chosen by a fixed rule,
+- ``qualitative``: the spec's ``[qualitative]`` rows on one ETH test window (a trained
+  row: its lowest training seed's ETH checkpoint; its ``stand_in`` row is drawn while it
+  has none). The window is chosen by a fixed rule,
   not by looking at predictions: among windows with 2-4 walking agents whose tracks fit
   a roughly square box, the one with the median constant-velocity FDE (a typical, not a
   favourable, case).
@@ -39,8 +39,12 @@ from trajbench.datasets.window import DT, Window
 from trajbench.models.base import call_predict
 from trajbench.models.noise import SALT_SAMPLES, WindowNoise, window_key
 from trajbench.models.registry import create_model
-from trajbench.paper.paper import CVAE, FigureEntry, Inputs, Row, latent_groups, model_label
-from trajbench.paper.paper_jobs import Run
+from trajbench.paper.inputs import Inputs, Row
+from trajbench.paper.readme import FigureEntry
+from trajbench.paper.runs import Run
+from trajbench.paper.spec import SpecRow
+from trajbench.paper.tables.latent import latent_groups
+from trajbench.paper.tables.paired import by_row
 from trajbench.reports import figures
 from trajbench.reports.cells import scene_label
 from trajbench.reports.paper_numbers import SCENES
@@ -107,8 +111,8 @@ def pick_window(windows: Sequence[Window]) -> tuple[int, Window]:
     return idx, windows[idx]
 
 
-def _cvae_run(runs: Sequence[Run]) -> Run | None:
-    found = [r for r in runs if r.model == CVAE and "eth" in r.checkpoints]
+def _eth_run(runs: Sequence[Run]) -> Run | None:
+    found = [r for r in runs if "eth" in r.checkpoints]
     return min(found, key=lambda r: r.seed) if found else None
 
 
@@ -120,37 +124,61 @@ def _samples(model: Any, window: Window) -> np.ndarray:
     return pred.samples[:, 0].numpy()
 
 
+def _label(inp: Inputs, srow: SpecRow) -> str:
+    plan = inp.spec.qualitative if inp.spec is not None else None
+    given = plan.labels.get(srow.name) if plan is not None else None
+    return given or inp.label(srow.name)
+
+
+def _model(srow: SpecRow, inp: Inputs, data_root: Path) -> tuple[Any, str]:
+    """A row without runs as a model, and its weights as the figure's JSON names them."""
+    if srow.weights is None:
+        return create_model(srow.model, **dict(srow.options)), "none"
+    path = resolve_weights(srow.weights, "eth", data_root)
+    shown = (
+        f"{OFFICIAL}/{Path(path).name}"
+        if srow.weights == OFFICIAL
+        else _relative(path, inp.reports)
+    )
+    return create_model(srow.model, weights=path, **dict(srow.options)), shown
+
+
 def qualitative(inp: Inputs, data_root: Path | None, out: Path) -> FigureEntry:
     stem, caption = "qualitative", "Predicted distributions on one ETH test window"
+    plan = inp.spec.qualitative if inp.spec is not None else None
+    if plan is None:
+        return FigureEntry(stem, caption, "the spec has no [qualitative] rows", written=False)
     if data_root is None:
         return FigureEntry(stem, caption, "the data root is missing", written=False)
+    plan_rows = [inp.spec.row(name) for name in plan.rows]  # type: ignore[union-attr]
+    stand_in = plan.stand_in
     try:
         windows = load_split(data_root, "eth", "test")
-        official = resolve_weights(OFFICIAL, "eth", data_root)
+        for srow in plan_rows:  # the weights of every row drawn, before any drawing
+            if srow.kind != "trained" and srow.weights is not None:
+                resolve_weights(srow.weights, "eth", data_root)
     except FileNotFoundError as e:
         return FigureEntry(stem, caption, str(e), written=False)
     index, window = pick_window(windows)
-    models: dict[str, tuple[Any, str]] = {
-        "Social-STGCNN (official ETH checkpoint)": (
-            create_model("social_stgcnn", weights=official),
-            f"official/{Path(official).name}",
-        )
-    }
-    run = _cvae_run(inp.runs)
-    note = ""
-    if run is not None:
-        path = run.checkpoints["eth"]
-        label = f"{model_label(CVAE)} (ETH checkpoint, seed {run.seed})"
-        models[label] = (
-            create_model(CVAE, weights=str(path), **run.overrides()),
-            _relative(path, inp.reports),
-        )
-    else:
-        note = "(no CVAE checkpoint yet: the sampled constant-velocity model stands in)"
-        models["Constant velocity, sampled heading"] = (
-            create_model("constant_velocity_sampled"),
-            "none",
-        )
+    models: dict[str, tuple[Any, str]] = {}
+    notes = []
+    for srow in plan_rows:
+        if srow.kind != "trained":
+            models[_label(inp, srow)] = _model(srow, inp, data_root)
+            continue
+        run = _eth_run(inp.runs_of(srow.name))
+        if run is not None:
+            path = run.checkpoints["eth"]
+            label = f"{_label(inp, srow)} (ETH checkpoint, seed {run.seed})"
+            models[label] = (
+                create_model(srow.model, weights=str(path), **run.overrides()),
+                _relative(path, inp.reports),
+            )
+        elif stand_in is not None:
+            other = inp.spec.row(stand_in.row)  # type: ignore[union-attr]
+            notes.append(f"({stand_in.note})" if stand_in.note else "")
+            models[stand_in.label or _label(inp, other)] = _model(other, inp, data_root)
+    note = " ".join(n for n in notes if n)
     samples = {label: _samples(m, window) for label, (m, _) in models.items()}
     obs, fut = window.obs.numpy(), window.fut.numpy()
     fig = figures.qualitative_figure(obs, fut, samples, scored=window.scored.numpy(), dt=DT)
@@ -254,34 +282,31 @@ def row_curves(results: Sequence[Any]) -> dict[str, dict[float, float]]:
     return {s: _mean_curve(by_scene[s]) for s in order}
 
 
-SHORT_LABELS = {
-    "social_stgcnn": "Social-STGCNN",
-    "cvae_stgcnn.z10": "CVAE z10",
-    "cvae_stgcnn.z20": "CVAE z20",
-    "cvae_stgcnn.z30": "CVAE z30",
-    "spp_cvae": "SPP-CVAE",
-    "constant_velocity": "CV",
-    "constant_velocity_sampled": "CV sampled",
-}
-
-
 def short_label(row: Row) -> str:
-    """A legend-sized row label: the model and the kind of weights."""
-    name = SHORT_LABELS.get(row.model, row.model)
-    return {"official": f"{name} (official)", "trained": f"{name} (trained)"}.get(
-        row.kind, name if row.kind == "baseline" else row.label
-    )
+    """A legend-sized row label: the spec's ``short_label`` and the kind of weights, else
+    the row's label."""
+    short = row.spec_row.short_label if row.spec_row is not None else None
+    if short is None:
+        return row.label
+    return {"official": f"{short} (official)", "trained": f"{short} (trained)"}.get(row.kind, short)
 
 
-def _row_stem(row: Row) -> str:
-    """A file stem that stays put when a row gains training seeds."""
-    name = row.model if row.kind != "other" else row.label
-    return f"reliability_{row.kind}_{slug(name)}"
+def _row_stems(rows: Sequence[Row]) -> dict[str, str]:
+    """Row label -> a file stem that stays put when a row gains training seeds: its kind
+    and model, or its spec row's name where another row has the same kind and model."""
+    out, taken = {}, set()
+    for row in rows:
+        stem = f"reliability_{row.kind}_{slug(row.model)}"
+        if stem in taken:
+            stem = f"reliability_{slug(row.name)}"
+        taken.add(stem)
+        out[row.label] = stem
+    return out
 
 
 def reliability(inp: Inputs, out: Path) -> list[FigureEntry]:
     caption = "Reliability diagrams: coverage of the p-probability region"
-    stems = {row.label: _row_stem(row) for row in inp.eth}
+    stems = _row_stems(inp.eth)
     short = {row.label: short_label(row) for row in inp.eth}
     per_row = {row.label: row_curves(row.results) for row in inp.eth}
     per_row = {k: v for k, v in per_row.items() if v}
@@ -323,7 +348,7 @@ def reliability(inp: Inputs, out: Path) -> list[FigureEntry]:
 def latent_kl(inp: Inputs, out: Path) -> FigureEntry:
     stem = "latent_kl"
     caption = "Latent KL per unit, CVAEs and the SPP ablation (ETH checkpoints, ETH val)"
-    groups = latent_groups(inp.latent)
+    groups = latent_groups(inp)
     if not groups:
         return FigureEntry(
             stem,
@@ -333,17 +358,17 @@ def latent_kl(inp: Inputs, out: Path) -> FigureEntry:
             written=False,
         )
     kl, subtitles, doc = {}, {}, {}
-    for model, docs in groups.items():
+    for name, docs in groups.items():
         diags = [d["diagnostics"] for d in docs]
         units = np.mean([d["kl_per_unit"] for d in diags], axis=0)
         seeds = [d["config"].get("train_seed") for d in docs]
-        label = f"{model_label(model)}, {len(docs)} seed{'s' if len(docs) != 1 else ''}"
+        label = f"{inp.label(name)}, {len(docs)} seed{'s' if len(docs) != 1 else ''}"
         kl[label] = units
         active = statistics.fmean(d["active_units"] for d in diags)
         gap = statistics.fmean(d["gap_ade"] for d in diags)
         subtitles[label] = f"active units {active:g}/{diags[0]['num_units']}, gap {gap:.3f} m"
         doc[label] = {
-            "model": model,
+            "model": docs[0]["config"]["model"],
             "seeds": seeds,
             "kl_per_unit": units.tolist(),
             "active_units": active,
@@ -368,7 +393,7 @@ def paired_forest(inp: Inputs, out: Path) -> FigureEntry:
         )
     metrics = ("ade", "fde")
     pairs = {}
-    for d in inp.paired:
+    for d in map(by_row, inp.paired):
         c = d["config"]
         pairs.setdefault((c["model_a"], c["model_b"]), []).append(d)
     panels: dict[str, list[figures.PairedInterval]] = {}
@@ -380,7 +405,7 @@ def paired_forest(inp: Inputs, out: Path) -> FigureEntry:
                 rows += [
                     (_scene_rank(r["scene"]), seed, r) for r in d["rows"] if r["metric"] == metric
                 ]
-            panels[f"{metric.upper()}: {model_label(a)} - {model_label(b)}"] = [
+            panels[f"{metric.upper()}: {inp.label(a)} - {inp.label(b)}"] = [
                 figures.PairedInterval(f"{scene_label(r['scene'])}, seed {seed}", *_ci(r))
                 for _, seed, r in sorted(rows, key=lambda t: t[:2])
             ]

@@ -1,29 +1,15 @@
-"""What ``trajbench paper --recompute`` evaluates, and running it resumably.
+"""The jobs of ``trajbench paper --recompute`` (planned by ``paper.plan`` from a spec),
+what decides whether a stored result is current, and running them resumably.
 
-Layout (the contract with the training campaign), under the reports folder:
-
-- ``runs/<model>/<scene>/seed<k>/best/``: a trained checkpoint (weights.pt, meta.json,
-  config.toml); not every (model, scene, seed) needs to exist.
-- ``results/eth_ucy/<job>.json``, ``results/robot/<job>.json``: one ``EvalResult`` per
-  job; ``results/latent/<model>.seed<k>.<scene>.json``: CVAE latent diagnostics;
-  ``results/paired/<A>_vs_<B>.seed<k>.json``: paired bootstrap CIs of A - B (``PAIRED``);
-  ``results/spread_matched/<job>.json`` and ``results/qmc/<job>.json``: the same ETH/UCY
-  rows (``sampling_jobs``) at the temperature chosen on validation
-  (``bench.temperature``) and under the quasi-Monte Carlo sampler, in folders of their
-  own so they never pool into the default rows.
-
-Jobs: the official Social-STGCNN checkpoints (5 sampling seeds), the constant-velocity
-baselines, and every training run found (one sampling seed, the scenes that exist). The
-robot protocol needs a run's five leave-one-out checkpoints. A job is skipped when its
-stored result was made with the same evaluation settings and the same checkpoint bytes
-(sha256), so a stopped recompute resumes where it stopped.
+A job is skipped when its stored result was made with the same evaluation settings, the
+same checkpoint bytes (sha256) and the same data files, so a stopped recompute resumes
+where it stopped. Each result is written atomically as soon as it is done.
 """
 
 from __future__ import annotations
 
 import fnmatch
 import json
-import re
 import statistics
 import sys
 from collections.abc import Callable, Sequence
@@ -36,151 +22,31 @@ from tqdm import tqdm
 from trajbench.atomic import atomic_write_json
 from trajbench.bench.provenance import provenance
 from trajbench.bench.run_eval import EvalSpec, run_eval
-from trajbench.bench.weights import OFFICIAL, official_dir, resolve_weights
+from trajbench.bench.weights import resolve_weights
 from trajbench.datasets import PIPELINE_VERSION
 from trajbench.datasets.cache import file_sha256
 from trajbench.datasets.scenes import SCENES, data_checksums, load_split, split_files
+from trajbench.paper.runs import Run
 from trajbench.protocols.evaluate import EVAL_PROTOCOL_VERSION
 from trajbench.protocols.latent import diagnostic_fields
-from trajbench.protocols.metric_registry import list_metrics, resolve_metrics
 from trajbench.protocols.results import EvalResult
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
-
 PROTOCOLS = ("eth_ucy", "robot")
-# The campaign's models (issue 7), in table order; any other model folder under runs/
-# is evaluated too and listed after these.
-TRAINED_MODELS = (
-    "social_stgcnn",
-    "cvae_stgcnn.z20",
-    "spp_cvae",
-    "cvae_stgcnn.z10",
-    "cvae_stgcnn.z30",
-)
-LATENT_MODELS = ("cvae_stgcnn.z20", "spp_cvae", "cvae_stgcnn.z10", "cvae_stgcnn.z30")
-# (A, B) pairs compared window by window (paired bootstrap) for every training seed both
-# have: the paper's central claim is that the CVAE lowers FDE against Social-STGCNN, and
-# the SPP ablation is set against the same baseline.
-PAIRED = (("cvae_stgcnn.z20", "social_stgcnn"), ("spp_cvae", "social_stgcnn"))
 # Sampling variants of the ETH/UCY rows (issue 18 item 4), each in its own results folder:
 # spread-matched best-of-K (temperature chosen per scene on val, test read once) and the
-# scrambled-Sobol sampler. The rows: the official checkpoints, the baseline with a spread
-# to scale, and every finished run of these trained models.
+# scrambled-Sobol sampler; a spec row asks for them (``spread_matched``, ``qmc``).
 SPREAD = "spread_matched"
 QMC = "qmc"
 SAMPLING_FOLDERS = (SPREAD, QMC)
-SAMPLING_MODELS = ("social_stgcnn", "cvae_stgcnn.z20")
-SAMPLING_BASELINES = ("constant_velocity_sampled",)
 # spread-matched: best-of-K and the calibration metrics at the chosen temperature
 SPREAD_METRICS = ("ade", "fde", "ade_joint", "fde_joint", "nll", "kde_nll", "kde_degenerate", "ece")
-SAMPLING_SEEDS = (0, 1, 2, 3, 4)
 CORE = "core"
 ALL = "all"
 PROB_SUFFIX = ".prob"
-_SEED_DIR = re.compile(r"seed(\d+)$")
-_SEED_IN_SPEC = re.compile(r"/seed(\d+)/")
 # What decides a result; a stored result with the same values is not recomputed.
 MATCH_KEYS = ("model", "scenes", "split", "k", "seeds", "metrics", "strict", "overrides")
 # results made before the sampler was recorded used i.i.d. normals
 DEFAULT_SAMPLER = "mc"
-
-
-# ---------------------------------------------------------------------------- runs
-
-
-@dataclass(frozen=True)
-class Run:
-    """One training run (model, seed) of the campaign: its ``best/`` folder per scene."""
-
-    model: str
-    seed: int
-    checkpoints: dict[str, Path]
-
-    @property
-    def name(self) -> str:
-        return f"{self.model}.seed{self.seed}"
-
-    def weights_spec(self, reports: Path) -> str:
-        """``<reports>/runs/<model>/{scene}/seed<k>/best``, as ``weights.py`` reads it."""
-        return (reports / "runs" / self.model / "{scene}" / f"seed{self.seed}" / "best").as_posix()
-
-    def overrides(self) -> dict[str, Any]:
-        """The ``model_kwargs`` the run was trained with (equal across its scenes)."""
-        found = {scene: checkpoint_model_kwargs(path) for scene, path in self.checkpoints.items()}
-        distinct = {json.dumps(v, sort_keys=True) for v in found.values()}
-        if len(distinct) > 1:
-            raise ValueError(f"{self.name}: the scenes' checkpoints disagree on model_kwargs")
-        return next(iter(found.values()), {})
-
-
-def checkpoint_model_kwargs(path: Path) -> dict[str, Any]:
-    """The model's constructor arguments for a checkpoint folder: the full
-    ``model_config`` of its meta.json when recorded, else config.toml's ``model_kwargs``."""
-    meta = path / "meta.json"
-    if meta.is_file():
-        with open(meta) as f:
-            doc = json.load(f)
-        if isinstance(doc.get("model_config"), dict):
-            return dict(doc["model_config"])
-    toml = path / "config.toml"
-    if toml.is_file():
-        with open(toml, "rb") as f:
-            return dict(tomllib.load(f).get("model_kwargs", {}))
-    return {}
-
-
-def run_finished(run_dir: Path) -> bool:
-    """Whether a campaign run is done (``campaign.status``): not running, all epochs."""
-    from trajbench.train.campaign import Run as CampaignRun
-    from trajbench.train.campaign import status
-
-    model, scene, seed = run_dir.parents[1].name, run_dir.parent.name, run_dir.name
-    m = _SEED_DIR.match(seed)
-    if m is None:
-        return False
-    return status(CampaignRun(model, scene, int(m.group(1))), run_dir.parents[2].parent) == "done"
-
-
-def _model_order(model: str) -> tuple[int, str]:
-    return (TRAINED_MODELS.index(model) if model in TRAINED_MODELS else len(TRAINED_MODELS), model)
-
-
-def find_runs(
-    reports: Path, *, unfinished: bool = False, exclude: frozenset[str] = frozenset()
-) -> list[Run]:
-    """Every finished ``runs/<model>/<scene>/seed<k>/best/``, grouped by (model, seed).
-
-    A run still training (or stopped before its last epoch) is left out unless
-    ``unfinished``: its ``best/`` is a moving target. ``exclude``: folders that are no
-    model's (a benchmark spec's own trained rows, see ``spec_jobs``).
-    """
-    root = reports / "runs"
-    found: dict[tuple[str, int], dict[str, Path]] = {}
-    if root.is_dir():
-        for best in sorted(root.glob("*/*/seed*/best")):
-            seed_dir, scene_dir, model_dir = best.parent, best.parent.parent, best.parents[2]
-            m = _SEED_DIR.match(seed_dir.name)
-            ok = m and scene_dir.name in SCENES and (best / "weights.pt").is_file()
-            ok = ok and model_dir.name not in exclude
-            if ok and (unfinished or run_finished(seed_dir)):
-                key = (model_dir.name, int(m.group(1)))
-                found.setdefault(key, {})[scene_dir.name] = best
-    keys = sorted(found, key=lambda k: (_model_order(k[0]), k[1]))
-    return [
-        Run(m, s, {sc: found[(m, s)][sc] for sc in SCENES if sc in found[(m, s)]}) for m, s in keys
-    ]
-
-
-def train_seed_of(result: EvalResult) -> int | None:
-    """The training seed behind a result (from its job record or its weights spec)."""
-    job = result.config.get("paper_job") or {}
-    if job.get("train_seed") is not None:
-        return int(job["train_seed"])
-    m = _SEED_IN_SPEC.search(result.weights or "")
-    return int(m.group(1)) if m else None
 
 
 # ---------------------------------------------------------------------------- jobs
@@ -201,6 +67,7 @@ class Job:
     grid: tuple[float, ...] | None = None
     criterion: str | None = None
     predictions: Path | None = None  # a spec's predictions row: scored with FilePredictions
+    row: str | None = None  # the spec row it evaluates
 
     @property
     def where(self) -> str:
@@ -251,43 +118,74 @@ class LatentJob:
 
 
 @dataclass(frozen=True)
-class PairedJob:
-    """Paired bootstrap of run ``a`` minus run ``b`` (same training seed) on the test
-    windows of the scenes both have, one sampling seed shared by both models."""
+class PairSide:
+    """One row of a paired comparison: its model, weights spec (a trained row's runs:
+    ``{scene}`` pattern), options and weights files per scene (None: resolved from the
+    weights spec when needed; {}: a baseline without weights)."""
 
-    a: Run
-    b: Run
+    row: str
+    name: str  # the source's job name (a run: ``<row>.seed<k>``)
+    model: str
+    weights: str | None
+    overrides: dict[str, Any]
+    files: dict[str, Path] | None
+
+
+@dataclass(frozen=True)
+class PairedJob:
+    """Paired bootstrap of ``a`` minus ``b`` (the same training seed where both have
+    runs) on the test windows of the scenes both have, one sampling seed for both."""
+
+    a: PairSide
+    b: PairSide
     scenes: tuple[str, ...]
+    train_seed: int | None = None
     k: int = 20
     seed: int = 0
     metrics: tuple[str, ...] = ("ade", "fde")
     bootstrap: int = 2000
     level: float = 0.95
+    data_root: Path | None = field(default=None, compare=False)
 
     @property
     def name(self) -> str:
-        return f"{self.a.model}_vs_{self.b.model}.seed{self.a.seed}"
+        seed = "" if self.train_seed is None else f".seed{self.train_seed}"
+        return f"{self.a.row}_vs_{self.b.row}{seed}"
+
+    @property
+    def a_name(self) -> str:
+        return self.a.name
+
+    @property
+    def b_name(self) -> str:
+        return self.b.name
 
     def path(self, reports: Path) -> Path:
         return reports / "results" / "paired" / f"{self.name}.json"
 
-    def config(self) -> dict[str, Any]:
-        def digests(run: Run) -> dict[str, str]:
-            return {s: file_sha256(run.checkpoints[s] / "weights.pt") for s in self.scenes}
+    def _digests(self, side: PairSide) -> dict[str, str]:
+        files = side.files
+        if files is None:
+            files = {}
+            for scene in self.scenes:
+                path = Path(resolve_weights(side.weights, scene, self.data_root) or "")
+                files[scene] = path / "weights.pt" if path.is_dir() else path
+        return {s: file_sha256(files[s]) for s in self.scenes if s in files}
 
+    def config(self) -> dict[str, Any]:
         return {
             "model_a": self.a.model,
             "model_b": self.b.model,
-            "train_seed": self.a.seed,
+            "train_seed": self.train_seed,
             "scenes": list(self.scenes),
             "k": self.k,
             "seed": self.seed,
             "metrics": list(self.metrics),
             "bootstrap": self.bootstrap,
             "level": self.level,
-            "overrides_a": self.a.overrides(),
-            "overrides_b": self.b.overrides(),
-            "checkpoint_sha256": {"a": digests(self.a), "b": digests(self.b)},
+            "overrides_a": dict(self.a.overrides),
+            "overrides_b": dict(self.b.overrides),
+            "checkpoint_sha256": {"a": self._digests(self.a), "b": self._digests(self.b)},
         }
 
 
@@ -304,290 +202,18 @@ class Plan:
     notes: list[str] = field(default_factory=list)
 
 
-def _metrics(spec: str | Sequence[str]) -> list[str]:
-    return resolve_metrics(spec) if isinstance(spec, str) else list(spec)
-
-
-def _official_available(data_root: Path) -> Path | None:
-    folder = official_dir(data_root)
-    return folder if all((folder / f"{s}.pth").is_file() for s in SCENES) else None
-
-
-def plan_jobs(
-    reports: Path,
-    data_root: Path,
-    *,
-    protocols: Sequence[str] = PROTOCOLS,
-    metrics: str | None = None,
-    rows: Sequence[str] = (),
-    latent: bool = True,
-    unfinished: bool = False,
-    spec: Any = None,
-    sampling: bool = True,
-) -> Plan:
-    """The jobs for the reports folder. ``metrics`` ("core", "all", or a comma list)
-    replaces every job's default; ``rows`` keeps only job names matching a glob (a
-    sampling variant is named ``<folder>/<name>``, e.g. ``qmc/*``); ``unfinished``
-    also evaluates runs that are still training (a preview); ``spec`` (a
-    ``BenchmarkSpec``; None: the paper's rows) says which rows (``spec_jobs``);
-    ``sampling`` adds the spread-matched and QMC variants of the ETH/UCY rows
-    (``sampling_jobs``)."""
-    from trajbench.paper import spec_jobs
-
-    bench_spec = spec  # the loop below names each EvalSpec ``spec``
-    plan = Plan()
-    eth_all = _metrics(metrics or ALL)
-    robot_metrics = _metrics(metrics or CORE)
-    core = _metrics(CORE)
-    prob = list_metrics("probabilistic")
-    official = _official_available(data_root)
-    runs = _spec_runs(reports, unfinished, spec)
-    own = spec_jobs.own_jobs(spec, reports, unfinished=unfinished)
-
-    def add(name: str, protocol: str, job: EvalSpec, train_seed: int | None = None) -> None:
-        if not selected(rows, name):
-            return
-        if not spec_jobs.keeps_builtin(bench_spec, name.removesuffix(PROB_SUFFIX)):
-            return
-        plan.jobs.append(Job(name, protocol, job, train_seed))
-
-    for protocol in protocols:
-        metric_set = eth_all if protocol == "eth_ucy" else robot_metrics
-        robot = protocol == "robot"
-        if official is None:
-            if protocol == protocols[0]:
-                plan.notes.append(
-                    f"official Social-STGCNN checkpoints not found in {official_dir(data_root)} "
-                    "(set TRAJBENCH_REFERENCE): their rows are not recomputed"
-                )
-        else:
-            seeds = (0,) if robot else SAMPLING_SEEDS
-            add(
-                "social_stgcnn.official",
-                protocol,
-                EvalSpec("social_stgcnn", OFFICIAL, seeds=seeds, metrics=metric_set),
-            )
-        add("constant_velocity", protocol, EvalSpec("constant_velocity", metrics=metric_set))
-        if robot or metrics is not None:
-            add(
-                "constant_velocity_sampled",
-                protocol,
-                EvalSpec("constant_velocity_sampled", metrics=metric_set),
-            )
-        else:  # sampling seeds for ADE/FDE; the costly probabilistic metrics on seed 0
-            add(
-                "constant_velocity_sampled",
-                protocol,
-                EvalSpec("constant_velocity_sampled", seeds=SAMPLING_SEEDS, metrics=core),
-            )
-            add(
-                "constant_velocity_sampled" + PROB_SUFFIX,
-                protocol,
-                EvalSpec("constant_velocity_sampled", metrics=prob),
-            )
-        for run in runs:
-            scenes = list(run.checkpoints)
-            if robot and scenes != list(SCENES):
-                if selected(rows, run.name):
-                    plan.notes.append(
-                        f"{run.name}: robot protocol skipped, it needs all five leave-one-out "
-                        f"checkpoints (found {', '.join(scenes)})"
-                    )
-                continue
-            spec = EvalSpec(
-                run.model,
-                run.weights_spec(reports),
-                scenes=SCENES if robot else scenes,
-                metrics=metric_set,
-                overrides=run.overrides(),
-            )
-            add(run.name, protocol, spec, run.seed)
-        for job in own:
-            if robot and not spec_jobs.robot_ok(job):
-                if "robot" in job.row.tables and selected(rows, job.name, job.row.name):
-                    plan.notes.append(
-                        f"{job.name}: robot protocol skipped, it needs all five leave-one-out "
-                        "checkpoints and a model (not prediction files)"
-                    )
-                continue
-            if not job.scenes:
-                plan.notes.append(f"{job.name}: no prediction files in {job.predictions}")
-                continue
-            if selected(rows, job.name, job.row.name):
-                eval_spec = EvalSpec(
-                    job.model,
-                    spec_jobs.weights_of(job, reports),
-                    scenes=SCENES if robot else job.scenes,
-                    seeds=job.row.seeds,
-                    metrics=metric_set,
-                    overrides=spec_jobs.overrides_of(job),
-                )
-                plan.jobs.append(
-                    Job(job.name, protocol, eval_spec, job.train_seed, predictions=job.predictions)
-                )
-    if latent:
-        for run in runs:
-            if run.model in LATENT_MODELS:
-                for job in (LatentJob(run, scene) for scene in run.checkpoints):
-                    # a glob may name the run (all its scenes) or one scene's job
-                    if selected(rows, run.name, job.name):
-                        plan.latent.append(job)
-    plan.paired = paired_jobs(runs, rows)
-    if sampling and "eth_ucy" in protocols:
-        plan.jobs += [  # the variants of the rows the spec keeps
-            j
-            for j in sampling_jobs(reports, runs, official is not None, metrics, rows)
-            if spec_jobs.keeps_builtin(bench_spec, j.name)
-        ]
-    return plan
-
-
-def _spec_runs(reports: Path, unfinished: bool, spec: Any) -> list[Run]:
-    """The runs found, less a spec's own rows' folders and the paper rows it leaves out."""
-    from trajbench.paper import spec_jobs
-
-    exclude = spec_jobs.own_run_folders(spec)
-    runs = find_runs(reports, unfinished=unfinished, exclude=exclude)
-    return [r for r in runs if spec_jobs.keeps_builtin(spec, r.model)]
-
-
-def _sampling_rows(
-    reports: Path, runs: Sequence[Run], official: bool
-) -> list[tuple[str, EvalSpec, int | None]]:
-    """(name, spec of its model and weights, training seed) of every row with sampling
-    variants: the official checkpoints, ``SAMPLING_BASELINES``, the ``SAMPLING_MODELS``
-    runs."""
-    out: list[tuple[str, EvalSpec, int | None]] = []
-    if official:
-        out.append(("social_stgcnn.official", EvalSpec("social_stgcnn", OFFICIAL), None))
-    out += [(m, EvalSpec(m), None) for m in SAMPLING_BASELINES]
-    return out + [
-        (
-            r.name,
-            EvalSpec(
-                r.model,
-                r.weights_spec(reports),
-                scenes=list(r.checkpoints),
-                overrides=r.overrides(),
-            ),
-            r.seed,
-        )
-        for r in runs
-        if r.model in SAMPLING_MODELS
-    ]
-
-
-def sampling_jobs(
-    reports: Path,
-    runs: Sequence[Run],
-    official: bool,
-    metrics: str | None = None,
-    rows: Sequence[str] = (),
-    *,
-    grid: Sequence[float] | None = None,
-    criterion: str | None = None,
-) -> list[Job]:
-    """The spread-matched and QMC jobs of the rows of ``_sampling_rows``. The official
-    checkpoints and the baseline keep their default row's sampling seeds; a run has one.
-    ``metrics`` replaces the defaults (spread-matched: ``SPREAD_METRICS``, QMC: core)."""
-    from trajbench.bench.temperature import DEFAULT_CRITERION, DEFAULT_GRID
-
-    grid = tuple(float(t) for t in (grid or DEFAULT_GRID))
-    criterion = criterion or DEFAULT_CRITERION
-    jobs = []
-    for name, spec, train_seed in _sampling_rows(reports, runs, official):
-        seeds = (0,) if train_seed is not None else SAMPLING_SEEDS
-        variants = (
-            (SPREAD, _metrics(metrics or ",".join(SPREAD_METRICS)), "mc", grid),
-            (QMC, _metrics(metrics or CORE), "qmc", None),
-        )
-        for folder, metric_set, sampler, job_grid in variants:
-            # named with their folder: `--rows 'qmc/*'`, `--rows '*cvae*'`; a bare row name
-            # keeps selecting the default job only
-            if not selected(rows, f"{folder}/{name}"):
-                continue
-            job_spec = EvalSpec(
-                spec.model,
-                spec.weights,
-                scenes=spec.scenes,
-                seeds=seeds,
-                metrics=metric_set,
-                sampler=sampler,
-                overrides=dict(spec.overrides),
-            )
-            crit = criterion if job_grid is not None else None
-            jobs.append(Job(name, "eth_ucy", job_spec, train_seed, folder, job_grid, crit))
-    return jobs
-
-
-def paired_jobs(runs: Sequence[Run], rows: Sequence[str] = ()) -> list[PairedJob]:
-    """A ``PairedJob`` per ``PAIRED`` pair and training seed with a scene in common."""
-    by_key = {(r.model, r.seed): r for r in runs}
-    jobs = []
-    for model_a, model_b in PAIRED:
-        for (model, seed), a in sorted(by_key.items()):
-            b = by_key.get((model_b, seed))
-            if model != model_a or b is None:
-                continue
-            scenes = tuple(s for s in SCENES if s in a.checkpoints and s in b.checkpoints)
-            job = PairedJob(a, b, scenes)
-            if scenes and selected(rows, job.name, a.name, b.name):
-                jobs.append(job)
-    return jobs
-
-
 @dataclass(frozen=True)
 class Expected:
     """What a planned result file must hold: its model (and B's, for a paired job), the
-    training seed behind it and, for latent diagnostics, the scene."""
+    training seed behind it and, for latent diagnostics, the scene; and the spec row(s)
+    whose table rows it fills."""
 
     model: str
     train_seed: int | None = None
     scene: str | None = None
     model_b: str | None = None
-
-
-def expected_results(
-    reports: Path, *, unfinished: bool = False, spec: Any = None
-) -> dict[str, dict[str, Expected]]:
-    """Every result file ``paper`` may read, by folder (protocol, latent, paired) and job
-    name: the union of what ``plan_jobs`` can write for the finished runs under
-    ``reports`` (with ``unfinished``, the runs still training too: a preview), whatever
-    the data root, for ``spec``'s rows (None: the paper's). Any other file there is
-    unplanned."""
-    from trajbench.paper import spec_jobs
-
-    runs = _spec_runs(reports, unfinished, spec)
-    own = spec_jobs.own_jobs(spec, reports, unfinished=unfinished)
-    folders = (*PROTOCOLS, "latent", "paired", *SAMPLING_FOLDERS)
-    out: dict[str, dict[str, Expected]] = {p: {} for p in folders}
-    for protocol in PROTOCOLS:
-        names = out[protocol]
-        for job in own:
-            if protocol != "robot" or spec_jobs.robot_ok(job):
-                names[job.name] = Expected(job.model, job.train_seed)
-        names["social_stgcnn.official"] = Expected("social_stgcnn")
-        names["constant_velocity"] = Expected("constant_velocity")
-        names["constant_velocity_sampled"] = Expected("constant_velocity_sampled")
-        if protocol == "eth_ucy":
-            names["constant_velocity_sampled" + PROB_SUFFIX] = Expected("constant_velocity_sampled")
-        for run in runs:
-            if protocol != "robot" or list(run.checkpoints) == list(SCENES):
-                names[run.name] = Expected(run.model, run.seed)
-        for builtin in [
-            n for n in names if not spec_jobs.keeps_builtin(spec, n.removesuffix(PROB_SUFFIX))
-        ]:
-            del names[builtin]
-    for run in runs:
-        if run.model in LATENT_MODELS:
-            for scene in run.checkpoints:
-                out["latent"][f"{run.name}.{scene}"] = Expected(run.model, run.seed, scene)
-    for job in paired_jobs(runs):
-        out["paired"][job.name] = Expected(job.a.model, job.a.seed, model_b=job.b.model)
-    for name, spec, train_seed in _sampling_rows(reports, runs, official=True):
-        for folder in SAMPLING_FOLDERS:
-            out[folder][name] = Expected(spec.model, train_seed)
-    return out
+    row: str | None = None
+    row_b: str | None = None
 
 
 # ---------------------------------------------------------------------------- matching
@@ -816,7 +442,7 @@ def _predictions_spec(job: Job, data_root: Path) -> EvalSpec:
 
 def run_latent_job(job: LatentJob, data_root: Path, reports: Path) -> None:
     """Latent diagnostics of the run's checkpoint; written to ``results/latent``."""
-    from trajbench.cli.latent_cmd import measure
+    from trajbench.bench.latent import measure
 
     cfg = job.config()
     diag = measure(
@@ -845,12 +471,12 @@ def run_paired_job(
     job: PairedJob, data_root: Path, reports: Path, progress: Callable | None = None
 ) -> None:
     """The paired bootstrap of ``job``; written to ``results/paired``."""
-    from trajbench.cli.compare_cmd import Side, compare_models
+    from trajbench.bench.compare import Side, compare_models
 
     cfg = job.config()
     rows = compare_models(
-        Side(job.a.model, job.a.weights_spec(reports), cfg["overrides_a"]),
-        Side(job.b.model, job.b.weights_spec(reports), cfg["overrides_b"]),
+        Side(job.a.model, job.a.weights, cfg["overrides_a"]),
+        Side(job.b.model, job.b.weights, cfg["overrides_b"]),
         job.scenes,
         data_root,
         k=job.k,

@@ -49,10 +49,17 @@ else:  # pragma: no cover
 TABLES = ("table1_compare", "table2_latent", "table3_encoders", "robot", "probabilistic")
 ROW_KEYS = (
     "name", "model", "label", "weights", "predictions", "tables", "options", "seeds", "scenes",
-    "train",
+    "train", "robot_seeds", "probabilistic_seeds", "latent", "spread_matched", "qmc",
+    "reported", "short_label", "runs",
 )  # fmt: skip
 TRAIN_KEYS = ("scenes", "seeds", "config")
-TOP_KEYS = ("reference", "row")
+TOP_KEYS = ("reference", "row", "paired", "qualitative")
+PAIRED_KEYS = ("a", "b", "metrics", "k", "seed", "bootstrap", "level")
+SPREAD_KEYS = ("grid", "criterion")
+QUALITATIVE_KEYS = ("rows", "labels", "stand_in")
+STAND_IN_KEYS = ("row", "label", "note")
+# the tables with a reported (seed paper) row per measured row: the paper_numbers table
+REPORTED_TABLES = ("table2_latent", "robot")
 # keys a run sets itself: a difference there is no departure from the reference config
 RUN_KEYS = ("model", "model_kwargs", "scene", "seed", "out_dir", "data_root", "num_threads")
 
@@ -69,6 +76,45 @@ class TrainPlan:
 
 
 @dataclass(frozen=True)
+class SpreadPlan:
+    """A spread-matched variant: the temperature grid and the validation criterion."""
+
+    grid: tuple[float, ...]
+    criterion: str
+
+
+@dataclass(frozen=True)
+class PairedPlan:
+    """A paired bootstrap of row ``a`` minus row ``b`` on the test windows both have."""
+
+    a: str
+    b: str
+    metrics: tuple[str, ...] = ("ade", "fde")
+    k: int = 20
+    seed: int = 0
+    bootstrap: int = 2000
+    level: float = 0.95
+
+
+@dataclass(frozen=True)
+class StandIn:
+    """The row drawn in the qualitative figure while a trained row has no checkpoint."""
+
+    row: str
+    label: str | None = None
+    note: str | None = None
+
+
+@dataclass(frozen=True)
+class QualitativePlan:
+    """The rows the qualitative figure draws on one ETH test window, and their legends."""
+
+    rows: tuple[str, ...]
+    labels: Mapping[str, str] = field(default_factory=dict)
+    stand_in: StandIn | None = None
+
+
+@dataclass(frozen=True)
 class SpecRow:
     name: str
     model: str
@@ -80,6 +126,38 @@ class SpecRow:
     train: TrainPlan | None = None
     predictions: str | None = None  # a folder of prediction files (eval --predictions)
     scenes: tuple[str, ...] | None = None  # evaluated scenes (None: see the module doc)
+    robot_seeds: tuple[int, ...] | None = None  # None: ``seeds``
+    probabilistic_seeds: tuple[int, ...] | None = None  # set: a ``<row>.prob`` job
+    latent: bool = False
+    spread_matched: SpreadPlan | None = None
+    qmc: bool = False
+    reported: Mapping[str, str] = field(default_factory=dict)  # table -> paper_numbers key
+    short_label: str | None = None
+    runs: str | None = None  # a folder under runs/ made by another tool (refit-prior)
+
+    @property
+    def run_folder(self) -> str | None:
+        """The row's folder under ``runs/`` (``<scene>/seed<k>/best``), if it has runs."""
+        if self.runs is not None:
+            return self.runs
+        return self.name if self.train is not None else None
+
+    @property
+    def kind(self) -> str:
+        """What the row evaluates: "trained" runs, the "official" checkpoints, other
+        "weights", a "baseline" without weights, or "predictions" files."""
+        if self.predictions is not None:
+            return "predictions"
+        if self.run_folder is not None:
+            return "trained"
+        if self.weights is None:
+            return "baseline"
+        return "official" if self.weights == "official" else "weights"
+
+    @property
+    def sampling(self) -> bool:
+        """Whether the row has a sampling variant (it then enters the sampling table)."""
+        return self.spread_matched is not None or self.qmc
 
     def run_dir(self, reports: Path, scene: str, seed: int) -> Path:
         return Path(reports) / "runs" / self.name / scene / f"seed{seed}"
@@ -97,6 +175,8 @@ class BenchmarkSpec:
     path: Path | None
     reference: TrainConfig
     rows: tuple[SpecRow, ...]
+    paired: tuple[PairedPlan, ...] = ()
+    qualitative: QualitativePlan | None = None
 
     def rows_for(self, table: str) -> list[SpecRow]:
         _check_table(table, f"{self.path or 'spec'}")
@@ -190,7 +270,9 @@ def parse_spec(
             raise SpecError(f"{row_where}: the name {row.name!r} is used by an earlier row")
         names.add(row.name)
         rows.append(row)
-    spec = BenchmarkSpec(path, reference, tuple(rows))
+    paired = _paired(doc.get("paired", []), {r.name: r for r in rows}, where)
+    qualitative = _qualitative(doc.get("qualitative"), names, where)
+    spec = BenchmarkSpec(path, reference, tuple(rows), paired, qualitative)
     for r in rows:
         if r.train is not None:
             try:
@@ -315,4 +397,158 @@ def _row(raw: Any, where: str) -> SpecRow:
         train=train,
         predictions=raw.get("predictions"),
         scenes=scenes,
+        **_job_keys(raw, train is not None, where),
     )
+
+
+def _seeds_key(raw: Mapping[str, Any], key: str, where: str) -> tuple[int, ...] | None:
+    return _int_list(raw[key], key, where) if key in raw else None
+
+
+def _bool_key(raw: Mapping[str, Any], key: str, where: str) -> bool:
+    value = raw.get(key, False)
+    if not isinstance(value, bool):
+        raise SpecError(f"{where}: {key} must be true or false, got {value!r}")
+    return value
+
+
+def _job_keys(raw: Mapping[str, Any], trained: bool, where: str) -> dict[str, Any]:
+    """The row keys that ask for jobs beyond the default evaluation, checked."""
+    files = "predictions" in raw
+    runs = raw.get("runs")
+    if runs is not None:
+        if not isinstance(runs, str) or not runs or "/" in runs or runs.startswith("."):
+            raise SpecError(f"{where}: runs must name a folder under runs/, got {runs!r}")
+        given = sorted({"weights", "train", "predictions"} & set(raw))
+        if given:
+            raise SpecError(
+                f"{where}: runs names trained checkpoints; {', '.join(given)} do not apply"
+            )
+    latent = _bool_key(raw, "latent", where)
+    if latent and not (trained or runs is not None):
+        raise SpecError(
+            f"{where}: latent diagnostics need trained checkpoints ([row.train] or runs)"
+        )
+    qmc = _bool_key(raw, "qmc", where)
+    spread = _spread(raw.get("spread_matched", False), where)
+    if files and (qmc or spread is not None or "robot_seeds" in raw):
+        raise SpecError(
+            f"{where}: a predictions row is scored as its files are; spread_matched, qmc "
+            "and robot_seeds need a model"
+        )
+    reported = raw.get("reported", {})
+    if not isinstance(reported, dict):
+        raise SpecError(f"{where}: reported must be a table of table = paper row key")
+    for table, key in reported.items():
+        _reported_key(table, key, where)
+    short = raw.get("short_label")
+    if short is not None and not isinstance(short, str):
+        raise SpecError(f"{where}: short_label must be a string")
+    return {
+        "robot_seeds": _seeds_key(raw, "robot_seeds", where),
+        "probabilistic_seeds": _seeds_key(raw, "probabilistic_seeds", where),
+        "latent": latent,
+        "spread_matched": spread,
+        "qmc": qmc,
+        "reported": dict(reported),
+        "short_label": short,
+        "runs": runs,
+    }
+
+
+def _reported_key(table: str, key: Any, where: str) -> None:
+    from trajbench.reports import paper_numbers
+
+    known = {"table2_latent": paper_numbers.TABLE2, "robot": paper_numbers.ROBOT}
+    if table not in known:
+        raise SpecError(
+            f"{where}: reported.{table}: the seed paper reports rows of "
+            f"{', '.join(REPORTED_TABLES)} only"
+        )
+    if key not in known[table]:
+        raise SpecError(
+            f"{where}: reported.{table} = {key!r}; expected one of {', '.join(known[table])}"
+        )
+
+
+def _spread(value: Any, where: str) -> SpreadPlan | None:
+    """``spread_matched``: false, true (the default grid and criterion) or a table."""
+    from trajbench.bench.temperature import DEFAULT_CRITERION, DEFAULT_GRID
+
+    if value is False:
+        return None
+    if value is True:
+        value = {}
+    if not isinstance(value, dict):
+        raise SpecError(f"{where}: spread_matched must be true, false or a table (grid, criterion)")
+    _unknown(value, SPREAD_KEYS, f"{where} spread_matched")
+    grid = value.get("grid", list(DEFAULT_GRID))
+    ok = (
+        isinstance(grid, list)
+        and grid
+        and all(isinstance(t, (int, float)) and not isinstance(t, bool) and t > 0 for t in grid)
+    )
+    if not ok:
+        raise SpecError(
+            f"{where}: spread_matched.grid must be a non-empty list of positive numbers, "
+            f"got {grid!r}"
+        )
+    criterion = value.get("criterion", DEFAULT_CRITERION)
+    if not isinstance(criterion, str) or not criterion:
+        raise SpecError(f"{where}: spread_matched.criterion must be a metric name")
+    return SpreadPlan(tuple(float(t) for t in grid), criterion)
+
+
+def _paired(raw: Any, rows: Mapping[str, SpecRow], where: str) -> tuple[PairedPlan, ...]:
+    if not isinstance(raw, list):
+        raise SpecError(f"{where}: paired must be [[paired]] tables")
+    out = []
+    for i, p in enumerate(raw):
+        at = f"{where}, paired {i + 1}"
+        if not isinstance(p, dict):
+            raise SpecError(f"{at}: a paired comparison is a table (a, b, metrics)")
+        _unknown(p, PAIRED_KEYS, at)
+        for side in ("a", "b"):
+            name = p.get(side)
+            if not isinstance(name, str) or name not in rows:
+                raise SpecError(f"{at}: {side} must name a row, got {name!r}")
+            if rows[name].predictions is not None:
+                raise SpecError(f"{at}: {side} = {name!r} is a predictions row; pair models")
+        if p["a"] == p["b"]:
+            raise SpecError(f"{at}: a and b are the same row {p['a']!r}")
+        metrics = p.get("metrics", ["ade", "fde"])
+        if not (isinstance(metrics, list) and metrics and all(isinstance(m, str) for m in metrics)):
+            raise SpecError(f"{at}: metrics must be a non-empty list of metric names")
+        numbers = {k: p[k] for k in ("k", "seed", "bootstrap", "level") if k in p}
+        for k in ("k", "seed", "bootstrap"):
+            if k in numbers and (not isinstance(numbers[k], int) or isinstance(numbers[k], bool)):
+                raise SpecError(f"{at}: {k} must be an integer, got {numbers[k]!r}")
+        level = numbers.get("level", 0.95)
+        if isinstance(level, bool) or not isinstance(level, (int, float)) or not 0 < level < 1:
+            raise SpecError(f"{at}: level must be a number in (0, 1), got {level!r}")
+        out.append(PairedPlan(p["a"], p["b"], tuple(metrics), **numbers))
+    return tuple(out)
+
+
+def _qualitative(raw: Any, names: set[str], where: str) -> QualitativePlan | None:
+    if raw is None:
+        return None
+    at = f"{where}, qualitative"
+    if not isinstance(raw, dict):
+        raise SpecError(f"{at}: expected a table (rows, labels, stand_in)")
+    _unknown(raw, QUALITATIVE_KEYS, at)
+    rows = raw.get("rows")
+    if not (isinstance(rows, list) and rows and all(r in names for r in rows)):
+        raise SpecError(f"{at}: rows must list rows of the spec, got {rows!r}")
+    labels = raw.get("labels", {})
+    if not isinstance(labels, dict) or not all(
+        k in names and isinstance(v, str) for k, v in labels.items()
+    ):
+        raise SpecError(f"{at}: labels must map row names to strings")
+    stand_in = raw.get("stand_in")
+    if stand_in is not None:
+        if not isinstance(stand_in, dict) or stand_in.get("row") not in names:
+            raise SpecError(f"{at}: stand_in must be a table whose row names a row")
+        _unknown(stand_in, STAND_IN_KEYS, f"{at} stand_in")
+        stand_in = StandIn(stand_in["row"], stand_in.get("label"), stand_in.get("note"))
+    return QualitativePlan(tuple(rows), dict(labels), stand_in)

@@ -1,13 +1,7 @@
-"""A benchmark spec (``paper.spec``) as paper jobs, expected results, row labels and
-campaign runs: what ``trajbench paper --spec`` and ``trajbench campaign run --spec`` use.
-
-A spec row named like one of the paper's own rows (``BUILTIN``) is that row: the
-pipeline's own jobs evaluate it, as without a spec, and a built-in row the spec leaves
-out is not evaluated or shown. Every other row is the spec's own: a registered model
-with ``weights`` (or none, a baseline), a trained row (its runs in
-``runs/<row>/<scene>/seed<k>/``), or a ``predictions`` folder scored with
-``FilePredictions``. Its jobs are named after the row (``<row>``, ``<row>.seed<k>``
-for a trained row) and it enters only the tables it lists.
+"""A benchmark spec (``paper.spec``) for the commands: the default spec of a reports
+folder, row labels, prediction folders and the campaign runs of ``trajbench campaign run
+--spec``. What ``trajbench paper`` evaluates is planned by ``paper_jobs`` from the same
+rows; nothing here knows any model by name.
 """
 
 from __future__ import annotations
@@ -18,67 +12,34 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from trajbench.datasets.scenes import SCENES
 from trajbench.paper.spec import BenchmarkSpec, SpecError, SpecRow, load_spec
 
-# The paper's own rows (reports/paper.toml) and the model each one evaluates.
-BUILTIN = {
-    "social_stgcnn.official": "social_stgcnn",
-    "constant_velocity": "constant_velocity",
-    "constant_velocity_sampled": "constant_velocity_sampled",
-    "social_stgcnn": "social_stgcnn",
-    "cvae_stgcnn.z20": "cvae_stgcnn.z20",
-    "spp_cvae": "spp_cvae",
-    "cvae_stgcnn.z10": "cvae_stgcnn.z10",
-    "cvae_stgcnn.z30": "cvae_stgcnn.z30",
-}
-# tables built from the paper's own models only (Table II's fixed rows, the CVAE's encoders)
-PAPER_ONLY_TABLES = ("table2_latent", "table3_encoders")
 SPEC_FILE = "paper.toml"
 
 
-def default_spec(reports: Path) -> BenchmarkSpec | None:
-    """``<reports>/paper.toml`` when there is one, else None: the built-in rows, which
-    are the same rows (tests/test_spec_wiring.py checks they plan the same jobs)."""
+def default_spec(reports: Path) -> BenchmarkSpec:
+    """``<reports>/paper.toml``: the spec a reports folder is rendered from."""
     path = Path(reports) / SPEC_FILE
-    return checked(load_spec(path, check_models=True)) if path.is_file() else None
+    if not path.is_file():
+        raise SpecError(
+            f"{path}: no benchmark spec; give --spec FILE (the paper's rows: reports/"
+            f"{SPEC_FILE} of the trajbench repository)"
+        )
+    return checked(load_spec(path, check_models=True))
 
 
 def checked(spec: BenchmarkSpec) -> BenchmarkSpec:
     """``spec``, refused where the paper pipeline cannot honour a row."""
     where = spec.path or "spec"
-    for row in spec.rows:
-        builtin = BUILTIN.get(row.name)
-        if builtin is not None and row.model != builtin:
-            raise SpecError(
-                f"{where}, row {row.name!r}: that name is the paper's row of {builtin}; "
-                f"name a row of {row.model} otherwise"
-            )
-        if builtin is None:
-            paper_only = sorted(set(row.tables) & set(PAPER_ONLY_TABLES))
-            if paper_only:
-                raise SpecError(
-                    f"{where}, row {row.name!r}: {', '.join(paper_only)} show the paper's own "
-                    "models only; a spec's own row can enter table1_compare, robot, probabilistic"
-                )
+    rows = {r.name: r for r in spec.rows}
+    for p in spec.paired:
+        for side in (p.a, p.b):
+            if "/" in side:
+                raise SpecError(f"{where}: paired row {side!r} cannot name a result file")
+    for name in spec.qualitative.rows if spec.qualitative else ():
+        if rows[name].kind == "predictions":
+            raise SpecError(f"{where}, qualitative: {name!r} is a predictions row; draw models")
     return spec
-
-
-def own_rows(spec: BenchmarkSpec | None) -> list[SpecRow]:
-    return [] if spec is None else [r for r in spec.rows if r.name not in BUILTIN]
-
-
-def keeps_builtin(spec: BenchmarkSpec | None, row: str) -> bool:
-    """Whether the paper's own row ``row`` (a job name's row: model of a run, or
-    ``constant_velocity_sampled`` for its ``.prob`` job) is in the spec."""
-    if spec is None or row not in BUILTIN:
-        return True  # no spec, or a run folder of no paper row: evaluated as without one
-    return any(r.name == row for r in spec.rows)
-
-
-def own_run_folders(spec: BenchmarkSpec | None) -> frozenset[str]:
-    """``runs/`` folders of the spec's own trained rows (not found as generic runs)."""
-    return frozenset(r.name for r in own_rows(spec) if r.train is not None)
 
 
 def predictions_dir(spec: BenchmarkSpec, row: SpecRow) -> Path:
@@ -102,135 +63,19 @@ def predictions_name(folder: Path) -> str:
 
 
 @dataclass(frozen=True)
-class OwnJob:
-    """One job of a spec's own row: the row, its job name, training seed, scenes, model
-    name of its results and (a trained row) its checkpoints per scene."""
-
-    row: SpecRow
-    name: str
-    model: str
-    scenes: tuple[str, ...]
-    train_seed: int | None = None
-    checkpoints: dict[str, Path] | None = None
-    predictions: Path | None = None
-
-
-def row_run_done(row: SpecRow, scene: str, seed: int, reports: Path) -> bool:
-    from trajbench.train.campaign import Run, status
-
-    return status(Run(row.model, scene, seed, folder=row.name), reports) == "done"
-
-
-def own_jobs(
-    spec: BenchmarkSpec | None, reports: Path, *, unfinished: bool = False
-) -> list[OwnJob]:
-    """Every job of the spec's own rows whose inputs exist (a trained row: a seed's
-    finished runs; ``unfinished``: also runs still training)."""
-    from trajbench.models.file_predictions import scenes_in
-
-    out = []
-    for row in own_rows(spec):
-        if row.predictions is not None:
-            folder = predictions_dir(spec, row)  # type: ignore[arg-type]
-            found = scenes_in(folder, row.scenes or SCENES) if folder.is_dir() else []
-            out.append(OwnJob(row, row.name, predictions_name(folder), tuple(found),
-                              predictions=folder))  # fmt: skip
-        elif row.train is None:
-            out.append(OwnJob(row, row.name, row.model, tuple(row.scenes or SCENES)))
-        else:
-            for seed in row.train.seeds:
-                ckpts = {}
-                for scene in row.scenes or row.train.scenes:
-                    best = row.run_dir(reports, scene, seed) / "best"
-                    if (best / "weights.pt").is_file() and (
-                        unfinished or row_run_done(row, scene, seed, reports)
-                    ):
-                        ckpts[scene] = best
-                if ckpts:
-                    name = f"{row.name}.seed{seed}"
-                    out.append(OwnJob(row, name, row.model, tuple(ckpts), seed, ckpts))
-    return out
-
-
-def weights_of(job: OwnJob, reports: Path) -> str | None:
-    if job.checkpoints is None:
-        return job.row.weights
-    run = Path(reports) / "runs" / job.row.name / "{scene}" / f"seed{job.train_seed}" / "best"
-    return run.as_posix()
-
-
-def overrides_of(job: OwnJob) -> dict[str, Any]:
-    """Model options: a trained row's checkpoints' ``model_kwargs``, else the row's."""
-    if job.checkpoints is None:
-        return dict(job.row.options)
-    from trajbench.paper.paper_jobs import Run
-
-    return Run(job.row.model, job.train_seed or 0, job.checkpoints).overrides()
-
-
-def robot_ok(job: OwnJob) -> bool:
-    """The robot protocol needs every scene's checkpoint (or no checkpoints at all)."""
-    if job.predictions is not None or "robot" not in job.row.tables:
-        return False
-    return job.checkpoints is None or list(job.checkpoints) == list(SCENES)
-
-
-# ---------------------------------------------------------------------------- labels
-
-
-@dataclass(frozen=True)
-class RowInfo:
-    """How ``paper`` shows the results of a spec's own row."""
-
-    name: str
-    label: str
-    tables: tuple[str, ...]
-    order: int
-    trained: bool
-
-
-def row_infos(spec: BenchmarkSpec | None, reports: Path, *, unfinished: bool = False):
-    """Job name -> ``RowInfo`` for every job of the spec's own rows."""
-    out: dict[str, RowInfo] = {}
-    labels: dict[str, str] = {}
-    order = {r.name: i for i, r in enumerate(spec.rows)} if spec else {}
-    for job in own_jobs(spec, reports, unfinished=unfinished):
-        row = job.row
-        if row.name not in labels:
-            labels[row.name] = _label(spec, row, job)  # type: ignore[arg-type]
-        out[job.name] = RowInfo(
-            row.name, labels[row.name], row.tables, order[row.name], row.train is not None
-        )
-    return out
-
-
-def _label(spec: BenchmarkSpec, row: SpecRow, job: OwnJob) -> str:
-    if row.predictions is not None and row.label is None:
-        # a folder's meta.json: its description, else its name
-        meta = predictions_meta(job.predictions or Path())
-        text = str(meta.get("description") or job.model)
-        return spec.label(row, _Meta(text))
-    return spec.label(row)
-
-
-@dataclass(frozen=True)
 class _Meta:
     description: str
 
 
-def builtin_labels(spec: BenchmarkSpec | None) -> dict[tuple[str, str], str]:
-    """(row kind, model) -> the label a spec gives a paper row (its ``label``, else the
-    model's ``ModelMeta.description``, marked where its training config departs); the
-    paper's rows without a spec keep ``paper.MODEL_LABELS``."""
-    out: dict[tuple[str, str], str] = {}
-    for row in [] if spec is None else spec.rows:
-        if row.name not in BUILTIN:
-            continue
-        kind = "official" if row.name.endswith(".official") else "trained"
-        if row.train is None and kind == "trained":
-            kind = "baseline"
-        out[(kind, row.model)] = spec.label(row)
-    return out
+def row_label(spec: BenchmarkSpec, row: SpecRow) -> str:
+    """The row's label: its ``label``, else its model's ``ModelMeta.description`` (a
+    predictions folder: its meta.json's description, else its name), marked where its
+    training config departs from the spec's reference."""
+    if row.predictions is not None and row.label is None:
+        folder = predictions_dir(spec, row)
+        meta = predictions_meta(folder)
+        return spec.label(row, _Meta(str(meta.get("description") or predictions_name(folder))))
+    return spec.label(row)
 
 
 # ---------------------------------------------------------------------------- campaign
@@ -253,9 +98,10 @@ def _toml_value(value: Any) -> str:
 
 
 def campaign_runs(spec: BenchmarkSpec, reports: Path) -> list:
-    """The spec's training runs as campaign runs (most needed first): a paper row in
-    ``runs/<model>/``, an own row in ``runs/<row>/``; each with the ``--set`` flags that
-    make its config (reference < row's train.config) from ``trajbench train``'s defaults."""
+    """The spec's training runs as campaign runs (most needed first), each in
+    ``runs/<row>/`` (a row named like its model: the campaign's own folder of it), with
+    the ``--set`` flags that make its config (reference < row's train.config) from
+    ``trajbench train``'s defaults."""
     from trajbench.models.registry import create_model
     from trajbench.paper.spec import RUN_KEYS
     from trajbench.train.campaign import Run
@@ -280,7 +126,7 @@ def campaign_runs(spec: BenchmarkSpec, reports: Path) -> list:
         keys = [k for k in cfg.to_dict() if k not in RUN_KEYS or k == "model_kwargs"]
         values = cfg.to_dict()
         sets = tuple(f"{k}={_toml_value(values[k])}" for k in keys if values[k] != defaults.get(k))
-        folder = None if row.name in BUILTIN else row.name
+        folder = None if row.name == row.model else row.name
         out.append(Run(row.model, cfg.scene, cfg.seed, folder=folder, sets=sets))
     return out
 

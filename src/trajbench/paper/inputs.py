@@ -1,0 +1,416 @@
+"""What ``trajbench paper`` renders from: the planned result files of a benchmark spec,
+read and checked, grouped into table rows (``Inputs``). No evaluation happens here.
+
+Inputs, under the reports folder: ``results/{eth_ucy,robot,spread_matched,qmc}/*.json``
+(``EvalResult``), ``results/latent/*.json`` (latent diagnostics), ``results/paired``,
+``timing/timing.json`` and the checkpoints in ``runs/`` (only their model configs). Only
+the files the plan names are read (``plan.expected_results``); every other file there is
+reported as unplanned and not used, and a planned file that cannot be read or holds
+out-of-range values stops the render.
+
+Rows. Every result belongs to the spec row whose job wrote it; a row's results are one
+table row (a trained row: every training seed together, so cells are mean ± std over
+seeds), labelled by the spec and shown in the spec's row order.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from trajbench.bench.timing import load_timing
+from trajbench.bench.weights import OFFICIAL
+from trajbench.paper.paper_jobs import CURRENT_VERSIONS, QMC, SPREAD, Expected, versions
+from trajbench.paper.plan import expected_results, resolve_spec
+from trajbench.paper.runs import Run, spec_runs, train_seed_of
+from trajbench.paper.spec import BenchmarkSpec, SpecRow
+from trajbench.paper.spec_jobs import row_label
+from trajbench.protocols.results import EvalResult
+
+# ---------------------------------------------------------------------------- rows
+
+
+@dataclass
+class Row:
+    """One table row: every result of one spec row (``kind``: the spec row's kind)."""
+
+    kind: str
+    model: str
+    label: str
+    results: list[EvalResult]
+    tables: tuple[str, ...] | None = None  # the tables the spec row enters
+    order: int = 0  # the spec row's place in the spec
+    name: str = ""  # the spec row's name
+    spec_row: SpecRow | None = None
+
+    def enters(self, table: str) -> bool:
+        return self.tables is None or table in self.tables
+
+    @property
+    def train_seeds(self) -> list[int]:
+        return sorted({s for r in self.results if (s := train_seed_of(r)) is not None})
+
+
+def vintage(results: Sequence[EvalResult]) -> str:
+    """A mark for rows made before the current data pipeline or evaluation protocol:
+    checkpoints trained on older model inputs, or results evaluated by older code. Empty
+    for a current row."""
+    marks = []
+    trained = [v for r in results if (v := _trained_pipeline(r)) is not None]
+    if trained and min(trained) < CURRENT_VERSIONS["data_pipeline"]:
+        marks.append(f"trained on data pipeline {min(trained)}")
+    made = [versions(r.provenance) for r in results if r.provenance]  # {}: made by hand
+    if any(m["data_pipeline"] < CURRENT_VERSIONS["data_pipeline"] for m in made) or any(
+        m["eval_protocol"] < CURRENT_VERSIONS["eval_protocol"] for m in made
+    ):
+        marks.append("evaluated by older code")
+    return f" [{'; '.join(marks)}]" if marks else ""
+
+
+def _trained_pipeline(result: EvalResult) -> int | None:
+    """The oldest data pipeline the result's checkpoints were trained on (their meta.json;
+    a checkpoint without the field predates it: 1), or None where none can be read."""
+    found = []
+    for sc in result.scenes:
+        weights = (sc.extra or {}).get("weights")
+        if not isinstance(weights, str) or weights == OFFICIAL:
+            continue
+        path = Path(weights)
+        for meta in (path / "meta.json", path.parent / "meta.json"):
+            try:
+                with open(meta, encoding="utf-8") as f:
+                    doc = json.load(f)
+            except (OSError, ValueError):
+                continue
+            if isinstance(doc, dict) and "provenance" in doc:
+                found.append(versions(doc.get("provenance"))["data_pipeline"])
+            break
+    return min(found) if found else None
+
+
+def _seeds_per_scene(results: Sequence[EvalResult]) -> dict[str, set]:
+    per_scene: dict[str, set] = {}
+    for r in results:
+        for sc in r.scenes:
+            per_scene.setdefault(sc.scene, set()).add(train_seed_of(r))
+    return per_scene
+
+
+def _seed_range(results: Sequence[EvalResult]) -> tuple[int, int]:
+    """Fewest and most training seeds any scene of these results has."""
+    counts = [len(v) for v in _seeds_per_scene(results).values()] or [0]
+    return min(counts), max(counts)
+
+
+def _uneven_seeds_note(row: Row) -> str:
+    """The scenes of a trained row with fewer training seeds than its others, and their seeds."""
+    per_scene = _seeds_per_scene(row.results)
+    most = max(len(v) for v in per_scene.values())
+    short = [
+        f"{scene.upper()} seed{'s' if len(v) > 1 else ''} "
+        + ", ".join(str(s) for s in sorted(v, key=lambda s: (s is None, s)))
+        for scene, v in per_scene.items()
+        if len(v) < most
+    ]
+    missing = "the missing seeds diverged or are not trained yet"
+    return f"{row.label}: only {'; '.join(short)} ({missing})."
+
+
+def _seed_count(results: Sequence[EvalResult]) -> str:
+    """ "2 seeds", or "1–2 seeds" while some scenes have fewer training seeds than others."""
+    lo, hi = _seed_range(results)
+    return f"{hi} seed{'s' if hi != 1 else ''}" if lo == hi else f"{lo}–{hi} seeds"
+
+
+def build_rows(pairs: Sequence[tuple[Expected, EvalResult]], spec: BenchmarkSpec) -> list[Row]:
+    """Planned results (with what the plan expected of each) grouped into one row per
+    spec row, in the spec's order; labels from the spec (a trained row adds its seeds)."""
+    groups: dict[str, list[EvalResult]] = {}
+    for exp, r in pairs:
+        groups.setdefault(exp.row or r.model, []).append(r)
+    order = {r.name: i for i, r in enumerate(spec.rows)}
+    rows = []
+    for name in sorted(groups, key=lambda n: order.get(n, len(order))):
+        results, srow = groups[name], spec.row(name)
+        base = row_label(spec, srow)
+        label = f"{base}, trained ({_seed_count(results)})" if srow.kind == "trained" else base
+        rows.append(Row(srow.kind, results[0].model, label + vintage(results), results,
+                        srow.tables, order[name], name, srow))  # fmt: skip
+    return rows
+
+
+class ResultError(ValueError):
+    """A planned result that cannot be read or holds what its job cannot have written."""
+
+
+# Metrics whose range is known; any other metric value need only be a finite number.
+_NONNEGATIVE = ("ade", "fde", "ade_joint", "fde_joint", "amd", "amv", "apd", "fpd")
+_FRACTIONS = ("collision", "miss_rate", "ece", "kde_degenerate")
+METRIC_RANGES: Mapping[str, tuple[float, float]] = {
+    **{m: (0.0, math.inf) for m in _NONNEGATIVE},
+    **{m: (0.0, 1.0) for m in _FRACTIONS},
+}
+_FIX = "fix or delete it, or run `trajbench paper --recompute` to evaluate it again"
+
+
+def _range_text(lo: float, hi: float) -> str:
+    if math.isinf(lo) and math.isinf(hi):
+        return "a finite number or null"
+    if math.isinf(hi):
+        return f"a number >= {lo:g} or null"
+    return f"a number in [{lo:g}, {hi:g}] or null"
+
+
+def _check_number(path: Path, where: str, value: Any, lo: float, hi: float) -> None:
+    ok = value is None or (
+        isinstance(value, (int, float))
+        and not isinstance(value, bool)
+        and math.isfinite(value)
+        and lo <= value <= hi
+    )
+    if not ok:
+        raise ResultError(f"{path}: {where} is {value!r}; expected {_range_text(lo, hi)}")
+
+
+def _read_doc(path: Path) -> dict[str, Any]:
+    try:
+        doc = json.loads(path.read_bytes().decode("utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ResultError(f"{path}: unreadable result ({e}); {_FIX}") from None
+    if not isinstance(doc, dict):
+        raise ResultError(
+            f"{path}: holds a JSON {type(doc).__name__}; expected a result object; {_FIX}"
+        )
+    return doc
+
+
+def check_result(path: Path, result: EvalResult, protocol: str, name: str, exp: Expected) -> None:
+    """Reject a result its job cannot have written: other protocol, model, job, seed, or a
+    metric value outside its range."""
+    job = result.config.get("paper_job") if isinstance(result.config, dict) else None
+    made_by = job.get("name") if isinstance(job, dict) else None
+    wrong = [
+        (f"protocol {result.protocol!r}", repr(protocol)) if result.protocol != protocol else None,
+        (f"model {result.model!r}", repr(exp.model)) if result.model != exp.model else None,
+        (f"made by job {made_by!r}", repr(name)) if made_by not in (None, name) else None,
+    ]
+    if exp.train_seed is not None and train_seed_of(result) != exp.train_seed:
+        wrong.append((f"training seed {train_seed_of(result)}", str(exp.train_seed)))
+    for got, want in filter(None, wrong):
+        raise ResultError(f"{path}: {got}; expected {want} for job {name}")
+    for scene in result.scenes:
+        if not isinstance(scene.metrics, dict) or not isinstance(scene.metrics_std, dict):
+            raise ResultError(f"{path}: {scene.scene}: metrics are not a JSON object")
+        for metric, value in scene.metrics.items():
+            lo, hi = METRIC_RANGES.get(metric, (-math.inf, math.inf))
+            _check_number(path, f"{scene.scene} {metric}", value, lo, hi)
+        for metric, value in scene.metrics_std.items():
+            _check_number(path, f"{scene.scene} {metric} std", value, 0.0, math.inf)
+        _check_number(path, f"{scene.scene} num_windows", scene.num_windows, 0, math.inf)
+
+
+def load_result(path: Path, protocol: str, name: str, exp: Expected) -> EvalResult:
+    """The planned result of job ``name``, or a ``ResultError`` naming ``path``."""
+    doc = _read_doc(path)
+    try:
+        result = EvalResult.from_dict(doc)
+    except (ValueError, KeyError, TypeError, AttributeError) as e:
+        raise ResultError(f"{path}: not a result ({type(e).__name__}: {e}); {_FIX}") from None
+    if not isinstance(result.scenes, list) or not isinstance(result.config, dict):
+        raise ResultError(f"{path}: not a result (scenes or config malformed); {_FIX}")
+    check_result(path, result, protocol, name, exp)
+    return result
+
+
+def _planned_paths(folder: Path, expected: Mapping[str, Expected], unplanned: list[Path]):
+    """(name, path, expected) of each planned file present, by file name; other ``*.json``
+    files go to ``unplanned``."""
+    files = sorted(folder.glob("*.json")) if folder.is_dir() else []
+    unplanned += [p for p in files if p.stem not in expected]
+    for name in sorted(expected, key=lambda n: f"{n}.json"):
+        path = folder / f"{name}.json"
+        if path.exists() or path.is_symlink():
+            yield name, path, expected[name]
+
+
+def load_results(
+    folder: Path,
+    expected: Mapping[str, Expected],
+    unplanned: list[Path],
+    protocol: str | None = None,
+) -> list[tuple[Expected, EvalResult]]:
+    """The planned ``EvalResult`` files in ``folder`` with what the plan expects of each
+    (a missing one: no row, its table says so); an unreadable or impossible one raises
+    ``ResultError``. Their protocol is the folder's name unless given (the sampling
+    folders hold ETH/UCY results)."""
+    protocol = protocol or folder.name
+    return [
+        (e, load_result(p, protocol, n, e))
+        for n, p, e in _planned_paths(folder, expected, unplanned)
+    ]
+
+
+def _doc_error(path: Path, what: str, exp_text: str) -> ResultError:
+    return ResultError(f"{path}: {what}; expected {exp_text}; {_FIX}")
+
+
+def load_latent(
+    folder: Path, expected: Mapping[str, Expected], unplanned: list[Path]
+) -> list[dict[str, Any]]:
+    """Planned latent diagnostics documents (``paper_jobs.run_latent_job``)."""
+    out = []
+    for name, path, exp in _planned_paths(folder, expected, unplanned):
+        doc = _read_doc(path)
+        cfg, diag = doc.get("config"), doc.get("diagnostics")
+        if not isinstance(cfg, dict) or not isinstance(diag, dict) or "kl_per_unit" not in diag:
+            raise _doc_error(path, "no config or diagnostics", "latent diagnostics")
+        got = (cfg.get("model"), cfg.get("train_seed"), latent_scene(doc))
+        if got != (exp.model, exp.train_seed, exp.scene):
+            want = f"model {exp.model}, seed {exp.train_seed}, scene {exp.scene} (job {name})"
+            raise _doc_error(path, f"model {got[0]}, seed {got[1]}, scene {got[2]}", want)
+        out.append({**doc, "spec_row": exp.row})
+    return out
+
+
+def load_paired(
+    folder: Path, expected: Mapping[str, Expected], unplanned: list[Path]
+) -> list[dict[str, Any]]:
+    """Planned paired-bootstrap documents (``paper_jobs.run_paired_job``)."""
+    out = []
+    for name, path, exp in _planned_paths(folder, expected, unplanned):
+        doc = _read_doc(path)
+        cfg = doc.get("config")
+        keys = {"model_a", "model_b", "train_seed", "scenes", "metrics"}
+        if (
+            not isinstance(cfg, dict)
+            or not keys <= set(cfg)
+            or not isinstance(doc.get("rows"), list)
+        ):
+            raise _doc_error(path, "no config or rows", f"a paired result with {sorted(keys)}")
+        got = (cfg["model_a"], cfg["model_b"], cfg["train_seed"])
+        if got != (exp.model, exp.model_b, exp.train_seed):
+            want = f"{exp.model} vs {exp.model_b}, seed {exp.train_seed} (job {name})"
+            raise _doc_error(path, f"{got[0]} vs {got[1]}, seed {got[2]}", want)
+        out.append({**doc, "spec_rows": [exp.row, exp.row_b]})
+    return out
+
+
+def load_sampling(
+    folder: Path, expected: Mapping[str, Expected], unplanned: list[Path]
+) -> list[tuple[Expected, EvalResult]]:
+    """The planned results of a sampling folder (``SPREAD`` or ``QMC``): ETH/UCY results
+    that must record the spread-matched choice, or the QMC sampler."""
+    results = load_results(folder, expected, unplanned, protocol="eth_ucy")
+    for _, r in results:
+        name = (r.config.get("paper_job") or {}).get("name")
+        temperature = r.config.get("temperature")
+        if folder.name == SPREAD and not (
+            isinstance(temperature, dict) and isinstance(temperature.get("chosen"), dict)
+        ):
+            raise ResultError(
+                f"{folder / f'{name}.json'}: no config.temperature.chosen; expected a "
+                f"spread-matched result (`trajbench spread-match`); {_FIX}"
+            )
+        if folder.name == QMC and (r.config.get("sampler") != "qmc" or temperature):
+            raise ResultError(
+                f"{folder / f'{name}.json'}: sampler {r.config.get('sampler')!r}; expected "
+                f"'qmc' at temperature 1 (`trajbench eval --sampler qmc`); {_FIX}"
+            )
+    return results
+
+
+def latent_scene(doc: Mapping[str, Any]) -> str:
+    return str(doc["config"].get("scene", "eth"))
+
+
+@dataclass
+class Inputs:
+    """Everything the report is made from."""
+
+    reports: Path
+    eth: list[Row]
+    robot: list[Row]
+    latent: list[dict[str, Any]]
+    timing: dict[str, Any] | None
+    runs: list[Run]
+    paired: list[dict[str, Any]] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+    unplanned: list[Path] = field(default_factory=list)
+    spec: BenchmarkSpec | None = None  # the spec of the rows
+    spread: list[Row] = field(default_factory=list)  # results/spread_matched
+    qmc: list[Row] = field(default_factory=list)  # results/qmc
+
+    @property
+    def all_results(self) -> list[EvalResult]:
+        return [r for row in (*self.eth, *self.robot) for r in row.results]
+
+    @property
+    def spec_rows(self) -> tuple[SpecRow, ...]:
+        return () if self.spec is None else self.spec.rows
+
+    def label(self, name: str) -> str:
+        """A spec row's own label (no seeds, no marks): for tables that name rows."""
+        assert self.spec is not None
+        return row_label(self.spec, self.spec.row(name))
+
+    def find(self, rows: Sequence[Row], name: str) -> Row | None:
+        """The row of spec row ``name`` among ``rows`` (None: it has no results there)."""
+        return next((r for r in rows if r.name == name), None)
+
+    def runs_of(self, name: str) -> list[Run]:
+        """The finished runs of spec row ``name``."""
+        row = self.spec.row(name) if self.spec is not None else None
+        folder = row.run_folder if row is not None else None
+        return [r for r in self.runs if folder is not None and r.row == folder]
+
+
+def read_inputs(
+    reports: Path, *, unfinished: bool = False, spec: BenchmarkSpec | None = None
+) -> Inputs:
+    """What the report is made from: only the result files the plan names
+    (``plan.expected_results``; ``unfinished`` as in ``paper --unfinished``; ``spec``:
+    the rows, None: ``<reports>/paper.toml``); every other file is listed in
+    ``unplanned``."""
+    spec = resolve_spec(spec, reports)
+    notes: list[str] = []
+    unplanned: list[Path] = []
+    expected = expected_results(reports, unfinished=unfinished, spec=spec)
+    results = reports / "results"
+    eth = build_rows(load_results(results / "eth_ucy", expected["eth_ucy"], unplanned), spec)
+    robot = build_rows(load_results(results / "robot", expected["robot"], unplanned), spec)
+    latent = load_latent(results / "latent", expected["latent"], unplanned)
+    timing = load_timing(reports / "timing" / "timing.json")
+    paired = load_paired(results / "paired", expected["paired"], unplanned)
+    spread = build_rows(load_sampling(results / SPREAD, expected[SPREAD], unplanned), spec)
+    qmc = build_rows(load_sampling(results / QMC, expected[QMC], unplanned), spec)
+    for path in unplanned:
+        notes.append(
+            f"unplanned result {path.relative_to(reports).as_posix()} is not used: no job "
+            "of the plan writes it (a copy, an ad-hoc `eval --output`, or an unfinished run)"
+        )
+    for path in sorted((reports / "runs").glob("*/*/seed*/diverged.json")):
+        run = "/".join(path.parent.parts[-3:])
+        try:
+            with open(path) as f:
+                epoch = json.load(f)["epoch"]
+            notes.append(
+                f"run {run} diverged at epoch {epoch} (non-finite training loss with the "
+                "paper's config) and is not evaluated"
+            )
+        except (OSError, KeyError, TypeError, json.JSONDecodeError) as e:
+            notes.append(f"skipped unreadable divergence record of {run}: {e}")
+    for path in sorted((reports / "results" / "failed").glob("*.json")):
+        try:
+            with open(path) as f:
+                doc = json.load(f)
+            notes.append(f"evaluation {doc['protocol']}/{doc['job']} failed: {doc['error']}")
+        except (OSError, KeyError, TypeError, json.JSONDecodeError) as e:
+            notes.append(f"skipped unreadable failure record {path.name}: {e}")
+    runs = spec_runs(spec, reports)
+    return Inputs(
+        reports, eth, robot, latent, timing, runs, paired, notes, unplanned, spec, spread, qmc
+    )

@@ -1,0 +1,344 @@
+"""What ``trajbench paper --recompute`` evaluates: every job, planned from a benchmark
+spec's rows (``paper.spec``) and nothing else.
+
+Each row has one *source* per set of weights it evaluates (a trained row: one per
+training seed with finished checkpoints, ``runs/<row>/<scene>/seed<k>/best``; else the
+row's weights, none for a baseline, or its predictions folder), and every job of a source
+is made by one builder, ``eval_job``, whatever result it writes:
+
+- ``results/eth_ucy/<job>.json``: the default evaluation on ``seeds`` (with
+  ``probabilistic_seeds``: the core metrics there, and ``<job>.prob`` with the
+  probabilistic metrics on those seeds);
+- ``results/robot/<job>.json``: for a row that enters the robot table (``robot_seeds``);
+- ``results/spread_matched/<job>.json``, ``results/qmc/<job>.json``: a row's sampling
+  variants (``spread_matched``, ``qmc``), in folders of their own so they never pool into
+  the default rows;
+- ``results/latent/<run>.<scene>.json``: a ``latent`` row's diagnostics per checkpoint;
+- ``results/paired/<a>_vs_<b>[.seed<k>].json``: the spec's ``[[paired]]`` comparisons,
+  per training seed both rows have.
+
+``expected_results`` is the same plan with everything on: the files ``paper`` may read.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from trajbench.bench.run_eval import EvalSpec
+from trajbench.bench.weights import OFFICIAL, official_dir
+from trajbench.datasets.scenes import SCENES
+from trajbench.paper.paper_jobs import (
+    ALL,
+    CORE,
+    PROB_SUFFIX,
+    PROTOCOLS,
+    QMC,
+    SAMPLING_FOLDERS,
+    SPREAD,
+    SPREAD_METRICS,
+    Expected,
+    Job,
+    LatentJob,
+    PairedJob,
+    PairSide,
+    Plan,
+    selected,
+)
+from trajbench.paper.runs import Run, row_runs
+from trajbench.paper.spec import BenchmarkSpec, PairedPlan, SpecRow
+from trajbench.paper.spec_jobs import default_spec, predictions_dir, predictions_name
+from trajbench.protocols.metric_registry import list_metrics, resolve_metrics
+
+
+@dataclass(frozen=True)
+class Source:
+    """One set of weights of a row: the jobs' name, the results' model name, and what
+    ``EvalSpec`` needs to evaluate it."""
+
+    row: SpecRow
+    name: str
+    model: str
+    weights: str | None
+    scenes: tuple[str, ...]
+    overrides: dict[str, Any] = field(default_factory=dict)
+    run: Run | None = None
+    predictions: Path | None = None
+
+    @property
+    def train_seed(self) -> int | None:
+        return None if self.run is None else self.run.seed
+
+    def robot_ok(self) -> bool:
+        """The robot protocol needs a model and every scene's checkpoint (or none)."""
+        if self.predictions is not None:
+            return False
+        return self.run is None or list(self.run.checkpoints) == list(SCENES)
+
+
+def sources(
+    spec: BenchmarkSpec, reports: Path, row: SpecRow, *, unfinished: bool = False
+) -> list[Source]:
+    """The row's sources whose inputs exist (a trained row: each seed's finished runs)."""
+    if row.predictions is not None:
+        from trajbench.models.file_predictions import scenes_in
+
+        folder = predictions_dir(spec, row)
+        found = scenes_in(folder, row.scenes or SCENES) if folder.is_dir() else []
+        return [Source(row, row.name, predictions_name(folder), tuple(found), predictions=folder)]
+    if row.run_folder is None:
+        scenes = tuple(row.scenes or SCENES)
+        return [Source(row, row.name, row.model, row.weights, scenes, dict(row.options))]
+    return [
+        Source(
+            row,
+            run.name,
+            row.model,
+            run.weights_spec(reports),
+            tuple(run.checkpoints),
+            run.overrides(),
+            run,
+        )  # fmt: skip
+        for run in row_runs(row, reports, unfinished=unfinished)
+    ]
+
+
+def _metrics(spec: str | Sequence[str]) -> list[str]:
+    return resolve_metrics(spec) if isinstance(spec, str) else list(spec)
+
+
+def eval_job(
+    source: Source,
+    protocol: str,
+    *,
+    seeds: Sequence[int],
+    metrics: Sequence[str],
+    suffix: str = "",
+    folder: str | None = None,
+    sampler: str = "mc",
+    grid: Sequence[float] | None = None,
+    criterion: str | None = None,
+) -> Job:
+    """The one way to make an evaluation job of a source: ``results/<folder or
+    protocol>/<name><suffix>.json``."""
+    spec = EvalSpec(
+        source.model,
+        source.weights,
+        scenes=SCENES if protocol == "robot" else source.scenes,
+        seeds=seeds,
+        metrics=list(metrics),
+        sampler=sampler,
+        overrides=dict(source.overrides),
+    )
+    return Job(
+        source.name + suffix,
+        protocol,
+        spec,
+        source.train_seed,
+        folder,
+        None if grid is None else tuple(float(t) for t in grid),
+        criterion,
+        source.predictions,
+        row=source.row.name,
+    )
+
+
+def source_jobs(
+    source: Source, protocols: Sequence[str], metrics: str | None, *, sampling: bool = True
+) -> list[Job]:
+    """Every evaluation job of one source, in the order it is run."""
+    row = source.row
+    jobs = []
+    for protocol in protocols:
+        if protocol == "robot":
+            if "robot" in row.tables and source.robot_ok():
+                seeds = row.robot_seeds or row.seeds
+                jobs.append(
+                    eval_job(source, "robot", seeds=seeds, metrics=_metrics(metrics or CORE))
+                )
+            continue
+        if row.probabilistic_seeds is not None and metrics is None:
+            # the costly probabilistic metrics on fewer seeds, in a job of their own
+            jobs.append(eval_job(source, protocol, seeds=row.seeds, metrics=_metrics(CORE)))
+            prob = list_metrics("probabilistic")
+            seeds = row.probabilistic_seeds
+            jobs.append(eval_job(source, protocol, seeds=seeds, metrics=prob, suffix=PROB_SUFFIX))
+        else:
+            jobs.append(
+                eval_job(source, protocol, seeds=row.seeds, metrics=_metrics(metrics or ALL))
+            )
+    return jobs
+
+
+def variant_jobs(source: Source, metrics: str | None) -> list[Job]:
+    """The source's spread-matched and QMC jobs (``metrics`` replaces their defaults:
+    spread-matched ``SPREAD_METRICS``, QMC the core metrics)."""
+    row, jobs = source.row, []
+    if row.spread_matched is not None:
+        plan = row.spread_matched
+        jobs.append(eval_job(source, "eth_ucy", seeds=row.seeds, folder=SPREAD,
+                             metrics=_metrics(metrics or ",".join(SPREAD_METRICS)),
+                             grid=plan.grid, criterion=plan.criterion))  # fmt: skip
+    if row.qmc:
+        jobs.append(eval_job(source, "eth_ucy", seeds=row.seeds, folder=QMC,
+                             metrics=_metrics(metrics or CORE), sampler="qmc"))  # fmt: skip
+    return jobs
+
+
+def _side(source: Source) -> PairSide:
+    if source.run is not None:
+        files: dict[str, Path] | None = {
+            s: p / "weights.pt" for s, p in source.run.checkpoints.items()
+        }
+    elif source.weights is None:
+        files = {}
+    else:  # resolved when the job runs or is checked (the official ones need the data root)
+        files = None
+    return PairSide(
+        source.row.name, source.name, source.model, source.weights, dict(source.overrides), files
+    )
+
+
+def paired_jobs(
+    plan: PairedPlan,
+    a_sources: Sequence[Source],
+    b_sources: Sequence[Source],
+    data_root: Path | None,
+) -> list[PairedJob]:
+    """One comparison per training seed both rows have (a row without runs pairs with
+    each seed of the other; two such rows: one comparison)."""
+    out = []
+    for a in a_sources:
+        for b in b_sources:
+            seeds = {s.train_seed for s in (a, b) if s.train_seed is not None}
+            if len(seeds) > 1:
+                continue
+            scenes = tuple(s for s in SCENES if s in a.scenes and s in b.scenes)
+            if not scenes:
+                continue
+            out.append(
+                PairedJob(
+                    _side(a),
+                    _side(b),
+                    scenes,
+                    next(iter(seeds), None),
+                    k=plan.k,
+                    seed=plan.seed,
+                    metrics=plan.metrics,
+                    bootstrap=plan.bootstrap,
+                    level=plan.level,
+                    data_root=data_root,
+                )
+            )
+    return sorted(out, key=lambda j: (j.train_seed is None, j.train_seed or 0))
+
+
+def _official_available(data_root: Path) -> bool:
+    folder = official_dir(data_root)
+    return all((folder / f"{s}.pth").is_file() for s in SCENES)
+
+
+def resolve_spec(spec: BenchmarkSpec | None, reports: Path) -> BenchmarkSpec:
+    """``spec``, else the reports folder's own (``<reports>/paper.toml``)."""
+    return spec if spec is not None else default_spec(reports)
+
+
+def plan_jobs(
+    reports: Path,
+    data_root: Path | None,
+    *,
+    protocols: Sequence[str] = PROTOCOLS,
+    metrics: str | None = None,
+    rows: Sequence[str] = (),
+    latent: bool = True,
+    unfinished: bool = False,
+    spec: BenchmarkSpec | None = None,
+    sampling: bool = True,
+) -> Plan:
+    """The jobs of ``spec``'s rows (None: ``<reports>/paper.toml``). ``metrics`` ("core",
+    "all", or a comma list) replaces every job's default; ``rows`` keeps only jobs whose
+    name or row matches a glob (a sampling variant is named ``<folder>/<name>``, e.g.
+    ``qmc/*``); ``unfinished`` also evaluates runs that are still training (a preview);
+    ``sampling`` adds the rows' spread-matched and QMC variants. ``data_root`` None: every
+    input is taken to exist (``expected_results``)."""
+    spec = resolve_spec(spec, reports)
+    plan = Plan()
+    official = data_root is None or _official_available(data_root)
+    if not official:
+        names = [r for r in spec.rows if r.weights == OFFICIAL]
+        if names:
+            short = ", ".join(dict.fromkeys(r.short_label or r.model for r in names))
+            plan.notes.append(
+                f"official {short} checkpoints not found in {official_dir(data_root)} "  # type: ignore[arg-type]
+                "(set TRAJBENCH_REFERENCE): their rows are not recomputed"
+            )
+    by_row = {r.name: sources(spec, reports, r, unfinished=unfinished) for r in spec.rows}
+    usable = {
+        name: [s for s in found if official or s.weights != OFFICIAL]
+        for name, found in by_row.items()
+    }
+    for protocol in protocols:
+        for row in spec.rows:
+            for source in usable[row.name]:
+                plan.jobs += _selected_jobs(plan, source, [protocol], metrics, rows)
+    if sampling and "eth_ucy" in protocols:
+        for row in spec.rows:
+            for source in usable[row.name]:
+                plan.jobs += [
+                    j for j in variant_jobs(source, metrics)
+                    if selected(rows, f"{j.where}/{j.name}", f"{j.where}/{row.name}")
+                ]  # fmt: skip
+    if latent:
+        for row in (r for r in spec.rows if r.latent):
+            for source in usable[row.name]:
+                for job in (LatentJob(source.run, scene) for scene in source.run.checkpoints):  # type: ignore[union-attr]
+                    # a glob may name the run (all its scenes) or one scene's job
+                    if selected(rows, source.name, job.name, row.name):
+                        plan.latent.append(job)
+    for pair in spec.paired:
+        for job in paired_jobs(pair, usable[pair.a], usable[pair.b], data_root):
+            if selected(rows, job.name, job.a_name, job.b_name):
+                plan.paired.append(job)
+    return plan
+
+
+def _selected_jobs(
+    plan: Plan, source: Source, protocols: Sequence[str], metrics: str | None, rows
+) -> list[Job]:
+    names = (source.name, source.row.name)
+    if not selected(rows, *names):
+        return []
+    if "robot" in protocols and "robot" in source.row.tables and not source.robot_ok():
+        plan.notes.append(
+            f"{source.name}: robot protocol skipped, it needs all five leave-one-out "
+            "checkpoints and a model (not prediction files)"
+        )
+    if source.predictions is not None and not source.scenes:
+        if protocols[0] == "eth_ucy":
+            plan.notes.append(f"{source.name}: no prediction files in {source.predictions}")
+        return []
+    return [j for j in source_jobs(source, protocols, metrics) if selected(rows, j.name, *names)]
+
+
+def expected_results(
+    reports: Path, *, unfinished: bool = False, spec: BenchmarkSpec | None = None
+) -> dict[str, dict[str, Expected]]:
+    """Every result file ``paper`` may read, by folder (protocol, sampling variant,
+    latent, paired) and job name: what ``plan_jobs`` can write for the runs under
+    ``reports`` (with ``unfinished``, the runs still training too: a preview), whatever
+    the data root. Any other file there is unplanned."""
+    plan = plan_jobs(reports, None, unfinished=unfinished, spec=spec)
+    out: dict[str, dict[str, Expected]] = {
+        p: {} for p in (*PROTOCOLS, "latent", "paired", *SAMPLING_FOLDERS)
+    }
+    for job in plan.jobs:
+        out[job.where][job.name] = Expected(job.spec.model, job.train_seed, row=job.row)
+    for lj in plan.latent:
+        out["latent"][lj.name] = Expected(lj.run.model, lj.run.seed, lj.scene, row=lj.run.row)
+    for pj in plan.paired:
+        out["paired"][pj.name] = Expected(
+            pj.a.model, pj.train_seed, model_b=pj.b.model, row=pj.a.row, row_b=pj.b.row
+        )
+    return out

@@ -1,0 +1,30 @@
+"""The paired-bootstrap table: the spec's ``[[paired]]`` comparisons, per training seed
+and scene, each side named by its spec row's label."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+from trajbench.paper.inputs import Inputs
+from trajbench.paper.tables.common import placeholder_table
+from trajbench.reports import tables
+from trajbench.reports.render import Table
+
+
+def by_row(doc: Mapping[str, Any]) -> dict[str, Any]:
+    """A paired document whose ``model_a``/``model_b`` are its spec rows: what names a
+    pair in the table and the figure (two rows may evaluate one model)."""
+    row_a, row_b = doc["spec_rows"]
+    return {**doc, "config": {**doc["config"], "model_a": row_a, "model_b": row_b}}
+
+
+def paired(inp: Inputs) -> Table:
+    if not inp.paired:
+        return placeholder_table(
+            "paired_bootstrap",
+            "Paired bootstrap: each trained model against its baseline, window by window.",
+            "no paired results yet: they need a trained CVAE z20 or SPP-CVAE run and a "
+            "Social-STGCNN run of the same seed (reports/runs) and `trajbench paper --recompute`",
+        )
+    return tables.paired_table([by_row(d) for d in inp.paired], label=inp.label)

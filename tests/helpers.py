@@ -22,3 +22,15 @@ def random_window(num_agents: int, seed: int = 0, scored_last: bool = True) -> W
 
 def random_windows(counts: list[int], seed: int = 0) -> list[Window]:
     return [random_window(n, seed + i) for i, n in enumerate(counts)]
+
+
+def paper_spec(*folders) -> None:
+    """Give each reports folder the paper's own spec (reports/paper.toml), which `trajbench
+    paper` plans and renders from when no --spec is given."""
+    import shutil
+    from pathlib import Path
+
+    spec = Path(__file__).resolve().parents[1] / "reports" / "paper.toml"
+    for folder in map(Path, folders):
+        folder.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(spec, folder / "paper.toml")

@@ -16,14 +16,25 @@ from pathlib import Path
 
 import pytest
 import torch
+from helpers import paper_spec
 
 from trajbench.atomic import atomic_write_json
 from trajbench.cli.cli import main
 from trajbench.models.checkpoint import save_checkpoint
 from trajbench.models.registry import create_model
 from trajbench.paper import paper, paper_figures, paper_jobs
+from trajbench.paper import plan as paper_plan
+from trajbench.paper.inputs import _uneven_seeds_note
+from trajbench.paper.runs import train_seed_of
+from trajbench.paper.spec import load_spec
 from trajbench.protocols.results import EvalResult, SceneResult
 from trajbench.reports.paper_numbers import SCENES
+
+
+@pytest.fixture(autouse=True)
+def _paper_spec(tmp_path: Path) -> None:
+    paper_spec(tmp_path, tmp_path / "reports")  # the reports folders these tests make
+
 
 REPORTS = Path(__file__).resolve().parents[1] / "reports"
 TIMING_MARK = "Inference"
@@ -264,41 +275,45 @@ def test_empty_reports_render_with_notes(tmp_path: Path) -> None:
     assert "not generated" in robot
 
 
-def test_rows_group_training_seeds_and_keep_kinds_apart() -> None:
+def _rows(*results: EvalResult) -> list:
+    """``build_rows`` of results as the plan expects them: each by its job's row."""
+    spec = load_spec(REPORTS / "paper.toml")
+    rows = {r.name for r in spec.rows}
+    pairs = []
+    for r in results:
+        name = r.config["paper_job"]["name"]
+        row = name.rsplit(".seed", 1)[0] if ".seed" in name else name
+        assert row in rows
+        pairs.append((paper_jobs.Expected(r.model, train_seed_of(r), row=row), r))
+    return paper.build_rows(pairs, spec)
+
+
+def test_rows_group_training_seeds_in_spec_order() -> None:
     spec = "reports/runs/spp_cvae/{scene}/seed%d/best"
-    rows = paper.build_rows(
-        [
-            _result("constant_velocity", "None", 0.5),
-            _result("spp_cvae", spec % 2, 0.5),
-            _result("social_stgcnn", "official", 0.5),
-            _result("spp_cvae", spec % 0, 0.5),
-            _result("social_stgcnn", "other.pt", 0.5),
-        ]
+    rows = _rows(
+        _result("constant_velocity", "None", 0.5),
+        _result("spp_cvae", spec % 2, 0.5, train_seed=2),
+        _result("social_stgcnn", "official", 0.5),
+        _result("spp_cvae", spec % 0, 0.5, train_seed=0),
     )
-    assert [(r.kind, r.model, len(r.results)) for r in rows] == [
-        ("official", "social_stgcnn", 1),
+    assert [(r.kind, r.name, len(r.results)) for r in rows] == [
+        ("official", "social_stgcnn.official", 1),
         ("trained", "spp_cvae", 2),
         ("baseline", "constant_velocity", 1),
-        ("other", "social_stgcnn", 1),
     ]
-    assert rows[1].label == "SPP-CVAE (ablation), trained (2 seeds)" and rows[1].train_seeds == [
-        0,
-        2,
-    ]
+    assert rows[1].label == "SPP-CVAE (ablation), trained (2 seeds)"
+    assert rows[1].train_seeds == [0, 2]
 
 
 def test_uneven_seed_row_names_the_short_scenes() -> None:
     spec = "reports/runs/spp_cvae/{scene}/seed%d/best"
-    rows = paper.build_rows(
-        [
-            _result("spp_cvae", spec % 0, 0.5, scenes=("eth", "univ")),
-            _result("spp_cvae", spec % 1, 0.5),
-            _result("spp_cvae", spec % 2, 0.5),
-        ]
+    (row,) = _rows(
+        _result("spp_cvae", spec % 0, 0.5, scenes=("eth", "univ"), train_seed=0),
+        _result("spp_cvae", spec % 1, 0.5, train_seed=1),
+        _result("spp_cvae", spec % 2, 0.5, train_seed=2),
     )
-    (row,) = rows
     assert row.label == "SPP-CVAE (ablation), trained (2–3 seeds)"
-    note = paper._uneven_seeds_note(row)
+    note = _uneven_seeds_note(row)
     short = "HOTEL seeds 1, 2; ZARA1 seeds 1, 2; ZARA2 seeds 1, 2"
     assert note.startswith(f"{row.label}: only {short} (")
     assert "ETH" not in note and "UNIV" not in note
@@ -320,7 +335,7 @@ def test_plan_follows_the_runs_layout(tmp_path: Path) -> None:
     _checkpoint(tmp_path, "cvae_stgcnn.z20", "eth", 0)
     _checkpoint(tmp_path, "cvae_stgcnn.z20", "hotel", 0)
     _checkpoint(tmp_path, "spp_cvae", "eth", 1, done=False)  # still training: left out
-    plan = paper_jobs.plan_jobs(tmp_path, tmp_path / "data", latent=True)
+    plan = paper_plan.plan_jobs(tmp_path, tmp_path / "data", latent=True)
     names = [(j.protocol, j.name) for j in plan.jobs]
     assert ("eth_ucy", "cvae_stgcnn.z20.seed0") in names
     assert ("robot", "cvae_stgcnn.z20.seed0") not in names  # needs all five scenes
@@ -333,7 +348,7 @@ def test_plan_follows_the_runs_layout(tmp_path: Path) -> None:
         "cvae_stgcnn.z20.seed0.hotel",
     ]
     assert plan.latent[1].path(tmp_path).name == "cvae_stgcnn.z20.seed0.hotel.json"
-    one = paper_jobs.plan_jobs(tmp_path, tmp_path / "data", rows=["*.hotel"], latent=True)
+    one = paper_plan.plan_jobs(tmp_path, tmp_path / "data", rows=["*.hotel"], latent=True)
     assert [j.name for j in one.latent] == ["cvae_stgcnn.z20.seed0.hotel"]
     assert any("robot protocol skipped" in n for n in plan.notes)
     assert any("official Social-STGCNN checkpoints not found" in n for n in plan.notes)
@@ -394,7 +409,7 @@ def test_paired_jobs_pair_seeds_on_common_scenes_and_render(
     for scene in ("eth", "zara1"):
         _checkpoint(reports, "social_stgcnn", scene, 0)
     _checkpoint(reports, "social_stgcnn", "eth", 1)  # no CVAE of seed 1: no pair
-    (job,) = paper_jobs.plan_jobs(reports, data, latent=False).paired
+    (job,) = paper_plan.plan_jobs(reports, data, latent=False).paired
     assert job.name == "cvae_stgcnn.z20_vs_social_stgcnn.seed0" and job.scenes == ("eth",)
     assert not paper_jobs.paired_is_current(job, reports)
     paper_jobs.run_paired_job(job, data, reports)
@@ -418,10 +433,10 @@ def test_paired_jobs_pair_seeds_on_common_scenes_and_render(
         doc["rows"][1]["diff"]
     )
     _checkpoint(reports, "social_stgcnn", "eth", 0)  # new weights: the result is stale
-    (job,) = paper_jobs.plan_jobs(reports, data, latent=False).paired
+    (job,) = paper_plan.plan_jobs(reports, data, latent=False).paired
     assert not paper_jobs.paired_is_current(job, reports)
     _checkpoint(reports, "spp_cvae", "zara1", 0)  # the SPP ablation gets its own pair
-    jobs = paper_jobs.plan_jobs(reports, data, latent=False).paired
+    jobs = paper_plan.plan_jobs(reports, data, latent=False).paired
     assert [(j.name, j.scenes) for j in jobs] == [
         ("cvae_stgcnn.z20_vs_social_stgcnn.seed0", ("eth",)),
         ("spp_cvae_vs_social_stgcnn.seed0", ("zara1",)),

@@ -10,9 +10,16 @@ import json
 from pathlib import Path
 
 import pytest
+from helpers import paper_spec
 from test_paper import _checkpoint, _result
 
 from trajbench.cli.cli import main
+
+
+@pytest.fixture(autouse=True)
+def _paper_spec(tmp_path: Path) -> None:
+    paper_spec(tmp_path, tmp_path / "reports")  # the reports folders these tests make
+
 
 SPEC = "reports/runs/cvae_stgcnn.z20/{scene}/seed%d/best"
 

@@ -6,10 +6,17 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
+from helpers import paper_spec
 from test_paper_inputs import _reports
 
 from trajbench.cli.cli import main
 from trajbench.paper import paper
+
+
+@pytest.fixture(autouse=True)
+def _paper_spec(tmp_path: Path) -> None:
+    paper_spec(tmp_path, tmp_path / "reports")  # the reports folders these tests make
 
 
 def _render(reports: Path) -> int:

@@ -9,12 +9,20 @@ from pathlib import Path
 
 import pytest
 import torch
+from helpers import paper_spec
 
 from trajbench.cli.cli import main
 from trajbench.models.checkpoint import save_checkpoint
 from trajbench.models.registry import create_model
 from trajbench.paper import paper, paper_jobs
+from trajbench.paper import plan as paper_plan
 from trajbench.protocols.results import EvalResult
+
+
+@pytest.fixture(autouse=True)
+def _paper_spec(tmp_path: Path) -> None:
+    paper_spec(tmp_path, tmp_path / "reports")  # the reports folders these tests make
+
 
 SCENES = ("eth", "hotel", "univ", "zara1", "zara2")
 
@@ -48,7 +56,7 @@ def test_sampling_jobs_have_their_own_folders_and_rows(
         _checkpoint(tmp_path, "cvae_stgcnn.z20", scene, 0)
     _checkpoint(tmp_path, "social_stgcnn", "eth", 1)
     _checkpoint(tmp_path, "spp_cvae", "eth", 0)  # no sampling variants
-    plan = paper_jobs.plan_jobs(tmp_path, tmp_path / "data", latent=False)
+    plan = paper_plan.plan_jobs(tmp_path, tmp_path / "data", latent=False)
     variants = {(j.where, j.name): j for j in plan.jobs if j.folder is not None}
     assert sorted(variants) == [
         ("qmc", "constant_velocity_sampled"),
@@ -70,11 +78,11 @@ def test_sampling_jobs_have_their_own_folders_and_rows(
     assert list(qmc.spec.metrics) == ["ade", "fde", "ade_joint", "fde_joint"]
     assert variants[("qmc", "constant_velocity_sampled")].spec.seeds == [0, 1, 2, 3, 4]
     # a bare name selects the default job; the folder names the variants
-    only = paper_jobs.plan_jobs(tmp_path, tmp_path / "data", rows=["cvae_stgcnn.z20.seed0"])
+    only = paper_plan.plan_jobs(tmp_path, tmp_path / "data", rows=["cvae_stgcnn.z20.seed0"])
     assert [(j.where, j.name) for j in only.jobs] == [("eth_ucy", "cvae_stgcnn.z20.seed0")]
-    qmc_only = paper_jobs.plan_jobs(tmp_path, tmp_path / "data", rows=["qmc/*"], latent=False)
+    qmc_only = paper_plan.plan_jobs(tmp_path, tmp_path / "data", rows=["qmc/*"], latent=False)
     assert {j.where for j in qmc_only.jobs} == {"qmc"} and len(qmc_only.jobs) == 3
-    expected = paper_jobs.expected_results(tmp_path)
+    expected = paper_plan.expected_results(tmp_path)
     for folder in ("spread_matched", "qmc"):
         assert sorted(expected[folder]) == [
             "constant_velocity_sampled",

@@ -206,7 +206,7 @@ def test_cvae_temperature_option_and_grid_parsing():
 
 
 def test_refit_as_run_is_a_row_of_its_own(tmp_path: Path):
-    from trajbench.paper.paper_jobs import find_runs
+    from trajbench.paper.runs import find_runs
     from trajbench.train.refit_prior import as_run_dir
 
     runs = tmp_path / "reports" / "runs"

@@ -10,6 +10,7 @@ from synthetic_root import synthetic_root
 
 from trajbench.cli.cli import main as cli_main
 from trajbench.paper import paper, paper_jobs
+from trajbench.paper import plan as paper_plan
 from trajbench.paper.spec import SpecError, load_spec, parse_spec
 from trajbench.paper.spec_jobs import builtin_labels, campaign_runs, checked
 from trajbench.train.campaign import paper_grid
@@ -28,10 +29,10 @@ def _jobs(plan: paper_jobs.Plan) -> list:
 def test_the_default_spec_plans_todays_jobs_and_rows(tmp_path: Path):
     spec = checked(load_spec(REPORTS / "paper.toml", check_models=True))
     for protocols in (("eth_ucy", "robot"), ("eth_ucy",)):
-        plain = paper_jobs.plan_jobs(REPORTS, tmp_path, protocols=protocols)
-        with_spec = paper_jobs.plan_jobs(REPORTS, tmp_path, protocols=protocols, spec=spec)
+        plain = paper_plan.plan_jobs(REPORTS, tmp_path, protocols=protocols)
+        with_spec = paper_plan.plan_jobs(REPORTS, tmp_path, protocols=protocols, spec=spec)
         assert _jobs(with_spec) == _jobs(plain) and with_spec.notes == plain.notes
-    assert paper_jobs.expected_results(REPORTS, spec=spec) == paper_jobs.expected_results(REPORTS)
+    assert paper_plan.expected_results(REPORTS, spec=spec) == paper_plan.expected_results(REPORTS)
     rows = [(r.kind, r.label) for r in paper.read_inputs(REPORTS, spec=spec).eth]
     assert rows == [(r.kind, r.label) for r in paper.read_inputs(REPORTS).eth]
 

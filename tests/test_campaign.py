@@ -208,3 +208,43 @@ def test_compare_names_runs_whose_weights_differ(tmp_path: Path, capsys) -> None
     assert "same: social_stgcnn eth seed0" in out
     assert "DIFFERENT last/state.pt: social_stgcnn hotel seed0" in out
     assert "2 runs done in both, 1 with different weights" in out  # univ is in neither
+
+
+def _provenance(reports: Path, run: Run, pipeline: int | None) -> None:
+    path = run.dir(reports) / "last" / "meta.json"
+    meta = json.loads(path.read_text())
+    meta["provenance"] = {} if pipeline is None else {"data_pipeline": pipeline}
+    path.write_text(json.dumps(meta))
+
+
+def test_a_run_trained_on_an_older_pipeline_is_retired_and_trained_again(
+    tmp_path: Path, monkeypatch, capsys
+) -> None:
+    import sys
+
+    from trajbench.datasets import PIPELINE_VERSION
+
+    old, older, current = (Run("cvae_stgcnn.z20", s, 0) for s in ("eth", "hotel", "univ"))
+    for run, pipeline in ((old, PIPELINE_VERSION - 1), (older, None), (current, PIPELINE_VERSION)):
+        _state(tmp_path, run, 250)
+        _provenance(tmp_path, run, pipeline)
+    (older.dir(tmp_path) / "diverged.json").write_text("{}")  # diverged on the old pipeline
+    assert [status(r, tmp_path) for r in (old, older, current)] == ["stale", "stale", "done"]
+    left = campaign.time_left([old], tmp_path)
+    assert left[old] is None  # a stale run starts again: its old epochs say nothing of today's
+    started = []
+
+    def fake_command(run, reports, data_root, resume, extra=()):
+        started.append((run, resume, run.dir(reports).exists()))
+        return [sys.executable, "-c", "pass"]
+
+    monkeypatch.setattr(campaign, "command", fake_command)
+    pause = campaign.time.sleep
+    monkeypatch.setattr(campaign.time, "sleep", lambda s: pause(min(s, 0.05)))
+    campaign.run_campaign([old, older, current], tmp_path, jobs=1)
+    assert started == [(old, False, True), (older, False, True)]  # from scratch, not resumed
+    retired = tmp_path / "runs" / ".retired" / "cvae_stgcnn.z20"
+    assert (retired / "eth" / f"seed0.pipeline{PIPELINE_VERSION - 1}" / "last").is_dir()
+    assert (retired / "hotel" / "seed0.pipeline1" / "diverged.json").is_file()
+    assert not (older.dir(tmp_path) / "diverged.json").exists()
+    assert "trained on an older data pipeline" in capsys.readouterr().out

@@ -81,15 +81,20 @@ def running(run: Run, reports: Path) -> bool:
 
 def trained_pipeline(run: Run, reports: Path) -> int | None:
     """The data pipeline (``trajbench.datasets.PIPELINE_VERSION``) the run's epochs were
-    trained on, from its ``last/`` (else ``best/``) meta; 1 where the meta predates the
-    field, None where the run has no meta."""
+    trained on, from its ``last/`` (else ``best/``) meta: 1 where the provenance predates
+    the field, None where the run has no meta or no provenance to tell."""
     for kind in ("last", "best"):
         try:
             with open(run.dir(reports) / kind / "meta.json") as f:
-                prov = json.load(f).get("provenance") or {}
+                prov = json.load(f).get("provenance")
         except (OSError, ValueError, AttributeError):
             continue
-        return int(prov.get("data_pipeline", 1))
+        if not isinstance(prov, dict):
+            return None
+        try:
+            return int(prov.get("data_pipeline", 1))
+        except (TypeError, ValueError):
+            return None
     return None
 
 

@@ -106,7 +106,9 @@ def test_recompute_writes_spread_matched_and_qmc_results_and_renders_them(
     spread = EvalResult.load(results / "spread_matched" / "constant_velocity_sampled.json")
     t = spread.config["temperature"]
     assert t["selected_on"] == "val" and t["option"] == "heading_scale"
-    assert set(t["chosen"]) == set(SCENES) and all(v in t["grid"] for v in t["chosen"].values())
+    assert set(t["chosen"]) == set(SCENES)
+    assert all(v in t["searched"][s] and set(t["grid"]) <= set(t["searched"][s])
+               for s, v in t["chosen"].items())  # fmt: skip
     assert spread.scene("eth").extra["temperature"]["temperature"] == t["chosen"]["eth"]
     # its provenance names the val files it chose on, beside the test files it scored
     assert any("/val/" in k for k in spread.provenance["data_sha256"])

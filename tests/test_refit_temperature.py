@@ -228,3 +228,53 @@ def test_refit_as_run_is_a_row_of_its_own(tmp_path: Path):
     assert model.meta.name == "cvae_stgcnn.z10.refit_prior"
     with pytest.raises(ValueError, match="as-run"):
         as_run_dir(tmp_path / "somewhere")
+
+
+@pytest.mark.parametrize(
+    "optimum, base, chosen, at_end",
+    [
+        (7.0, (1.0, 2.0, 3.0), 7.0, False),  # grows upwards past 3 until 7 is interior
+        (0.3, (0.75, 1.0, 1.5), 0.3, False),  # and downwards
+        (1.2, (1.0, 1.25, 1.5), 1.25, False),  # interior from the start: nothing added
+        (1e9, (1.0, 2.0), None, True),  # still improving after MAX_EXTEND points: a bound
+    ],
+)
+def test_the_temperature_grid_grows_past_the_end_its_choice_sits_at(
+    tmp_path, monkeypatch, optimum, base, chosen, at_end
+):
+    """An analytic criterion |log t - log optimum| (no model): the search must end with the
+    optimum's neighbourhood inside the grid, and say when it gave up."""
+    import math
+    from types import SimpleNamespace
+
+    import trajbench.bench.temperature as temp
+
+    tried: list[float] = []
+
+    def fake_eval(spec, data_root, **_):
+        t = spec.overrides["sigma_scale"]
+        tried.append(t)
+        value = abs(math.log(t) - math.log(optimum))
+        return SimpleNamespace(scenes=[SimpleNamespace(metrics={"fde": value})])
+
+    monkeypatch.setattr(temp, "run_eval", fake_eval)
+    monkeypatch.setattr(temp.scene_data, "load_split", lambda *a, **k: [])
+    spec = EvalSpec("social_stgcnn", scenes=["eth"])
+    choice = select_temperature(spec, "eth", tmp_path, grid=base)
+    assert choice.grid == sorted(tried) and set(base) <= set(choice.grid)
+    assert choice.at_end is at_end
+    if at_end:
+        assert len(choice.grid) == len(base) + temp.MAX_EXTEND
+        assert choice.temperature == max(choice.grid)
+    else:
+        assert choice.temperature == pytest.approx(
+            min(choice.grid, key=lambda t: abs(math.log(t / optimum)))
+        )
+        assert choice.grid[0] < choice.temperature < choice.grid[-1] or chosen == 1.25
+    steps = [b / a for a, b in zip(choice.grid, choice.grid[1:], strict=False)]
+    assert all(
+        s >= min(temp.MIN_STEP, *(b / a for a, b in zip(base, base[1:], strict=False))) - 1e-12
+        for s in steps
+    )
+    no_growth = select_temperature(spec, "eth", tmp_path, grid=base, extend=False)
+    assert no_growth.grid == sorted(base)

@@ -14,6 +14,12 @@ issue 18's measurement on both sides, with 1 (the model as trained) in it; the
 criterion is the validation metric to optimise (default ``fde``, the quantity whose
 comparison is in question), mean over the spec's sampling seeds; ties go to the
 temperature closest to 1.
+
+A choice at an end of the grid is only a bound (the best may lie beyond it), so by
+default the grid grows past that end, a geometric step at a time (the ratio of the
+grid's last step, at least ``MIN_STEP``), until the choice is interior or ``MAX_EXTEND``
+points were added; the grid that was actually searched is what the result records, and
+``TemperatureChoice.at_end`` says whether the choice still sits at an end.
 """
 
 from __future__ import annotations
@@ -32,6 +38,8 @@ from trajbench.protocols.results import EvalResult
 
 DEFAULT_GRID: tuple[float, ...] = (0.75, 1.0, 1.25, 1.5, 2.0, 2.5, 3.0)
 DEFAULT_CRITERION = "fde"
+MIN_STEP = 1.25  # the smallest ratio between two added grid points
+MAX_EXTEND = 12  # points added past an end before the choice is left as a bound
 
 
 @dataclass(frozen=True)
@@ -44,6 +52,7 @@ class TemperatureChoice:
     criterion: str
     grid: list[float]
     validation: dict[str, float | None]  # str(temperature) -> validation criterion
+    at_end: bool = False  # the choice is the grid's smallest or largest point
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -80,14 +89,17 @@ def select_temperature(
     grid: Sequence[float] = DEFAULT_GRID,
     criterion: str = DEFAULT_CRITERION,
     progress: Callable[[int], None] | None = None,
+    extend: bool = True,
 ) -> TemperatureChoice:
     """Evaluate ``spec``'s model on ``scene``'s validation split at every temperature of
-    ``grid`` and return the best by ``criterion``. Reads the validation split only."""
+    ``grid`` and return the best by ``criterion``; with ``extend``, grow the grid past an
+    end the best sits at (module docstring). Reads the validation split only."""
     metric = get_metric(criterion)
     option = temperature_option(spec.model, spec.overrides)
     windows = scene_data.load_split(data_root, scene, "val", strict=spec.strict)
-    values: dict[str, float | None] = {}
-    for t in grid:
+    values: dict[float, float | None] = {}
+
+    def score(t: float) -> None:
         trial = replace(
             spec,
             scenes=[scene],
@@ -97,13 +109,44 @@ def select_temperature(
         )
         result = run_eval(trial, data_root, windows_by_scene={scene: windows}, progress=progress)
         value = result.scenes[0].metrics[metric.name]
-        values[str(float(t))] = value if value is not None and math.isfinite(value) else None
-    scored = [(float(t), v) for t, v in values.items() if v is not None]
+        values[float(t)] = value if value is not None and math.isfinite(value) else None
+
+    for t in grid:
+        score(t)
+    best = _best(values, metric.higher_is_better, spec.model, scene, criterion)
+    for _ in range(MAX_EXTEND if extend and len(values) > 1 else 0):
+        nxt = _beyond(sorted(values), best)
+        if nxt is None:
+            break
+        score(nxt)
+        best = _best(values, metric.higher_is_better, spec.model, scene, criterion)
+    searched = sorted(values)
+    return TemperatureChoice(
+        scene,
+        option,
+        best,
+        metric.name,
+        searched,
+        {str(t): values[t] for t in searched},
+        at_end=len(searched) > 1 and best in (searched[0], searched[-1]),
+    )
+
+
+def _best(values, higher_is_better: bool, model: str, scene: str, criterion: str) -> float:
+    scored = [(t, v) for t, v in values.items() if v is not None]
     if not scored:
-        raise ValueError(f"{spec.model} on {scene}: {criterion} is undefined at every temperature")
-    sign = -1.0 if metric.higher_is_better else 1.0
-    best = min(scored, key=lambda tv: (sign * tv[1], abs(math.log(tv[0]))))[0]
-    return TemperatureChoice(scene, option, best, metric.name, [float(t) for t in grid], values)
+        raise ValueError(f"{model} on {scene}: {criterion} is undefined at every temperature")
+    sign = -1.0 if higher_is_better else 1.0
+    return min(scored, key=lambda tv: (sign * tv[1], abs(math.log(tv[0]))))[0]
+
+
+def _beyond(grid: list[float], best: float) -> float | None:
+    """The next temperature past the end ``best`` sits at; None when it is interior."""
+    if best == grid[-1]:
+        return grid[-1] * max(grid[-1] / grid[-2], MIN_STEP)
+    if best == grid[0]:
+        return grid[0] / max(grid[1] / grid[0], MIN_STEP)
+    return None
 
 
 def spread_matched_eval(
@@ -142,7 +185,10 @@ def spread_matched_eval(
         "selected_on": "val",
         "criterion": get_metric(criterion).name,
         "grid": [float(t) for t in grid],
+        "extended": True,
+        "searched": {s: c.grid for s, c in choices.items()},
         "chosen": {s: c.temperature for s, c in choices.items()},
+        "at_end": sorted(s for s, c in choices.items() if c.at_end),
     }
     return eth_ucy_result(spec, scenes_out, config, checksums)
 
@@ -150,6 +196,8 @@ def spread_matched_eval(
 __all__ = [
     "DEFAULT_CRITERION",
     "DEFAULT_GRID",
+    "MAX_EXTEND",
+    "MIN_STEP",
     "TemperatureChoice",
     "parse_grid",
     "select_temperature",

@@ -719,14 +719,15 @@ def _temperature_text(values: Sequence[float]) -> str:
 
 def _grid_text(results: Sequence[EvalResult]) -> str:
     protocols = {
-        (tuple(t.get("grid") or ()), t.get("criterion"), t.get("selected_on"))
+        (tuple(t.get("grid") or ()), t.get("criterion"), t.get("selected_on"), t.get("extended"))
         for r in results
         if isinstance(t := r.config.get("temperature"), Mapping)
     }
     parts = []
-    for grid, criterion, split in sorted(protocols, key=str):
+    for grid, criterion, split, extended in sorted(protocols, key=str):
         grid_text = ", ".join(f"{g:g}" for g in grid)
-        parts.append(f"{{{grid_text}}} by {split} {criterion}")
+        grown = " (grown past an end while the choice sat there)" if extended else ""
+        parts.append(f"{{{grid_text}}}{grown} by {split} {criterion}")
     return "; ".join(parts) or "none recorded"
 
 
@@ -735,8 +736,11 @@ def _edge_choices(results: Sequence[EvalResult]) -> tuple[int, int] | None:
     at_edge = total = 0
     for r in results:
         t = r.config.get("temperature")
-        grid = [float(g) for g in (t.get("grid") or [])] if isinstance(t, Mapping) else []
-        for v in _chosen(r).values():
+        t = t if isinstance(t, Mapping) else {}
+        searched = t.get("searched") if isinstance(t.get("searched"), Mapping) else {}
+        for scene, v in _chosen(r).items():
+            # an extended grid records, per scene, the points it actually searched
+            grid = [float(g) for g in (searched.get(scene) or t.get("grid") or [])]
             total += 1
             at_edge += bool(grid) and float(v) in (min(grid), max(grid)) and len(grid) > 1
     return (at_edge, total) if at_edge else None

@@ -21,7 +21,7 @@ from pathlib import Path
 from trajbench.atomic import atomic_write_text
 from trajbench.cli.args import positive_int
 from trajbench.datasets.scenes import resolve_data_root
-from trajbench.paper import paper, paper_figures, paper_jobs, staging
+from trajbench.paper import findings, paper, paper_figures, paper_jobs, staging
 from trajbench.train.runlock import run_lock
 
 STEPS = ("results", "latent", "timing", "tables", "figures", "readme")
@@ -201,7 +201,15 @@ def _render(inp, built, steps, reports: Path, out: Path, stage: Path, data) -> N
                 print(f"  not drawn: {e.stem}: {e.note}", file=sys.stderr)
     if "readme" in steps:
         comparison = reports / COMPARISON
-        text = comparison.read_text(encoding="utf-8") if comparison.is_file() else None
+        findings_file = reports / findings.FINDINGS_FILE
+        if findings_file.is_file():  # the findings report is generated from the tables
+            try:
+                text = findings.render(findings_file, findings.records_from_tables(built)).text
+            except findings.FindingsError as e:
+                raise SystemExit(f"trajbench paper: {e}") from None
+            atomic_write_text(stage / COMPARISON, text)
+        else:
+            text = comparison.read_text(encoding="utf-8") if comparison.is_file() else None
         # this render's figure index, else the one already published
         entries = paper_figures.figure_entries(stage if "figures" in steps else out)
         readme = paper.readme_text(inp, built, entries, text)

@@ -37,7 +37,16 @@ from typing import Any
 
 from trajbench.atomic import atomic_write_bytes
 from trajbench.bench.provenance import WORKER_ENV
-from trajbench.train.campaign import Run, command, epochs, retryable, running, status, train_flags
+from trajbench.train.campaign import (
+    Run,
+    command,
+    epochs,
+    retire,
+    retryable,
+    running,
+    status,
+    train_flags,
+)
 from trajbench.train.campaign_state import HEARTBEAT_S, CampaignState, load_state
 from trajbench.train.train import STATE_FILE
 

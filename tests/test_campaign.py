@@ -248,3 +248,17 @@ def test_a_run_trained_on_an_older_pipeline_is_retired_and_trained_again(
     assert (retired / "hotel" / "seed0.pipeline1" / "diverged.json").is_file()
     assert not (older.dir(tmp_path) / "diverged.json").exists()
     assert "trained on an older data pipeline" in capsys.readouterr().out
+
+
+def test_a_complete_stale_run_still_feeds_the_tables_until_retrained(tmp_path: Path) -> None:
+    from trajbench.datasets import PIPELINE_VERSION
+
+    complete, partial, diverged = (Run("spp_cvae", s, 0) for s in ("eth", "hotel", "univ"))
+    for run, done in ((complete, 250), (partial, 40), (diverged, 60)):
+        _state(tmp_path, run, done)
+        _provenance(tmp_path, run, PIPELINE_VERSION - 1)
+    (diverged.dir(tmp_path) / "diverged.json").write_text("{}")
+    assert [campaign.finished(r, tmp_path) for r in (complete, partial, diverged)] == [
+        True, False, False]  # fmt: skip
+    with run_lock(complete.dir(tmp_path)):  # being retrained now: not finished
+        assert not campaign.finished(complete, tmp_path)

@@ -133,15 +133,15 @@ def checkpoint_model_kwargs(path: Path) -> dict[str, Any]:
 
 
 def run_finished(run_dir: Path) -> bool:
-    """Whether a campaign run is done (``campaign.status``): not running, all epochs."""
+    """Whether a campaign run trained all its epochs and is not running (``campaign.finished``)."""
     from trajbench.train.campaign import Run as CampaignRun
-    from trajbench.train.campaign import status
+    from trajbench.train.campaign import finished
 
     model, scene, seed = run_dir.parents[1].name, run_dir.parent.name, run_dir.name
     m = _SEED_DIR.match(seed)
     if m is None:
         return False
-    return status(CampaignRun(model, scene, int(m.group(1))), run_dir.parents[2].parent) == "done"
+    return finished(CampaignRun(model, scene, int(m.group(1))), run_dir.parents[2].parent)
 
 
 def _model_order(model: str) -> tuple[int, str]:

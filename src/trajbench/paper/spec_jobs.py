@@ -116,9 +116,9 @@ class OwnJob:
 
 
 def row_run_done(row: SpecRow, scene: str, seed: int, reports: Path) -> bool:
-    from trajbench.train.campaign import Run, status
+    from trajbench.train.campaign import Run, finished
 
-    return status(Run(row.model, scene, seed, folder=row.name), reports) == "done"
+    return finished(Run(row.model, scene, seed, folder=row.name), reports)
 
 
 def own_jobs(

@@ -117,6 +117,19 @@ def status(run: Run, reports: Path) -> str:
     return "done" if m["epochs_done"] >= m["config"]["epochs"] else "partial"
 
 
+def finished(run: Run, reports: Path) -> bool:
+    """Whether the run trained all its epochs and is not running: 'done', or 'stale' but
+    complete (not diverged). The tables keep a stale run's rows, labelled with the data
+    pipeline it was trained on, until ``campaign run`` has trained it again."""
+    state = status(run, reports)
+    if state != "stale":
+        return state == "done"
+    if (run.dir(reports) / "diverged.json").is_file():
+        return False
+    done = epochs(run, reports)
+    return done is not None and done[0] >= done[1]
+
+
 def epochs(run: Run, reports: Path) -> tuple[int, int] | None:
     """(epochs done, epochs planned) from the run's ``last/`` state, if it has one."""
     meta = run.dir(reports) / "last" / "meta.json"

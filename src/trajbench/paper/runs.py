@@ -78,12 +78,13 @@ def checkpoint_model_kwargs(path: Path) -> dict[str, Any]:
 
 
 def run_finished(model: str, folder: str, scene: str, seed: int, reports: Path) -> bool:
-    """Whether a campaign run is done (``campaign.status``): not running, all epochs."""
+    """Whether a campaign run trained all its epochs and is not running
+    (``campaign.finished``)."""
     from trajbench.train.campaign import Run as CampaignRun
-    from trajbench.train.campaign import status
+    from trajbench.train.campaign import finished
 
     run = CampaignRun(model, scene, seed, folder=None if folder == model else folder)
-    return status(run, Path(reports)) == "done"
+    return finished(run, Path(reports))
 
 
 def _seed_folders(root: Path) -> list[tuple[int, Path]]:

@@ -16,6 +16,7 @@ from trajbench.models.checkpoint import save_checkpoint
 from trajbench.models.registry import create_model
 from trajbench.paper import paper, paper_jobs
 from trajbench.paper import plan as paper_plan
+from trajbench.paper.inputs import ResultError
 from trajbench.protocols.results import EvalResult
 
 
@@ -136,7 +137,7 @@ def test_recompute_writes_spread_matched_and_qmc_results_and_renders_them(
     # a file of one folder copied to the other is rejected, naming the file
     qmc_path = results / "qmc" / "constant_velocity_sampled.json"
     qmc_path.write_bytes((results / "spread_matched" / qmc_path.name).read_bytes())
-    with pytest.raises(paper.ResultError, match="qmc/constant_velocity_sampled.json: sampler"):
+    with pytest.raises(ResultError, match="qmc/constant_velocity_sampled.json: sampler"):
         paper.read_inputs(reports)
     torch.manual_seed(0)
 

@@ -9,10 +9,10 @@ import tomllib
 from synthetic_root import synthetic_root
 
 from trajbench.cli.cli import main as cli_main
-from trajbench.paper import paper, paper_jobs
+from trajbench.paper import paper_jobs
 from trajbench.paper import plan as paper_plan
 from trajbench.paper.spec import SpecError, load_spec, parse_spec
-from trajbench.paper.spec_jobs import builtin_labels, campaign_runs, checked
+from trajbench.paper.spec_jobs import campaign_runs, checked, row_label
 from trajbench.train.campaign import paper_grid
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -26,15 +26,25 @@ def _jobs(plan: paper_jobs.Plan) -> list:
     ] + [("paired", j.name) for j in plan.paired]  # fmt: skip
 
 
-def test_the_default_spec_plans_todays_jobs_and_rows(tmp_path: Path):
+def test_the_default_spec_plans_the_papers_jobs(tmp_path: Path):
     spec = checked(load_spec(REPORTS / "paper.toml", check_models=True))
-    for protocols in (("eth_ucy", "robot"), ("eth_ucy",)):
-        plain = paper_plan.plan_jobs(REPORTS, tmp_path, protocols=protocols)
-        with_spec = paper_plan.plan_jobs(REPORTS, tmp_path, protocols=protocols, spec=spec)
-        assert _jobs(with_spec) == _jobs(plain) and with_spec.notes == plain.notes
-    assert paper_plan.expected_results(REPORTS, spec=spec) == paper_plan.expected_results(REPORTS)
-    rows = [(r.kind, r.label) for r in paper.read_inputs(REPORTS, spec=spec).eth]
-    assert rows == [(r.kind, r.label) for r in paper.read_inputs(REPORTS).eth]
+    plain = paper_plan.plan_jobs(REPORTS, tmp_path)  # no --spec: <reports>/paper.toml
+    assert _jobs(paper_plan.plan_jobs(REPORTS, tmp_path, spec=spec)) == _jobs(plain)
+    expected = paper_plan.expected_results(REPORTS, spec=spec)
+    assert {"social_stgcnn.official", "constant_velocity", "constant_velocity_sampled",
+            "constant_velocity_sampled.prob"} <= set(expected["eth_ucy"])  # fmt: skip
+    assert "constant_velocity_sampled.prob" not in expected["robot"]
+    for folder in ("spread_matched", "qmc"):
+        assert {"social_stgcnn.official", "constant_velocity_sampled"} <= set(expected[folder])
+        assert not any(n.startswith(("spp_cvae", "cvae_stgcnn.z10")) for n in expected[folder])
+    for name, exp in expected["paired"].items():
+        assert name.endswith(f"_vs_social_stgcnn.seed{exp.train_seed}")
+        assert exp.row in ("cvae_stgcnn.z20", "spp_cvae") and exp.row_b == "social_stgcnn"
+    assert {e.row for e in expected["latent"].values()} <= {
+        "cvae_stgcnn.z20", "spp_cvae", "cvae_stgcnn.z10", "cvae_stgcnn.z30"
+    }  # fmt: skip
+    official = spec.row("social_stgcnn.official")
+    assert official.kind == "official" and official.robot_seeds == (0,)
 
 
 def test_the_default_spec_trains_the_paper_grid():
@@ -52,11 +62,18 @@ def row(**extra):
 @pytest.mark.parametrize(
     "doc, message",
     [
-        ({"row": [row(name="spp_cvae")]}, "the paper's row of spp_cvae"),
-        ({"row": [row(tables=["table2_latent"])]}, "table2_latent show the paper's own models"),
+        ({"row": [row(latent=True)]}, "latent diagnostics need trained checkpoints"),
+        ({"row": [row(reported={"probabilistic": "x"})]}, "reports rows of table2_latent"),
+        ({"row": [row(reported={"robot": "nope"})]}, "expected one of Social-STGCNN, CVAE"),
+        ({"row": [row(spread_matched={"grid": []})]}, "grid must be a non-empty list"),
+        ({"row": [row(spread_matched={"grd": [1.0]})]}, "did you mean 'grid'"),
+        ({"row": [row()], "paired": [{"a": "mine", "b": "theirs"}]}, "b must name a row"),
+        ({"row": [row()], "paired": [{"a": "mine", "b": "mine"}]}, "the same row"),
+        ({"row": [row()], "paired": [{"a": "mine", "b": "mine", "lvl": 1}]}, "unknown key"),
+        ({"row": [row()], "qualitative": {"rows": ["other"]}}, "rows must list rows"),
     ],
 )
-def test_rows_paper_cannot_honour_are_named(doc, message):
+def test_bad_job_keys_are_named(doc, message):
     with pytest.raises(SpecError, match=message):
         checked(parse_spec(doc))
 
@@ -128,10 +145,10 @@ def test_a_paper_row_takes_the_specs_label_and_is_marked_off_the_reference():
              "tables": ["table1_compare"]},
         ]
     }  # fmt: skip
-    labels = builtin_labels(checked(parse_spec(doc)))
-    assert labels == {
-        ("trained", "social_stgcnn"): f"{DESCRIPTION} [config differs: epochs=3]",
-        ("baseline", "constant_velocity"): "CV",
-    }
+    spec = checked(parse_spec(doc))
+    assert [row_label(spec, r) for r in spec.rows] == [
+        f"{DESCRIPTION} [config differs: epochs=3]",
+        "CV",
+    ]
     (run,) = [r for r in campaign_runs(parse_spec(doc), Path("r")) if r.scene == "eth"]
     assert run.folder is None and run.sets == ("epochs=3",)

@@ -87,7 +87,9 @@ def sources(
 
         folder = predictions_dir(spec, row)
         found = scenes_in(folder, row.scenes or SCENES) if folder.is_dir() else []
-        return [Source(row, row.name, predictions_name(folder), tuple(found), predictions=folder)]
+        return [
+            Source(row, row.name, predictions_name(folder), None, tuple(found), predictions=folder)
+        ]
     if row.run_folder is None:
         scenes = tuple(row.scenes or SCENES)
         return [Source(row, row.name, row.model, row.weights, scenes, dict(row.options))]

@@ -31,10 +31,14 @@ SOURCE = "trajbench/tests/plugin_pkg"
 
 
 class Drift:
-    """Constant velocity with isotropic noise of ``noise`` m per step, random-walk style."""
+    """Constant velocity with isotropic noise of ``noise`` m per step, random-walk style;
+    ``noise_scale`` multiplies it: the sampling temperature that spread-matched
+    evaluation chooses on validation (``temperature_option``)."""
 
-    def __init__(self, noise: float):
-        self.noise = noise
+    temperature_option = "noise_scale"
+
+    def __init__(self, noise: float, noise_scale: float = 1.0):
+        self.noise = noise * noise_scale
         self.meta = ModelMeta(
             name="example_drift",
             description=f"constant velocity + random-walk noise {noise:g} m/step",
@@ -86,9 +90,9 @@ class TinyMLP(nn.Module):
         return nll, {"nll": float(nll.detach())}
 
 
-def make_drift(noise: float = 0.05) -> Drift:
+def make_drift(noise: float = 0.05, noise_scale: float = 1.0) -> Drift:
     """No ``weights`` parameter: there is nothing to load."""
-    return Drift(noise)
+    return Drift(noise, noise_scale)
 
 
 def make_mlp(hidden: int = 16) -> TinyMLP:

@@ -152,3 +152,22 @@ def test_a_paper_row_takes_the_specs_label_and_is_marked_off_the_reference():
     ]
     (run,) = [r for r in campaign_runs(parse_spec(doc), Path("r")) if r.scene == "eth"]
     assert run.folder is None and run.sets == ("epochs=3",)
+
+
+def test_a_runs_row_evaluates_another_tools_folder(tmp_path: Path):
+    from trajbench.models.checkpoint import save_checkpoint
+    from trajbench.models.registry import create_model
+
+    for seed in (0, 2):
+        best = tmp_path / "runs" / "refit" / "eth" / f"seed{seed}" / "best"
+        save_checkpoint(best, create_model("cvae_stgcnn.z10").state_dict(), {"model_config": {}})
+    doc = {"row": [{"name": "z10_refit", "model": "cvae_stgcnn.z10", "runs": "refit",
+                    "tables": ["table1_compare"], "latent": True}]}  # fmt: skip
+    spec = checked(parse_spec(doc))
+    assert spec.rows[0].kind == "trained" and campaign_runs(spec, tmp_path) == []
+    plan = paper_plan.plan_jobs(tmp_path, None, spec=spec, protocols=("eth_ucy",))
+    assert [(j.name, j.spec.weights) for j in plan.jobs] == [
+        (f"z10_refit.seed{s}", (tmp_path / f"runs/refit/{{scene}}/seed{s}/best").as_posix())
+        for s in (0, 2)
+    ]
+    assert [j.name for j in plan.latent] == ["z10_refit.seed0.eth", "z10_refit.seed2.eth"]

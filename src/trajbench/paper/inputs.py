@@ -363,9 +363,7 @@ class Inputs:
 
     def runs_of(self, name: str) -> list[Run]:
         """The finished runs of spec row ``name``."""
-        row = self.spec.row(name) if self.spec is not None else None
-        folder = row.run_folder if row is not None else None
-        return [r for r in self.runs if folder is not None and r.row == folder]
+        return [r for r in self.runs if r.row == name]
 
 
 def read_inputs(

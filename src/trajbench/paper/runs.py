@@ -37,10 +37,12 @@ class Run:
     seed: int
     checkpoints: dict[str, Path]
     folder: str | None = None  # None: the model's name
+    row_name: str | None = None  # the spec row (None: the folder)
 
     @property
     def row(self) -> str:
-        return self.folder or self.model
+        """The spec row the run belongs to: what its jobs are named after."""
+        return self.row_name or self.folder or self.model
 
     @property
     def name(self) -> str:
@@ -48,8 +50,9 @@ class Run:
 
     def weights_spec(self, reports: Path) -> str:
         """``<reports>/runs/<folder>/{scene}/seed<k>/best``, as ``bench.weights`` reads it."""
+        folder = self.folder or self.model
         return (
-            Path(reports) / "runs" / self.row / "{scene}" / f"seed{self.seed}" / "best"
+            Path(reports) / "runs" / folder / "{scene}" / f"seed{self.seed}" / "best"
         ).as_posix()
 
     def overrides(self) -> dict[str, Any]:
@@ -118,7 +121,9 @@ def row_runs(row: SpecRow, reports: Path, *, unfinished: bool = False) -> list[R
             ):
                 ckpts[scene] = best
         if ckpts:
-            out.append(Run(row.model, seed, ckpts, None if folder == row.model else folder))
+            out.append(
+                Run(row.model, seed, ckpts, None if folder == row.model else folder, row.name)
+            )
     return out
 
 

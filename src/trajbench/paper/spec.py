@@ -27,6 +27,11 @@ scenes = ["eth", "hotel"]      # default: all five
 seeds = [0, 1, 2]              # training seeds (default [0])
 config = {epochs = 50}         # TrainConfig keys on top of the reference
 ```
+
+Keys that ask for jobs beyond a row's default evaluation (``robot_seeds``,
+``probabilistic_seeds``, ``latent``, ``spread_matched``, ``qmc``, ``reported``,
+``short_label``, ``runs``), the ``[[paired]]`` comparisons and the ``[qualitative]``
+figure: every key is described in docs/specs.md.
 """
 
 from __future__ import annotations

@@ -71,6 +71,7 @@ def row(**extra):
         ({"row": [row()], "paired": [{"a": "mine", "b": "mine"}]}, "the same row"),
         ({"row": [row()], "paired": [{"a": "mine", "b": "mine", "lvl": 1}]}, "unknown key"),
         ({"row": [row()], "qualitative": {"rows": ["other"]}}, "rows must list rows"),
+        ({"row": [row()], "text": {"table1.title": "x"}}, "text: unknown key 'table1.title'"),
     ],
 )
 def test_bad_job_keys_are_named(doc, message):

@@ -357,6 +357,10 @@ class Inputs:
         assert self.spec is not None
         return row_label(self.spec, self.spec.row(name))
 
+    def wording(self, key: str, default: str) -> str:
+        """A title or note as the spec words it (``[text]``), else ``default``."""
+        return default if self.spec is None else self.spec.wording(key, default)
+
     def find(self, rows: Sequence[Row], name: str) -> Row | None:
         """The row of spec row ``name`` among ``rows`` (None: it has no results there)."""
         return next((r for r in rows if r.name == name), None)

@@ -347,14 +347,20 @@ def reliability(inp: Inputs, out: Path) -> list[FigureEntry]:
 
 def latent_kl(inp: Inputs, out: Path) -> FigureEntry:
     stem = "latent_kl"
-    caption = "Latent KL per unit, CVAEs and the SPP ablation (ETH checkpoints, ETH val)"
+    caption = inp.wording(
+        "figure.latent_kl.caption",
+        "Latent KL per unit of the latent rows (ETH checkpoints, ETH val)",
+    )
     groups = latent_groups(inp)
     if not groups:
         return FigureEntry(
             stem,
             caption,
-            "no latent diagnostics yet (they need trained CVAE "
-            "checkpoints and `trajbench paper --recompute`)",
+            inp.wording(
+                "figure.latent_kl.missing",
+                "no latent diagnostics yet (they need trained checkpoints of the latent rows "
+                "and `trajbench paper --recompute`)",
+            ),
             written=False,
         )
     kl, subtitles, doc = {}, {}, {}
@@ -386,7 +392,9 @@ def latent_kl(inp: Inputs, out: Path) -> FigureEntry:
 def paired_forest(inp: Inputs, out: Path) -> FigureEntry:
     """``results/paired`` as forest plots: one column per pair, ADE above FDE."""
     stem = "paired_bootstrap"
-    caption = "Paired bootstrap: each trained model minus Social-STGCNN, per scene and seed"
+    caption = inp.wording(
+        "figure.paired_bootstrap.caption", "Paired bootstrap: A minus B, per scene and seed"
+    )
     if not inp.paired:
         return FigureEntry(
             stem, caption, "no paired results yet (`trajbench paper --recompute`)", written=False

@@ -85,7 +85,7 @@ class Job:
 
 @dataclass(frozen=True)
 class LatentJob:
-    """Latent diagnostics of one CVAE run's checkpoint on ``scene``'s ``split``."""
+    """Latent diagnostics of one run's checkpoint on ``scene``'s ``split``."""
 
     run: Run
     scene: str = "eth"

@@ -58,7 +58,13 @@ ROW_KEYS = (
     "reported", "short_label", "runs",
 )  # fmt: skip
 TRAIN_KEYS = ("scenes", "seeds", "config")
-TOP_KEYS = ("reference", "row", "paired", "qualitative")
+TOP_KEYS = ("reference", "row", "paired", "qualitative", "text")
+# report wording a spec may set (its defaults name no model): table or figure, and what
+TEXT_KEYS = (
+    "latent_diagnostics.title", "latent_diagnostics.missing", "latent_scenes.missing",
+    "paired_bootstrap.missing", "table3_encoders.title", "figure.latent_kl.caption",
+    "figure.latent_kl.missing", "figure.paired_bootstrap.caption",
+)  # fmt: skip
 PAIRED_KEYS = ("a", "b", "metrics", "k", "seed", "bootstrap", "level")
 SPREAD_KEYS = ("grid", "criterion")
 QUALITATIVE_KEYS = ("rows", "labels", "stand_in")
@@ -182,6 +188,11 @@ class BenchmarkSpec:
     rows: tuple[SpecRow, ...]
     paired: tuple[PairedPlan, ...] = ()
     qualitative: QualitativePlan | None = None
+    text: Mapping[str, str] = field(default_factory=dict)  # TEXT_KEYS -> wording
+
+    def wording(self, key: str, default: str) -> str:
+        """The spec's wording of a title or note (``[text]``), else ``default``."""
+        return self.text.get(key, default)
 
     def rows_for(self, table: str) -> list[SpecRow]:
         _check_table(table, f"{self.path or 'spec'}")
@@ -277,7 +288,9 @@ def parse_spec(
         rows.append(row)
     paired = _paired(doc.get("paired", []), {r.name: r for r in rows}, where)
     qualitative = _qualitative(doc.get("qualitative"), names, where)
-    spec = BenchmarkSpec(path, reference, tuple(rows), paired, qualitative)
+    spec = BenchmarkSpec(
+        path, reference, tuple(rows), paired, qualitative, _text(doc.get("text", {}), where)
+    )
     for r in rows:
         if r.train is not None:
             try:
@@ -557,3 +570,23 @@ def _qualitative(raw: Any, names: set[str], where: str) -> QualitativePlan | Non
         _unknown(stand_in, STAND_IN_KEYS, f"{at} stand_in")
         stand_in = StandIn(stand_in["row"], stand_in.get("label"), stand_in.get("note"))
     return QualitativePlan(tuple(rows), dict(labels), stand_in)
+
+
+def _text(raw: Any, where: str) -> dict[str, str]:
+    if not isinstance(raw, dict):
+        raise SpecError(f"{where}: text must be a table of wording keys")
+    out = {}
+    for section, value in raw.items():  # TOML reads a.b = "..." as a nested table
+        items = value.items() if isinstance(value, dict) else [(None, value)]
+        for sub, text in items:
+            if isinstance(text, dict):  # figure.latent_kl.caption
+                items2 = [(f"{sub}.{k}", v) for k, v in text.items()]
+            else:
+                items2 = [(sub, text)]
+            for rest, words in items2:
+                key = section if rest is None else f"{section}.{rest}"
+                _unknown({key: None}, TEXT_KEYS, f"{where}, text")
+                if not isinstance(words, str):
+                    raise SpecError(f"{where}, text: {key} must be a string")
+                out[key] = words
+    return out

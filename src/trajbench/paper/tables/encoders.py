@@ -10,14 +10,15 @@ from trajbench.paper.tables.latent_size import run_overrides
 from trajbench.reports import tables
 from trajbench.reports.render import Table
 
-TITLE = "Table III. Prior and recognition networks of the CVAE."
+TITLE = "Table III. Prior and recognition networks."
 
 
 def table3(inp: Inputs) -> Table:
+    title = inp.wording("table3_encoders.title", TITLE)
     srow = next((r for r in inp.spec_rows if "table3_encoders" in r.tables), None)
     if srow is None:
         return placeholder_table(
-            "table3_encoders", TITLE, "no row of the spec enters table3_encoders"
+            "table3_encoders", title, "no row of the spec enters table3_encoders"
         )
     options = run_overrides(inp, srow.name) if srow.kind == "trained" else dict(srow.options)
     model = create_model(srow.model, **options)
@@ -25,7 +26,7 @@ def table3(inp: Inputs) -> Table:
     if not callable(summary):
         return placeholder_table(
             "table3_encoders",
-            TITLE,
+            title,
             f"{srow.model} has no encoder_summary() method yet; Table III is generated from "
             "it, never typed by hand",
         )

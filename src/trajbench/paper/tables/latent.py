@@ -64,14 +64,20 @@ def latent_groups(inp: Inputs, scene: str = "eth") -> dict[str, list[Mapping[str
 
 
 def latent_table(inp: Inputs) -> Table:
-    title = "Latent diagnostics of the CVAEs and the SPP ablation (ETH checkpoints, ETH val)."
+    title = inp.wording(
+        "latent_diagnostics.title",
+        "Latent diagnostics of the latent rows (ETH checkpoints, ETH val).",
+    )
     groups = latent_groups(inp)
     if not groups:
         return placeholder_table(
             "latent_diagnostics",
             title,
-            "no latent diagnostics yet: they need trained CVAE / SPP checkpoints on ETH "
-            "(reports/runs) and `trajbench paper --recompute`",
+            inp.wording(
+                "latent_diagnostics.missing",
+                "no latent diagnostics yet: they need trained checkpoints of the spec's latent "
+                "rows on ETH (reports/runs) and `trajbench paper --recompute`",
+            ),
         )
     header = ("Model", "Seeds", "Units", *(c[1] for c in _LATENT_COLUMNS))
     rows, records = [], []
@@ -123,8 +129,12 @@ def latent_scenes_table(inp: Inputs) -> Table:
         return placeholder_table(
             "latent_scenes",
             title,
-            "no latent diagnostics beyond ETH yet: they need trained CVAE / SPP checkpoints "
-            "on other scenes (reports/runs) and `trajbench paper --recompute`",
+            inp.wording(
+                "latent_scenes.missing",
+                "no latent diagnostics beyond ETH yet: they need trained checkpoints of the "
+                "spec's latent rows on other scenes (reports/runs) and `trajbench paper "
+                "--recompute`",
+            ),
         )
     header = ("Model", "Scene", "Seeds", "Units", *(c[1] for c in _LATENT_SCENE_COLUMNS))
     by_scene = {scene: latent_groups(inp, scene) for scene in paper_numbers.SCENES}

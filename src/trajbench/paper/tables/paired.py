@@ -24,7 +24,10 @@ def paired(inp: Inputs) -> Table:
         return placeholder_table(
             "paired_bootstrap",
             "Paired bootstrap: each trained model against its baseline, window by window.",
-            "no paired results yet: they need a trained CVAE z20 or SPP-CVAE run and a "
-            "Social-STGCNN run of the same seed (reports/runs) and `trajbench paper --recompute`",
+            inp.wording(
+                "paired_bootstrap.missing",
+                "no paired results yet: they need runs of both rows of a [[paired]] comparison "
+                "(of the same seed, reports/runs) and `trajbench paper --recompute`",
+            ),
         )
     return tables.paired_table([by_row(d) for d in inp.paired], label=inp.label)

@@ -544,3 +544,22 @@ def test_paired_table_reads_the_signs_and_cis() -> None:
     bad[1]["config"]["level"] = 0.9
     with pytest.raises(ValueError, match="disagree"):
         tables.paired_table(bad)
+
+
+def test_a_result_with_a_nan_metric_is_refused_naming_where(tmp_path) -> None:
+    from trajbench.protocols.results import EvalResult, SceneResult
+
+    scene = SceneResult(
+        scene="S4",
+        metrics={"ade": 0.5, "nll": float("nan")},
+        num_windows=1,
+        num_agents=2,
+        extra={"per_checkpoint": {"ck": {"fde": float("inf")}}},
+    )
+    result = EvalResult(model="m", weights="-", protocol="robot", k=20, seeds=[0],
+                        scenes=[scene], config={}, provenance={})  # fmt: skip
+    path = tmp_path / "r.json"
+    with pytest.raises(ValueError, match=r"r\.json: m \(robot\) has a non-finite value at "
+                       r"scenes\[0\]\.metrics\.nll; nothing written"):  # fmt: skip
+        result.save(path)
+    assert not path.exists()

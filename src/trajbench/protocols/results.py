@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -89,7 +90,17 @@ class EvalResult:
             raise ValueError(f"not a results document ({type(e).__name__}: {e})") from None
 
     def save(self, path: str | Path) -> None:
-        atomic_write_json(path, self.to_dict())
+        """Write the result; a non-finite number anywhere in it is a ValueError naming
+        where (JSON has no NaN, and a metric that came out NaN is a bug to see, not a
+        value to store)."""
+        doc = self.to_dict()
+        where = _non_finite(doc)
+        if where:
+            raise ValueError(
+                f"{path}: {self.model} ({self.protocol}) has a non-finite value at {where}; "
+                "nothing written (a metric undefined for a model is stored as null)"
+            )
+        atomic_write_json(path, doc)
 
     @staticmethod
     def load(path: str | Path) -> EvalResult:
@@ -153,3 +164,20 @@ def tidy_columns() -> tuple[str, ...]:
     """The columns of ``EvalResult.to_frame()``, in order."""
     return ("model", "protocol", "split", "weights", "k", "seeds", "scene", "num_windows",
             "num_agents", "metric", "value", "std")  # fmt: skip
+
+
+def _non_finite(obj: Any, where: str = "") -> str | None:
+    """The path of the first NaN or infinity in a JSON-like document, else None."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return where or "<root>"
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            found = _non_finite(v, f"{where}.{k}" if where else str(k))
+            if found:
+                return found
+    elif isinstance(obj, list | tuple):
+        for i, v in enumerate(obj):
+            found = _non_finite(v, f"{where}[{i}]")
+            if found:
+                return found
+    return None

@@ -13,7 +13,8 @@ REPORTS = Path(__file__).resolve().parents[1] / "reports"
 
 RECORDS = {
     "table1_compare": [
-        {"row": "CVAE z_len=20", "column": "avg", "metric": "fde", "value": 0.60, "std": None},
+        {"row": "CVAE z_len=20 (reported)", "column": "avg", "metric": "fde", "value": 0.60,
+         "std": None},
         {"row": "CVAE z_len=20, trained (3 seeds)", "column": "avg", "metric": "fde",
          "value": 0.8761, "std": 0.0312},
         {"row": "Social-STGCNN, trained (3 seeds)", "column": "avg", "metric": "fde",
@@ -41,7 +42,7 @@ CLAIM = """
 [[claim]]
 id = "fde"
 claim = "moderate FDE gains"
-paper = "AVG FDE {{cell table1_compare | CVAE z_len=20 | avg | fde}} vs 0.76 (quoted)"
+paper = "AVG FDE {{cell table1_compare | CVAE z_len=20 (reported) | avg | fde}} vs 0.76 (quoted)"
 measured = '''{{cell table1_compare | CVAE z_len=20, trained * | avg | fde}} against
 {{cell table1_compare | Social-STGCNN, trained * | avg | fde | .3f}};
 pairs: {{sig paired_bootstrap | CVAE - Social-STGCNN, seed * | fde}}'''
@@ -59,10 +60,29 @@ def test_placeholders_are_filled_from_the_cells_they_cite(tmp_path: Path) -> Non
     assert "**does not hold**" in row and "[paired_bootstrap](tables/paired_bootstrap.md)" in row
     cited = {(c.table, c.row) for c in out.cited}
     assert ("table1_compare", "CVAE z_len=20, trained (3 seeds)") in cited
-    assert (
-        "| [table1_compare](tables/table1_compare.md) | CVAE z_len=20 | avg | fde | 0.6000 |"
-        in (out.text)
-    )
+    assert "| [table1_compare](tables/table1_compare.md) | CVAE z_len=20 (reported) |" in out.text
+
+
+def test_a_quoted_row_and_a_measured_row_of_one_label_are_told_apart(tmp_path: Path) -> None:
+    from types import SimpleNamespace
+
+    from trajbench.paper.findings import records_from_tables
+
+    recs = [
+        SimpleNamespace(row="Official", column="avg", metric="fde", value=v, std=None, source=src)
+        for v, src in ((0.76, "reported"), (0.7612, "measured"))
+    ]
+    records = records_from_tables([SimpleNamespace(key="table1_compare", records=recs)])
+    body = """
+[[claim]]
+id = "x"
+claim = "c"
+paper = "{{cell table1_compare | Official (reported) | avg | fde}}"
+measured = "{{cell table1_compare | Official | avg | fde | .4f}}"
+verdict = "holds"
+"""
+    text = render(_write(tmp_path, body), records).text
+    assert "| 1 | c | 0.76 | 0.7612 Cells: [table1_compare]" in text
 
 
 def test_a_stale_row_is_cited_with_a_dagger(tmp_path: Path) -> None:

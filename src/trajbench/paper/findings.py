@@ -9,7 +9,8 @@ table cell through a placeholder, so the report cannot drift from the tables:
   column, the paired differences whose bootstrap interval lies below zero / covers zero /
   lies above zero (``METRIC_lo`` / ``METRIC_hi`` cells): "L lower, E equal, H higher of N".
 
-``ROW`` is a row label in which ``*`` stands for any text (every other character is
+``ROW`` is a row label (a quoted paper row's ends in " (reported)", as its table shows
+it) in which ``*`` stands for any text (every other character is
 literal), so a citation survives a label's seed count changing; it must match exactly one
 row (``cell``) or at least one (``sig``). A row the tables mark stale ("[trained on data
 pipeline N]", "[evaluated by older code]") is cited with a dagger and a footnote.
@@ -65,16 +66,27 @@ def records_from_tables(tables: Iterable[Any]) -> dict[str, list[dict[str, Any]]
     out: dict[str, list[dict[str, Any]]] = {}
     for t in tables:
         out[t.key] = [
-            {
-                "row": r.row,
-                "column": r.column,
-                "metric": r.metric,
-                "value": r.value,
-                "std": r.std,
-            }  # fmt: skip
+            _cited_name(
+                {
+                    "row": r.row,
+                    "column": r.column,
+                    "metric": r.metric,
+                    "value": r.value,
+                    "std": r.std,
+                    "source": getattr(r, "source", "measured"),
+                }
+            )  # fmt: skip
             for r in t.records
         ]
     return out
+
+
+def _cited_name(record: dict[str, Any]) -> dict[str, Any]:
+    """A quoted paper number is cited as ``ROW (reported)``, as its table shows it: a
+    measured row may carry the same label (e.g. the official checkpoints')."""
+    if record.get("source") == "reported":
+        return {**record, "row": f"{record['row']} (reported)"}
+    return record
 
 
 def records_from_folder(tables_dir: Path) -> dict[str, list[dict[str, Any]]]:
@@ -85,7 +97,7 @@ def records_from_folder(tables_dir: Path) -> dict[str, list[dict[str, Any]]]:
     for path in sorted(Path(tables_dir).glob("*.json")):
         doc = json.loads(path.read_text(encoding="utf-8"))
         if isinstance(doc, Mapping) and isinstance(doc.get("records"), list):
-            out[path.stem] = list(doc["records"])
+            out[path.stem] = [_cited_name(dict(r)) for r in doc["records"]]
     return out
 
 

@@ -10,6 +10,7 @@ or other checkpoint bytes (see ``paper_jobs``). Steps, for ``--only``:
 - ``latent``: CVAE latent diagnostics -> ``results/latent/``
 - ``timing``: ``bench.timing.run_timing`` -> ``timing/``
 - ``tables``, ``figures``, ``readme``: the renderings (``README.md``, ``provenance.md``)
+- ``site``: the browsable page ``site/index.html`` (``trajbench.reports.site``)
 """
 
 from __future__ import annotations
@@ -24,8 +25,8 @@ from trajbench.datasets.scenes import resolve_data_root
 from trajbench.paper import findings, paper, paper_figures, paper_jobs, staging
 from trajbench.train.runlock import run_lock
 
-STEPS = ("results", "latent", "timing", "tables", "figures", "readme")
-RENDER = ("tables", "figures", "readme")
+STEPS = ("results", "latent", "timing", "tables", "figures", "readme", "site")
+RENDER = ("tables", "figures", "readme", "site")
 COMPARISON = "comparison.md"
 
 
@@ -216,3 +217,33 @@ def _render(inp, built, steps, reports: Path, out: Path, stage: Path, data) -> N
         atomic_write_text(stage / "README.md", readme)
         atomic_write_text(stage / "provenance.md", paper.provenance_text(inp))
         print(f"wrote {out / 'README.md'} and {out / 'provenance.md'}")
+    if "site" in steps:
+        _write_site(inp, built, steps, reports, out, stage)
+        print(f"wrote {out / 'site' / 'index.html'}")
+
+
+def _write_site(inp, built, steps, reports: Path, out: Path, stage: Path) -> None:
+    """The page from this render's tables and rows; figures and timing reports from this
+    render where it made them, else from those already published."""
+    from trajbench.reports import site
+
+    comparison = reports / COMPARISON
+    models = tuple(
+        site.SiteModel(
+            r.label,
+            r.kind,
+            r.model,
+            tuple(r.results),
+            site.stale_words(paper.vintage(r.results), r.results),
+        )
+        for r in inp.eth
+    )
+    pages = site.SiteInputs(
+        tables=tuple(built),
+        models=models,
+        comparison=comparison.read_text(encoding="utf-8") if comparison.is_file() else None,
+        figures_dir=(stage if "figures" in steps else out) / "figures",
+        timing_dir=(stage if "tables" in steps else out) / "timing",
+        notes=tuple(inp.notes),
+    )
+    site.write_site(pages, stage / "site")

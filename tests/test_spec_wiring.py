@@ -106,7 +106,7 @@ def test_campaign_trains_a_spec_and_paper_shows_it(tmp_path: Path, monkeypatch, 
 
     # the spec's rows only (none of the paper's), each in the tables it lists
     paper_args = ["paper", *common, "--data-root", str(data), "--no-progress"]
-    assert cli_main([*paper_args, "--recompute", "--only", "results,tables"]) == 0
+    assert cli_main([*paper_args, "--recompute", "--only", "results,tables,site"]) == 0
     names = sorted(p.name for p in (reports / "results" / "eth_ucy").glob("*.json"))
     assert names == ["cv.json", "tiny.seed0.json"]
     table = (reports / "tables" / "table1_compare.md").read_text()
@@ -115,6 +115,10 @@ def test_campaign_trains_a_spec_and_paper_shows_it(tmp_path: Path, monkeypatch, 
     assert "No trained runs" not in table and "No result of the official" not in table
     prob = (reports / "tables" / "probabilistic.md").read_text()
     assert "constant velocity (last" in prob and DESCRIPTION not in prob
+    # the page shows the spec's rows like built-in ones: a leaderboard row, its details
+    page = (reports / "site" / "index.html").read_text(encoding="utf-8")
+    assert page.count(f"{DESCRIPTION} [config differs: batch_size=4, epochs=2]") >= 3
+    assert 'data-row="constant velocity (last observed displacement)"' in page
     assert "warning: unplanned" not in capsys.readouterr().err
 
 

@@ -13,6 +13,7 @@ from test_paper_inputs import _reports
 from trajbench.cli.cli import main
 from trajbench.datasets import PIPELINE_VERSION
 from trajbench.reports.site import stale_words
+from trajbench.reports.site_markdown import Citations
 
 REPORTS = Path(__file__).resolve().parents[1] / "reports"
 
@@ -140,3 +141,20 @@ def test_staleness_in_words() -> None:
     (words,) = stale_words(" [trained on data pipeline 1]", [])
     assert "data pipeline 1" in words and f"current one is {PIPELINE_VERSION}" in words
     assert stale_words("", []) == ()
+
+
+def test_a_citation_finds_its_cell_where_a_quoted_and_a_measured_row_share_a_name() -> None:
+    name = "Social-STGCNN, official checkpoints"
+    cites = Citations()
+    rows = [(name, f"{name} (reported)", ()), (name, name, ())]
+    cells = {(0, "eth", "ade"): "q", (1, "eth", "ade"): "m", (1, "avg", "fde"): "m-avg"}
+    cites.add_table("table1_compare", "lb", rows, cells, {"q": "0.7400", "m": "0.7318"})
+
+    def at(text: str) -> str:
+        return cites.resolve("table1_compare", text)
+
+    assert at(f"table1_compare | {name} | eth | ade | 0.7400") == "q"  # by the value
+    assert at(f"table1_compare | {name} | eth | ade | 0.7318") == "m"
+    assert at(f"{name}, ETH ADE, in the paper") == "q"  # the text speaks of the paper
+    assert at(f"{name}: FDE") == "m-avg"  # no scene named: the average
+    assert at("Sophie, ETH") == "lb"  # no row of the table: the table

@@ -227,7 +227,8 @@ def _write_site(inp, built, steps, reports: Path, out: Path, stage: Path) -> Non
     render where it made them, else from those already published."""
     from trajbench.reports import site
 
-    comparison = reports / COMPARISON
+    # the findings report this render wrote (from findings.toml), else the published one
+    comparison = stage / COMPARISON if (stage / COMPARISON).is_file() else reports / COMPARISON
     models = tuple(
         site.SiteModel(
             r.label,

@@ -111,7 +111,8 @@ def _spread_title(rec: Record, model: SiteModel | None, metric: str) -> str:
         return text + ", quoted from the paper (no seeds, no ±)"
     seeds = _sampling_seeds(model, rec.column)
     if rec.n > 1:
-        text += f", mean of {rec.n} results (training seeds or checkpoints)"
+        behind = "training seeds" if model and model.kind == "trained" else "results"
+        text += f", mean over {rec.n} {behind}"
         if rec.std is not None:
             text += f", ± {rec.std:.4f} sample std across them"
     elif rec.std is not None:
@@ -358,16 +359,22 @@ def _citations(board: Sequence[dict], others: Sequence[dict]) -> Citations:
             for c in row["cells"]
             if c is not None
         }
-        cites.add_table(lb["key"], f"lb-{lb['key']}", names, cells)
+        # findings list each cited cell with its value to 4 decimals
+        values = {
+            c["id"]: f"{float(c['value']):.4f}"
+            for row in lb["rows"]
+            for c in row["cells"]
+            if c is not None and c["value"]
+        }
+        cites.add_table(lb["key"], f"lb-{lb['key']}", names, cells, values)
+    # elsewhere a citation lands on the row: records and shown columns do not map one to
+    # one (a cell shows several records, "ADE A - B [95% CI]")
     for t in others:
-        names, cells, label = [], {}, ""
-        for i, row in enumerate(t["body"]):
+        names, label = [], ""
+        for row in t["body"]:
             label = row["head"] or label
             names.append((label, label, tuple(c["text"] for c in row["cells"])))
-            for j, c in enumerate(row["cells"]):
-                header = t["header"][j + 1]
-                cells[(i, header, "")] = c["id"]
-        cites.add_table(t["key"], t["id"], names, cells)
+        cites.add_table(t["key"], t["id"], names, {})
     return cites
 
 

@@ -8,8 +8,9 @@ the tokens are rewritten before rendering:
   its text (or its ``#fragment``) names where it names one;
 - a link to ``figures/<stem>.png|pdf`` goes to the figure; other relative links go to
   the file in ``reports/`` (the page sits in ``reports/site/``);
-- a table cell that names a table ("Table I", a table key) links, whole, to the cell it
-  names (the row whose label it contains, the scene or column and ADE/FDE it names);
+- a table cell that names a table ("Table I", a table key) and one of its rows links,
+  whole, to the cell it names (the row whose label it contains, the scene and ADE/FDE it
+  names: a leaderboard cell; in other tables the row);
 - "Table I", "Table II", "Table III" elsewhere in the text link to the table.
 """
 
@@ -45,6 +46,7 @@ class _Where:
     anchor: str  # the table; its row headers are ``<anchor>-r<i>``
     rows: list[tuple[str, str, tuple[str, ...]]]  # (record name, label, cell texts) per row
     cells: dict[tuple[int, str, str], str]  # (row, column, metric or "") -> cell id
+    values: dict[str, str]  # cell id -> its value as a list of cited cells prints it
 
 
 @dataclass
@@ -54,8 +56,8 @@ class Citations:
     tables: dict[str, _Where] = field(default_factory=dict)
     figures: dict[str, str] = field(default_factory=dict)
 
-    def add_table(self, key: str, anchor: str, rows, cells) -> None:
-        self.tables[key] = _Where(anchor, list(rows), dict(cells))
+    def add_table(self, key: str, anchor: str, rows, cells, values=None) -> None:
+        self.tables[key] = _Where(anchor, list(rows), dict(cells), dict(values or {}))
 
     def add_figure(self, stem: str, anchor: str) -> None:
         self.figures[stem] = anchor
@@ -72,19 +74,32 @@ class Citations:
         header cell, or the table."""
         where = self.tables[key]
         lower = text.lower()
-        # the longest label the text holds; then a quoted row only if the text speaks of
-        # the paper; then a row whose cells hold a word of the text (a scene, a seed)
-        paper = _contains(lower, "paper") or _contains(lower, "reported")
-        row, best = None, (0, False, 0)
-        for i, (name, label, texts) in enumerate(where.rows):
-            fit = label.endswith("(reported)") == paper
-            hits = sum(_contains(lower, t.lower()) for t in texts if t)
-            for form in {name, label, _plain(name), _plain(label)}:
-                if form and form in text and (len(form), fit, hits) > best:
-                    row, best = i, (len(form), fit, hits)
-        if row is None:
-            return where.anchor
         metric = next((m for m in ("ade", "fde") if _contains(lower, m)), "")
+        # the longest label the text holds; then the row whose cell holds the value the
+        # text quotes (a quoted and a measured row may share a name); then a quoted row
+        # only if the text speaks of the paper; then a row whose cells hold a word of the
+        # text (a scene, a seed)
+        paper = _contains(lower, "paper") or _contains(lower, "reported")
+        words = set(re.findall(r"[\w.+-]+", lower))
+        best: tuple | None = None
+        for i, (name, label, texts) in enumerate(where.rows):
+            forms = [f for f in {name, label, _plain(name), _plain(label)} if f and f in text]
+            if not forms:
+                continue
+            cell = self._cell(where, i, lower, metric)
+            quoted = bool(cell and where.values.get(cell, "\0") in text)
+            fit = label.endswith("(reported)") == paper
+            hits = sum(t.lower() in words for t in texts if t)
+            score = (max(map(len, forms)), quoted, fit, hits, -i)
+            if best is None or score > best[0]:
+                best = (score, i, cell)
+        if best is None:
+            return where.anchor
+        _, row, cell = best
+        return cell or f"{where.anchor}-r{row}"  # else the row's header cell
+
+    @staticmethod
+    def _cell(where: _Where, row: int, lower: str, metric: str) -> str | None:
         cols = {c for (i, c, _m) in where.cells if i == row}
         named = [c for c in cols if _contains(lower, _plain(c).lower())]
         column = max(named, key=len, default=None)
@@ -94,7 +109,7 @@ class Citations:
             cell = where.cells.get((row, column, m)) if column else None
             if cell:
                 return cell
-        return f"{where.anchor}-r{row}"  # the row's header cell
+        return None
 
 
 def _text_of(children: Sequence[Token]) -> str:
@@ -197,8 +212,9 @@ def render_markdown(text: str, cites: Citations) -> str:
         in_cell = in_row
         has_link = any(c.type == "link_open" for c in children)
         key = cites.table_in(_text_of(children)) if in_cell and not has_link else None
-        if key is not None:
-            children = _link("#" + cites.resolve(key, _text_of(children)), children)
+        anchor = cites.resolve(key, _text_of(children)) if key is not None else None
+        if anchor is not None and anchor != cites.tables[key].anchor:
+            children = _link("#" + anchor, children)  # the cell names a row of the table
         else:
             children = _link_table_words(children, cites)
         tok.children = children

@@ -100,12 +100,14 @@ def _ordered(values: list[float | None], descending: bool) -> bool:
 
 
 def _column(driver, board: str, key: str) -> list[float | None]:
+    """One column's numbers, in the order the rows are shown (one round trip)."""
     column, metric = key.split("-")
     sel = f'#lb-{board}-table tbody tr td[data-column="{column}"][data-metric="{metric}"]'
-    return [
-        float(v) if (v := td.get_attribute("data-value")) else None
-        for td in driver.find_elements(By.CSS_SELECTOR, sel)
-    ]
+    values = driver.execute_script(
+        "return Array.from(document.querySelectorAll(arguments[0])).map(td => td.dataset.value)",
+        sel,
+    )
+    return [float(v) if v else None for v in values]
 
 
 def test_table1_sorting_and_details_in_chromium(shots: Path) -> None:

@@ -158,3 +158,31 @@ def test_a_citation_finds_its_cell_where_a_quoted_and_a_measured_row_share_a_nam
     assert at(f"{name}, ETH ADE, in the paper") == "q"  # the text speaks of the paper
     assert at(f"{name}: FDE") == "m-avg"  # no scene named: the average
     assert at("Sophie, ETH") == "lb"  # no row of the table: the table
+
+
+FINDINGS = """
+[[claim]]
+id = "fde"
+claim = "moderate FDE gains"
+paper = "AVG FDE {{cell table1_compare | CVAE z_len=20 | avg | fde}} (quoted)"
+measured = "HOTEL FDE {{cell table1_compare | CVAE z_len=20, trained * | hotel | fde}}"
+verdict = "does not hold"
+"""
+
+
+def test_the_page_shows_the_findings_this_render_wrote(tmp_path: Path) -> None:
+    reports = _reports(tmp_path)
+    (reports / "findings.toml").write_text(FINDINGS, encoding="utf-8")
+    args = ["paper", "--reports", str(reports), "--only", "tables,readme,site"]
+    assert main([*args, "--data-root", str(reports / "no-data")]) == 0
+    page = _parse(reports / "site" / "index.html")
+    rows: dict[str, str] = {}
+    for a in page.find("tr"):  # the per-agent board comes first
+        if "data-source" in a:
+            rows.setdefault(a["data-row"], a["data-order"])
+    hrefs = [a["href"] for a in page.find("a")]
+    # the list of cited cells at the end of the report links each cell
+    assert f"#lb-table1_compare-r{rows['CVAE z_len=20, trained (2 seeds)']}-hotel-fde" in hrefs
+    assert f"#lb-table1_compare-r{rows['CVAE z_len=20']}-avg-fde" in hrefs
+    text = (reports / "site" / "index.html").read_text("utf-8")
+    assert "moderate FDE gains" in text and text.count("does not hold") == 1

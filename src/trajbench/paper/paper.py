@@ -10,7 +10,7 @@ from pathlib import Path
 
 from trajbench.atomic import atomic_write_text
 from trajbench.bench.timing import load_timing, render_timing
-from trajbench.paper.inputs import Inputs, Row, build_rows, read_inputs
+from trajbench.paper.inputs import Inputs, Row, build_rows, read_inputs, vintage
 from trajbench.paper.readme import FigureEntry, provenance_text, readme_text
 from trajbench.paper.tables.compare import best_of_k, table1
 from trajbench.paper.tables.encoders import table3
@@ -24,7 +24,7 @@ from trajbench.reports.render import Table, table_files
 
 __all__ = [
     "BUILDERS", "TABLE_ORDER", "FigureEntry", "Inputs", "Row", "build_rows", "build_tables",
-    "provenance_text", "read_inputs", "readme_text", "write_tables", "write_timing",
+    "provenance_text", "read_inputs", "readme_text", "vintage", "write_tables", "write_timing",
 ]  # fmt: skip
 
 TABLE_ORDER = (

@@ -26,6 +26,7 @@ SPEC = "reports/runs/cvae_stgcnn.z20/{scene}/seed%d/best"
 
 def _reports(tmp_path: Path) -> Path:
     reports = tmp_path / "reports"
+    paper_spec(reports)  # the paper's rows, as reports/paper.toml gives them
     eth = reports / "results" / "eth_ucy"
     for seed, base in ((0, 0.44), (1, 0.46)):
         for scene in ("eth", "hotel", "univ", "zara1", "zara2"):

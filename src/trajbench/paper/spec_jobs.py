@@ -29,13 +29,10 @@ def default_spec(reports: Path) -> BenchmarkSpec:
 
 
 def checked(spec: BenchmarkSpec) -> BenchmarkSpec:
-    """``spec``, refused where the paper pipeline cannot honour a row."""
+    """``spec``, refused where the paper pipeline cannot honour it (beyond what
+    ``load_spec`` checks on its own)."""
     where = spec.path or "spec"
     rows = {r.name: r for r in spec.rows}
-    for p in spec.paired:
-        for side in (p.a, p.b):
-            if "/" in side:
-                raise SpecError(f"{where}: paired row {side!r} cannot name a result file")
     for name in spec.qualitative.rows if spec.qualitative else ():
         if rows[name].kind == "predictions":
             raise SpecError(f"{where}, qualitative: {name!r} is a predictions row; draw models")

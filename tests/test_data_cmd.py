@@ -62,8 +62,8 @@ def fake_server(monkeypatch):
 
 def test_manifest_is_complete_and_well_formed():
     entries = load_manifest()
-    assert len({e.path for e in entries}) == len(entries) == 94
-    assert {e.group for e in entries} == {"eth_ucy", "pamela"}
+    assert len({e.path for e in entries}) == len(entries) == 94 + 93
+    assert {e.group for e in entries} == {"eth_ucy", "pamela", "sdd"}
     for e in entries:
         assert re.fullmatch(r"[0-9a-f]{64}", e.sha256)
         if e.group == "eth_ucy":
@@ -71,11 +71,19 @@ def test_manifest_is_complete_and_well_formed():
                 "https://raw.githubusercontent.com/abduallahmohamed/Social-STGCNN/master/datasets/"
                 + e.path.removeprefix("eth_ucy/")
             )
+        elif e.group == "sdd":  # pinned to the commit the shared copy came from
+            assert e.url == (
+                "https://raw.githubusercontent.com/abduallahmohamed/Social-Implicit/"
+                "20d8bd6792bcbc595b1f8515621184f537b76449/datasets/" + e.path
+            )
         else:
             assert e.url.startswith("https://raw.githubusercontent.com/akaimody123/PAMELA_dataset/")
     assert len(load_manifest("pamela")) == 20
+    sdd = load_manifest("sdd")  # 31 videos, each in train/, val/ and test/
+    assert len(sdd) == 93
+    assert {e.path.split("/")[1] for e in sdd} == {"train", "val", "test"}
     with pytest.raises(ValueError, match="unknown data group"):
-        load_manifest("sdd")
+        load_manifest("sdd2")
 
 
 def test_verify_ok_missing_mismatch(tmp_path, tiny_manifest, capsys):
@@ -167,4 +175,4 @@ def test_verify_real_data_on_a_tmp_copy(tmp_path, capsys):
     assert re.search(r"biwi_hotel.txt\s+mismatch", out) and re.search(
         r"S4/run5/traj.txt\s+missing", out
     )
-    assert "92 ok" in out
+    assert "185 ok" in out  # 187 manifest files, one changed, one removed

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import difflib
 import statistics
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -12,6 +13,7 @@ from trajbench.bench.device import resolve_device
 from trajbench.bench.provenance import provenance
 from trajbench.bench.weights import load_model, resolve_weights
 from trajbench.cli.args import unique
+from trajbench.datasets import registry
 from trajbench.datasets.scenes import SCENES, data_checksums, load_split, split_files
 from trajbench.datasets.window import Window
 from trajbench.models.registry import create_model
@@ -102,17 +104,22 @@ def check_at_least(name: str, value: Any, lo: int) -> None:
 
 
 def parse_scenes(value: str) -> list[str]:
+    """'all' (the five ETH/UCY scenes), or comma-separated scene names of any described
+    dataset (``datasets.registry``); a dataset's name stands for all of its scenes."""
     if value == "all":
         return list(SCENES)
     scenes = [s.strip().lower() for s in value.split(",") if s.strip()]
     if not scenes:
         raise ValueError(f"--scenes {value!r} names no scene; expected 'all' or some of "
-                         f"{', '.join(SCENES)}")  # fmt: skip
-    scenes = unique(scenes, "--scenes")  # a repeated scene would count twice in AVG
+                         f"{', '.join(registry.scene_names())}")  # fmt: skip
     for s in scenes:
-        if s not in SCENES:
-            raise ValueError(f"unknown scene {s!r}; expected 'all' or some of {', '.join(SCENES)}")
-    return scenes
+        if s not in registry.scene_names() and not registry.is_dataset(s):
+            known = ", ".join(registry.scene_names())
+            close = difflib.get_close_matches(s, registry.scene_names(), n=1)
+            hint = f"did you mean {close[0]!r}? " if close else ""
+            raise ValueError(f"unknown scene {s!r}; {hint}expected 'all' or some of {known}")
+    scenes = [x for s in scenes for x in registry.expand(s)]
+    return unique(scenes, "--scenes")  # a repeated scene would count twice in AVG
 
 
 def default_weights(model_name: str) -> str | None:

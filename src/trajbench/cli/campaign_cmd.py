@@ -12,6 +12,7 @@ from pathlib import Path
 from tabulate import tabulate
 
 from trajbench.cli.args import positive_int
+from trajbench.datasets import registry
 from trajbench.datasets.scenes import SCENES
 from trajbench.train.campaign import (
     ETH_ONLY,
@@ -94,10 +95,11 @@ def _spec_runs(args) -> list[Run]:
     from trajbench.paper.spec_jobs import campaign_runs, checked, select_runs
 
     if args.scenes:
-        unknown = sorted(set(args.scenes.split(",")) - set(SCENES))
+        known = registry.scene_names()  # a spec may train on any described dataset
+        unknown = sorted(set(args.scenes.split(",")) - set(known))
         if unknown:
             raise SystemExit(
-                f"--scenes: unknown {', '.join(unknown)}; expected {', '.join(SCENES)}"
+                f"--scenes: unknown {', '.join(unknown)}; expected {', '.join(known)}"
             )
     try:
         runs = campaign_runs(checked(load_spec(args.spec, check_models=True)), Path(args.reports))

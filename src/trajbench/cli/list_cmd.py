@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from tabulate import tabulate
 
+from trajbench.datasets import registry
 from trajbench.datasets.scenes import SCENES
 from trajbench.models.registry import broken_plugins, create_model, list_models, model_source
 from trajbench.protocols.metric_registry import get_metric, list_metrics
@@ -12,6 +13,16 @@ from trajbench.protocols.metric_registry import get_metric, list_metrics
 def parameter_count(model) -> int:
     params = getattr(model, "parameters", None)
     return sum(p.numel() for p in params()) if params else 0
+
+
+def dataset_rows() -> list[list[str]]:
+    """One row per dataset of the data roots known here (``datasets.registry``)."""
+    rows = []
+    for d in registry.known_datasets(None):
+        desc = d.description
+        step = f"{desc.interval_s:g} s"
+        rows.append([d.name, ", ".join(d.scenes), desc.layout, step, desc.units, desc.source])
+    return rows
 
 
 def register(sub) -> None:
@@ -34,7 +45,10 @@ def run(args) -> int:
         rows.append([name, "-", "-", f"not loaded: {why}"])
     headers = ["model", "params", "from", "description"]
     print(tabulate(rows, headers=headers, tablefmt="github"))
-    print(f"\nscenes: {', '.join(SCENES)}")
+    print(f"\nscenes: {', '.join(SCENES)} (the paper's ETH/UCY scenes; 'all' in --scenes)")
+    print()
+    print(tabulate(dataset_rows(), headers=["dataset", "scenes", "layout", "step", "units",
+                                            "description from"], tablefmt="github"))  # fmt: skip
     mrows = [[n, get_metric(n).group, get_metric(n).description] for n in list_metrics()]
     print()
     print(tabulate(mrows, headers=["metric", "group", "description"], tablefmt="github"))

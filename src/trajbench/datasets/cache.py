@@ -47,8 +47,8 @@ def cache_root() -> Path:
     return Path(env).expanduser() if env else Path.home() / ".cache" / "trajbench"
 
 
-def cache_key(sha256: str, params: WindowParams) -> dict[str, Any]:
-    return {
+def cache_key(sha256: str, params: WindowParams, delimiter: str = "whitespace") -> dict[str, Any]:
+    key = {
         "sha256": sha256,
         "obs_len": params.obs_len,
         "pred_len": params.pred_len,
@@ -56,11 +56,17 @@ def cache_key(sha256: str, params: WindowParams) -> dict[str, Any]:
         "strict": params.strict,
         "code_version": CODE_VERSION,
     }
+    # only another reader joins the key, so that every ETH/UCY entry keeps its name and key
+    if delimiter != "whitespace":
+        key["delimiter"] = delimiter
+    return key
 
 
-def cache_path(name: str, sha256: str, params: WindowParams) -> Path:
+def cache_path(name: str, sha256: str, params: WindowParams, delimiter: str = "whitespace") -> Path:
     """E.g. ``windows/biwi_eth-cf8d3fd342a1-obs8-pred12-min2-span-v1.pt``."""
     mode = "strict" if params.strict else "span"
+    if delimiter != "whitespace":
+        mode += f"-{delimiter}"
     stem = Path(name).stem
     file = (
         f"{stem}-{sha256[:12]}-obs{params.obs_len}-pred{params.pred_len}"
@@ -114,17 +120,19 @@ def cached_window_table(
     *,
     use_cache: bool = True,
     rebuild: bool = False,
+    delimiter: str = "whitespace",
 ) -> WindowTable:
-    """Windows of one file, from the cache when an entry with the same key exists."""
+    """Windows of one file, from the cache when an entry with the same key exists;
+    ``delimiter`` is the file's dataset's (``datasets.description``)."""
     path = Path(path)
     data = path.read_bytes()
     if not use_cache:
-        return window_table(parse_trajectory(data, path), params)
+        return window_table(parse_trajectory(data, path, delimiter), params)
     sha = sha256_bytes(data)
-    key = cache_key(sha, params)
-    entry_path = cache_path(path.name, sha, params)
+    key = cache_key(sha, params, delimiter)
+    entry_path = cache_path(path.name, sha, params, delimiter)
     table = None if rebuild else _load_entry(entry_path, key, params)
     if table is None:
-        table = window_table(parse_trajectory(data, path), params)
+        table = window_table(parse_trajectory(data, path, delimiter), params)
         _save_entry(entry_path, key, table)
     return table

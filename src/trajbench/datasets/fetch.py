@@ -19,7 +19,7 @@ from pathlib import Path
 from trajbench.atomic import atomic_write_bytes
 from trajbench.datasets.cache import file_sha256, sha256_bytes
 
-GROUPS = ("eth_ucy", "pamela")
+GROUPS = ("eth_ucy", "pamela", "sdd")
 
 
 class FetchError(RuntimeError):
@@ -98,6 +98,8 @@ def _loader_visible(rel: str) -> bool:
     parts = rel.split("/")
     if parts[0] == "eth_ucy":
         return len(parts) == 4 and parts[3].endswith(".txt")
+    if parts[0] == "sdd":  # one fixed split: sdd/<split>/<video>.txt
+        return len(parts) == 3 and parts[2].endswith(".txt")
     return parts[0] == "pamela" and len(parts) >= 3 and parts[2].startswith("run")
 
 

@@ -22,8 +22,20 @@ ETH_UCY_COLUMNS = ("frame", "id", "x", "y")
 # full-width digits, "nan", "inf" and surrounding Unicode spaces (issue 16).
 NUMBER = r"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?"
 _NUMBER = re.compile(NUMBER)
-_NUMBERS = re.compile(rf"{NUMBER}(?:[ \t]+{NUMBER})*")
+# Fields joined by newlines, which no field can hold (a tab- or comma-separated field may
+# hold a space, which a space join would pass as two numbers).
+_NUMBERS = re.compile(rf"{NUMBER}(?:\n{NUMBER})*")
 FIELD_SEP = re.compile(r"[ \t]+")
+# A dataset's ``delimiter`` (datasets.description); "whitespace" is the reader ETH/UCY has
+# always had, so its windows and cache entries stay what they were.
+SEPARATORS = {
+    "whitespace": FIELD_SEP,
+    "tab": re.compile(r" *\t *"),
+    "space": re.compile(r" +"),
+    "comma": re.compile(r"[ \t]*,[ \t]*"),
+}
+_LAYOUT_SEP = {"whitespace": "tab- or space-separated", "tab": "tab-separated",
+               "space": "space-separated", "comma": "comma-separated"}  # fmt: skip
 BLANK = " \t\r"  # what strip() may remove: not str.strip's Unicode spaces
 # Frames and ids are stored as integers: whole numbers within int32.
 INT_MIN, INT_MAX = -(2**31), 2**31 - 1
@@ -46,12 +58,12 @@ def decode(data: bytes, source: str | os.PathLike) -> str:
         ) from None
 
 
-def split_line(raw: str) -> list[str] | None:
+def split_line(raw: str, sep: re.Pattern = FIELD_SEP) -> list[str] | None:
     """The fields of one line (tabs or spaces), or None for a blank or ``#`` line."""
     stripped = raw.strip(BLANK)
     if not stripped or stripped.startswith("#"):
         return None
-    return FIELD_SEP.split(stripped)
+    return sep.split(stripped)
 
 
 def check_numbers(
@@ -62,7 +74,7 @@ def check_numbers(
 ) -> None:
     """Every field a plain number (``NUMBER``); the first other one raises with its line."""
     for fields, number in zip(rows, lines, strict=True):
-        if _NUMBERS.fullmatch(" ".join(fields)):
+        if _NUMBERS.fullmatch("\n".join(fields)):
             continue
         for c, token in enumerate(fields):
             if not _NUMBER.fullmatch(token):
@@ -114,6 +126,7 @@ def parse_table(
     *,
     ints: Sequence[int] = (),
     coords: Sequence[int] = (),
+    delimiter: str = "whitespace",
 ) -> tuple[np.ndarray, np.ndarray]:
     """Numeric table (n, len(columns)) float64 and the 1-based line number of each row.
 
@@ -122,11 +135,12 @@ def parse_table(
     plain numbers, NaN/inf, and (``check_values``) bad integer and coordinate columns.
     """
     ncol = len(columns)
-    layout = f"{ncol} tab- or space-separated numbers ({' '.join(columns)})"
+    sep = SEPARATORS[delimiter]
+    layout = f"{ncol} {_LAYOUT_SEP[delimiter]} numbers ({' '.join(columns)})"
     rows: list[list[str]] = []
     line_numbers: list[int] = []
     for number, raw in enumerate(text.split("\n"), start=1):
-        fields = split_line(raw)
+        fields = split_line(raw, sep)
         if fields is None:
             continue
         if len(fields) != ncol:
@@ -165,15 +179,19 @@ def check_unique_keys(
     )
 
 
-def parse_trajectory(data: bytes | str, source: str | os.PathLike) -> np.ndarray:
+def parse_trajectory(
+    data: bytes | str, source: str | os.PathLike, delimiter: str = "whitespace"
+) -> np.ndarray:
     """``frame id x y`` rows of one ETH/UCY file as (n, 4) float64, in file order."""
     text = decode(data, source) if isinstance(data, bytes) else data
-    table, lines = parse_table(text, source, ETH_UCY_COLUMNS, ints=(0, 1), coords=(2, 3))
+    table, lines = parse_table(
+        text, source, ETH_UCY_COLUMNS, ints=(0, 1), coords=(2, 3), delimiter=delimiter
+    )
     check_unique_keys(table, lines, source, frame_col=0, id_col=1)
     return table
 
 
-def read_trajectory_file(path: str | os.PathLike) -> np.ndarray:
+def read_trajectory_file(path: str | os.PathLike, delimiter: str = "whitespace") -> np.ndarray:
     """Read one ETH/UCY trajectory file: (n, 4) float64 ``[frame, id, x, y]``."""
     path = Path(path)
-    return parse_trajectory(path.read_bytes(), path)
+    return parse_trajectory(path.read_bytes(), path, delimiter)

@@ -1,7 +1,9 @@
-"""The five ETH/UCY leave-one-out scenes in the standard ``<root>/eth_ucy/<scene>/<split>/``.
+"""Scenes and their split files: ETH/UCY's five, SDD, and any described dataset.
 
-For scene S, ``test/`` holds S's own recordings and ``train/``, ``val/`` the parts of
-every other recording (the Social-GAN / Social-STGCNN split).
+``SCENES`` stays the five ETH/UCY leave-one-out scenes of the paper's tables (for scene S,
+``test/`` holds S's own recordings and ``train/``, ``val/`` the parts of every other
+recording, the Social-GAN / Social-STGCNN split). Where any scene's files are, and how
+they are read, comes from its dataset's description (``datasets.registry``).
 """
 
 from __future__ import annotations
@@ -11,34 +13,18 @@ import os
 from collections.abc import Iterable
 from pathlib import Path
 
+from trajbench.datasets import registry
 from trajbench.datasets.cache import cached_window_table, file_sha256
 from trajbench.datasets.fetch import unlisted
+from trajbench.datasets.registry import resolve_data_root
 from trajbench.datasets.window import OBS_LEN, PRED_LEN, Window
 from trajbench.datasets.windows import WindowParams
 
 SCENES = ("eth", "hotel", "univ", "zara1", "zara2")
 SPLITS = ("train", "val", "test")
 ETH_UCY_DIR = "eth_ucy"
-_HOW_TO_GET_DATA = (
-    "pass --data-root PATH or set TRAJBENCH_DATA to a folder holding eth_ucy/, "
-    "or download the data with `trajbench data fetch`"
-)
-
-
-def resolve_data_root(value: str | os.PathLike | None = None, *, must_exist: bool = True) -> Path:
-    """The data root: ``value`` (``--data-root``), else ``$TRAJBENCH_DATA``, else ``./data``."""
-    if value:
-        root, origin = Path(value), "--data-root"
-    elif os.environ.get("TRAJBENCH_DATA"):
-        root, origin = Path(os.environ["TRAJBENCH_DATA"]), "TRAJBENCH_DATA"
-    else:
-        root, origin = Path("data"), "the default ./data"
-    root = root.expanduser()
-    if must_exist and not root.is_dir():
-        raise FileNotFoundError(
-            f"data root {root} (from {origin}) is not a folder; {_HOW_TO_GET_DATA}"
-        )
-    return root
+__all__ = ["SCENES", "SPLITS", "ETH_UCY_DIR", "resolve_data_root", "split_files", "load_split",
+           "data_checksums"]  # fmt: skip
 
 
 def _check_name(value: str, allowed: tuple[str, ...], what: str) -> None:
@@ -53,14 +39,13 @@ def split_files(root: str | os.PathLike, scene: str, split: str) -> list[Path]:
     and so is an entry that is not a regular file. Where the folder holds manifest files,
     a ``.txt`` the manifest does not list is an error too (a custom data set, with none of
     the manifest's files, is read as it is)."""
-    _check_name(scene, SCENES, "scene")
     _check_name(split, SPLITS, "split")
-    folder = Path(root) / ETH_UCY_DIR / scene / split
+    dataset, folder = registry.split_folder(root, scene, split)
     if not folder.is_dir():
         raise FileNotFoundError(
             f"missing split folder {folder}; expected the layout "
-            f"<root>/{ETH_UCY_DIR}/<scene>/{{train,val,test}}/*.txt under {root}: "
-            f"{_HOW_TO_GET_DATA}, and check it with `trajbench data verify`"
+            f"{dataset.layout_hint()} under {root} ({dataset.description.source}): "
+            f"{registry._HOW_TO_GET_DATA}, and check it with `trajbench data verify`"
         )
     files = sorted(folder.glob("*.txt"))
     for p in files:
@@ -70,7 +55,7 @@ def split_files(root: str | os.PathLike, scene: str, split: str) -> list[Path]:
             )
     # a manifest data root's split is exactly the manifest's files: a stray copy next to
     # them would otherwise be read as more data (issue 16)
-    rel = Path(ETH_UCY_DIR, scene, split).as_posix()
+    rel = folder.relative_to(root).as_posix()
     extra = unlisted(folder, rel, [p.name for p in files])
     if extra:
         raise ValueError(
@@ -105,8 +90,11 @@ def load_split(
     params = WindowParams(obs_len, pred_len, min_agents, strict)
     root = Path(root)
     windows: list[Window] = []
+    delimiter = registry.find_scene(scene, root).description.delimiter
     for path in split_files(root, scene, split):
-        table = cached_window_table(path, params, use_cache=use_cache, rebuild=rebuild_cache)
+        table = cached_window_table(
+            path, params, use_cache=use_cache, rebuild=rebuild_cache, delimiter=delimiter
+        )
         windows.extend(table.to_windows(path.relative_to(root).as_posix()))
     return windows
 

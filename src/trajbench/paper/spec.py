@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from trajbench.datasets import registry
 from trajbench.datasets.scenes import SCENES
 from trajbench.train.config import ConfigError, TrainConfig
 
@@ -281,10 +282,11 @@ def _row(raw: Any, where: str) -> SpecRow:
             raise SpecError(f"{where}: train must be a table")
         _unknown(t, TRAIN_KEYS, f"{where} train")
         scenes = tuple(t.get("scenes", SCENES))
+        known = registry.scene_names()  # ETH/UCY's five, SDD, described datasets
         for s in scenes:
-            if s not in SCENES:
+            if s not in known:
                 raise SpecError(
-                    f"{where}: train.scenes: unknown scene {s!r}; expected {', '.join(SCENES)}"
+                    f"{where}: train.scenes: unknown scene {s!r}; expected {', '.join(known)}"
                 )
         config = t.get("config", {})
         if not isinstance(config, dict):
@@ -299,9 +301,10 @@ def _row(raw: Any, where: str) -> SpecRow:
     scenes = None
     if "scenes" in raw:
         scenes = raw["scenes"]
-        if not (isinstance(scenes, list) and scenes and all(s in SCENES for s in scenes)):
+        known = registry.scene_names()
+        if not (isinstance(scenes, list) and scenes and all(s in known for s in scenes)):
             raise SpecError(
-                f"{where}: scenes must be a non-empty list of {', '.join(SCENES)}, got {scenes!r}"
+                f"{where}: scenes must be a non-empty list of {', '.join(known)}, got {scenes!r}"
             )
         scenes = tuple(scenes)
     return SpecRow(

@@ -9,8 +9,9 @@ itself is read instead. Any other folder with a ``dataset.toml`` is a user's dat
 Scene names are global: every scene (a fixed-split dataset's one scene is its name) and
 every dataset name must be unique across a root's datasets, so ``--scenes sdd`` or
 ``--scene mylab`` needs no dataset prefix. Names given without a root (``--scenes`` is
-checked before any data is read) are looked up in the data roots this process resolved
-(``resolve_data_root``: ``--data-root`` or ``$TRAJBENCH_DATA``) and the shipped ones.
+checked before any data is read) are looked up in the data root this process resolved
+last (``resolve_data_root``: the command's ``--data-root``), the default one
+(``$TRAJBENCH_DATA``, else ``./data``) and the shipped descriptions.
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ _HOW_TO_GET_DATA = (
     "pass --data-root PATH or set TRAJBENCH_DATA to a folder holding eth_ucy/, "
     "or download the data with `trajbench data fetch`"
 )
-_roots: list[Path] = []  # data roots resolved in this process, for names checked early
+_last_root: list[Path] = []  # the data root resolved last, for names checked before loading
 
 
 @dataclass(frozen=True)
@@ -66,20 +67,24 @@ class Dataset:
 
 def resolve_data_root(value: str | os.PathLike | None = None, *, must_exist: bool = True) -> Path:
     """The data root: ``value`` (``--data-root``), else ``$TRAJBENCH_DATA``, else ``./data``."""
+    root, origin = _locate(value)
+    if must_exist and not root.is_dir():
+        raise FileNotFoundError(
+            f"data root {root} (from {origin}) is not a folder; {_HOW_TO_GET_DATA}"
+        )
+    if root.is_dir():
+        _last_root[:] = [root]
+    return root
+
+
+def _locate(value: str | os.PathLike | None) -> tuple[Path, str]:
     if value:
         root, origin = Path(value), "--data-root"
     elif os.environ.get("TRAJBENCH_DATA"):
         root, origin = Path(os.environ["TRAJBENCH_DATA"]), "TRAJBENCH_DATA"
     else:
         root, origin = Path("data"), "the default ./data"
-    root = root.expanduser()
-    if must_exist and not root.is_dir():
-        raise FileNotFoundError(
-            f"data root {root} (from {origin}) is not a folder; {_HOW_TO_GET_DATA}"
-        )
-    if root.is_dir() and root not in _roots:
-        _roots.append(root)
-    return root
+    return root.expanduser(), origin
 
 
 @lru_cache(maxsize=1)
@@ -146,7 +151,8 @@ def known_datasets(root: str | os.PathLike | None) -> tuple[Dataset, ...]:
     if root is not None:
         return datasets(root)
     out: dict[str, Dataset] = {}
-    for r in list(_roots) + [resolve_data_root(None, must_exist=False)]:
+    default = _locate(None)[0]
+    for r in dict.fromkeys([*_last_root, default]):
         for d in datasets(r):
             out.setdefault(d.name, d)
     return tuple(out.values())

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 import re
-import tomllib
+import sys
 
 import pytest
 from hypothesis import given, settings
@@ -18,6 +18,11 @@ from hypothesis import strategies as st
 
 from trajbench.datasets.description import parse_description
 from trajbench.datasets.errors import DataFormatError
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
 
 SOURCE = "lab/dataset.toml"
 SETTINGS = settings(max_examples=100, deadline=None)

@@ -14,13 +14,17 @@ import difflib
 import math
 import os
 import re
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-import tomllib
-
 from trajbench.datasets.errors import DataFormatError
 from trajbench.datasets.parse import decode
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
 
 LAYOUTS = ("leave_one_out", "fixed_split")
 UNITS = ("m", "px")

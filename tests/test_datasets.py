@@ -175,3 +175,48 @@ def forget_the_last_root():
     before = list(registry._last_root)
     yield
     registry._last_root[:] = before
+
+
+def _real_root() -> Path:
+    root = Path(os.environ.get("TRAJBENCH_DATA", "data"))
+    if not (root / "eth_ucy").is_dir() or not (root / "sdd").is_dir():
+        pytest.skip("real data not available (set TRAJBENCH_DATA)")
+    return root
+
+
+@pytest.mark.data
+def test_eth_ucy_windows_are_those_of_the_fixed_layout(tmp_path, monkeypatch):
+    """Every ETH/UCY split, read through its description, equals the files of
+    ``eth_ucy/<scene>/<split>/`` cut directly (what the loader did before descriptions)."""
+    from trajbench.datasets.parse import read_trajectory_file
+    from trajbench.datasets.windows import window_table
+
+    monkeypatch.setenv("TRAJBENCH_CACHE", str(tmp_path / "cache"))
+    root = _real_root()
+    for scene in SCENES:
+        for split in ("train", "val", "test"):
+            files = sorted((root / "eth_ucy" / scene / split).glob("*.txt"))
+            assert split_files(root, scene, split) == files
+            got = load_split(root, scene, split)
+            want = [w for f in files for w in window_table(read_trajectory_file(f)).to_windows(
+                f.relative_to(root).as_posix())]  # fmt: skip
+            assert len(got) == len(want) > 0
+            for a, b in zip(got, want, strict=True):
+                assert a.source == b.source and a.start_frame == b.start_frame
+                assert a.agent_ids == b.agent_ids
+                assert torch.equal(a.positions, b.positions) and torch.equal(a.rel, b.rel)
+
+
+@pytest.mark.data
+def test_sdd_is_one_fixed_split_of_31_videos(tmp_path, monkeypatch):
+    monkeypatch.setenv("TRAJBENCH_CACHE", str(tmp_path / "cache"))
+    root = _real_root()
+    counts = {}
+    for split in ("train", "val", "test"):
+        files = split_files(root, "sdd", split)
+        assert len(files) == 31 and files[0].parent == root / "sdd" / split
+        counts[split] = len(load_split(root, "sdd", split))
+    assert counts == {"train": 1237, "val": 119, "test": 292}  # 8 + 12 frames, >= 2 agents, as for ETH/UCY
+    desc = registry.find_scene("sdd", root).description
+    table = parse_trajectory((root / "sdd/test/bookstore_0.txt").read_bytes(), "b.txt")
+    assert np.all(np.mod(np.diff(np.unique(table[:, 0])), desc.frame_step) == 0)

@@ -216,7 +216,8 @@ def test_sdd_is_one_fixed_split_of_31_videos(tmp_path, monkeypatch):
         files = split_files(root, "sdd", split)
         assert len(files) == 31 and files[0].parent == root / "sdd" / split
         counts[split] = len(load_split(root, "sdd", split))
-    assert counts == {"train": 1237, "val": 119, "test": 292}  # 8 + 12 frames, >= 2 agents, as for ETH/UCY
+    # windows of 8 + 12 frames with >= 2 agents, cut as for ETH/UCY
+    assert counts == {"train": 1237, "val": 119, "test": 292}
     desc = registry.find_scene("sdd", root).description
     table = parse_trajectory((root / "sdd/test/bookstore_0.txt").read_bytes(), "b.txt")
     assert np.all(np.mod(np.diff(np.unique(table[:, 0])), desc.frame_step) == 0)

@@ -82,6 +82,7 @@ def evaluate(
                 f"{', '.join(missing) or 'a callable predict'}"
             )
         name, predictor = str(model.meta.name), model
+    resolve_data_root(data_root, must_exist=False)  # scene names are this root's (registry)
     spec = EvalSpec(
         model=name,
         weights=weights,

@@ -94,13 +94,13 @@ def _spec_runs(args) -> list[Run]:
     from trajbench.paper.spec import SpecError, load_spec
     from trajbench.paper.spec_jobs import campaign_runs, checked, select_runs
 
+    # the spec's scene names are those of the command's data root (and the shipped ones)
+    registry.resolve_data_root(getattr(args, "data_root", None), must_exist=False)
     if args.scenes:
         known = registry.scene_names()  # a spec may train on any described dataset
         unknown = sorted(set(args.scenes.split(",")) - set(known))
         if unknown:
-            raise SystemExit(
-                f"--scenes: unknown {', '.join(unknown)}; expected {', '.join(known)}"
-            )
+            raise SystemExit(f"--scenes: unknown {', '.join(unknown)}; expected {', '.join(known)}")
     try:
         runs = campaign_runs(checked(load_spec(args.spec, check_models=True)), Path(args.reports))
     except SpecError as e:

@@ -27,7 +27,12 @@ def add_common(p: argparse.ArgumentParser, *, model_required: bool = True) -> No
         "--model", required=model_required, help="registered model name (see trajbench list)"
     )
     p.add_argument("--weights", default=None, help="checkpoint file/dir, or 'official'")
-    p.add_argument("--scenes", default="all", help="'all' or comma-separated scene names")
+    p.add_argument(
+        "--scenes",
+        default="all",
+        help="'all' (the five ETH/UCY scenes) or comma-separated scene or dataset names "
+        "(sdd, eth_ucy, a described dataset's: trajbench list)",
+    )
     p.add_argument(
         "--split",
         choices=("test", "val"),

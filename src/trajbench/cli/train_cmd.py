@@ -1,4 +1,5 @@
-"""``trajbench train``: train a registered predictor on one ETH/UCY scene.
+"""``trajbench train``: train a registered predictor on one scene (ETH/UCY, SDD, or any
+described dataset: docs/datasets.md).
 
 Settings come from the defaults (the paper's), then ``--config FILE``, then the flags
 and ``--set KEY=VALUE``. ``--resume`` continues the run in ``--out`` from its own
@@ -26,13 +27,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--model", help="registered model name (e.g. social_stgcnn)")
-    p.add_argument("--scene", help="ETH/UCY scene left out: its train/val splits are used")
+    p.add_argument(
+        "--scene",
+        help="scene whose train/val splits are used: an ETH/UCY scene (left out), sdd, or a "
+        "described dataset's (trajbench list)",
+    )
     p.add_argument("--config", type=Path, help="TOML file with TrainConfig keys")
     p.add_argument("--epochs", type=positive_int)
     p.add_argument("--seed", type=int)
     p.add_argument("--out", help="run directory (default runs/<model>-<scene>-seed<seed>)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
-    p.add_argument("--data-root", help="folder holding eth_ucy/ (default $TRAJBENCH_DATA)")
+    p.add_argument("--data-root", help="data folder (default $TRAJBENCH_DATA)")
     p.add_argument("--threads", type=positive_int, help="torch CPU threads")
     p.add_argument("--device", help="cpu (default), cuda or cuda:N")
     p.add_argument(

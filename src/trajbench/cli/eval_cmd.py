@@ -164,13 +164,13 @@ def run(args) -> int:
 
 def run_predictions(args, data_root) -> int:
     """Prediction files as a predictor: the same evaluation, metrics and JSON as --model."""
-    from trajbench.datasets.scenes import SCENES
+    from trajbench.datasets.registry import scene_names
     from trajbench.models.file_predictions import FilePredictions, scenes_in
 
     if args.weights or args.model_option:
         raise SystemExit("--weights and --model-option apply to --model, not --predictions")
     if args.scenes == "all":  # every scene the folder has files for (printed below)
-        found = scenes_in(args.predictions, SCENES)
+        found = scenes_in(args.predictions, scene_names(data_root))  # any described scene
         if not found:
             raise FileNotFoundError(
                 f"no <scene>.npz or <scene>.jsonl prediction files in {args.predictions}"

@@ -221,3 +221,18 @@ def test_sdd_is_one_fixed_split_of_31_videos(tmp_path, monkeypatch):
     desc = registry.find_scene("sdd", root).description
     table = parse_trajectory((root / "sdd/test/bookstore_0.txt").read_bytes(), "b.txt")
     assert np.all(np.mod(np.diff(np.unique(table[:, 0])), desc.frame_step) == 0)
+
+
+def test_an_extra_sdd_file_is_refused_and_listed(tmp_path):
+    from trajbench.datasets.fetch import verify
+
+    folder = tmp_path / "sdd" / "train"
+    folder.mkdir(parents=True)
+    write_scene_file(folder / "bookstore_0.txt", 1)
+    write_scene_file(folder / "bookstore_0_copy.txt", 1)
+    with pytest.raises(ValueError, match="bookstore_0_copy.txt, not in the data manifest"):
+        split_files(tmp_path, "sdd", "train")
+    status = dict(verify(tmp_path, only="sdd"))
+    assert status["sdd/train/bookstore_0_copy.txt"] == "extra"
+    assert status["sdd/train/bookstore_0.txt"] == "mismatch"
+    assert status["sdd/test/nexus_9.txt"] == "missing"

@@ -62,7 +62,8 @@ def descriptions(draw) -> dict:
         printable = st.characters(min_codepoint=32, blacklist_categories=("Cc", "Cs"))
         d["description"] = draw(st.text(alphabet=printable, max_size=20))
     if d["layout"] == "leave_one_out":
-        d["scenes"] = draw(st.lists(names, min_size=2, max_size=4, unique=True))
+        others = names.filter(lambda s: s != d["name"])
+        d["scenes"] = draw(st.lists(others, min_size=2, max_size=4, unique=True))
     return d
 
 
@@ -108,7 +109,7 @@ def reference(text: str) -> dict | None:
         s = t.get("scenes")
         if not isinstance(s, list) or len(s) < 2 or len(set(map(repr, s))) != len(s):
             return None
-        if not all(name_ok(x) and x not in ("train", "val", "test") for x in s):
+        if not all(name_ok(x) and x not in ("train", "val", "test", t["name"]) for x in s):
             return None
         scenes = tuple(s)
     else:

@@ -167,11 +167,11 @@ def parse_description(data: bytes | str, source: str | os.PathLike) -> DatasetDe
             )
         for s in scenes:
             name_value("scenes", s)
-            if s in SPLITS:
+            if s in SPLITS or s == name:  # the dataset's name stands for all its scenes
                 raise fail(
                     "scenes",
-                    f"scene {s!r} is a split's name",
-                    f"scene names other than {', '.join(SPLITS)}",
+                    f"scene {s!r} is a split's or the dataset's name",
+                    f"scene names other than {', '.join(SPLITS)} and {name!r}",
                 )
         dup = sorted({s for s in scenes if scenes.count(s) > 1})
         if dup:

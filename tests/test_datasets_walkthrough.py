@@ -105,3 +105,8 @@ def test_walkthrough(data: Path, capsys):
     argv = ["campaign", "run", "--spec", "bench.toml", "--reports", "reports", "--data-root", data]
     assert run([*argv, "--jobs", "1"]) == 0
     assert Path("reports/runs/stgcnn_mylab/mylab/seed0/best/weights.pt").is_file()
+    # ... and `paper --spec` evaluates the row on it (the tables keep ETH/UCY's columns)
+    argv = ["paper", "--spec", "bench.toml", "--reports", "reports", "--data-root", data]
+    assert run([*argv, "--recompute", "--only", "results", "--no-progress"]) == 0
+    (result,) = Path("reports/results").glob("*/stgcnn_mylab.seed0.json")
+    assert [s["scene"] for s in json.loads(result.read_text())["scenes"]] == ["mylab"]

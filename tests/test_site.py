@@ -8,6 +8,7 @@ import json
 from html.parser import HTMLParser
 from pathlib import Path
 
+from helpers import paper_spec
 from test_paper_inputs import _reports
 
 from trajbench.cli.cli import main
@@ -110,6 +111,7 @@ Our CVAE against Table I: see [the table](tables/table1_compare.md) and Table II
 
 def test_a_render_is_byte_identical_twice_and_links_its_citations(tmp_path: Path) -> None:
     reports = _reports(tmp_path)
+    paper_spec(reports)
     (reports / "comparison.md").write_text(COMPARISON, encoding="utf-8")
     first, second = tmp_path / "a", tmp_path / "b"
     assert _render(reports, first) == 0 and _render(reports, second) == 0
@@ -164,7 +166,7 @@ FINDINGS = """
 [[claim]]
 id = "fde"
 claim = "moderate FDE gains"
-paper = "AVG FDE {{cell table1_compare | CVAE z_len=20 | avg | fde}} (quoted)"
+paper = "AVG FDE {{cell table1_compare | CVAE z_len=20 (reported) | avg | fde}} (quoted)"
 measured = "HOTEL FDE {{cell table1_compare | CVAE z_len=20, trained * | hotel | fde}}"
 verdict = "does not hold"
 """
@@ -172,6 +174,7 @@ verdict = "does not hold"
 
 def test_the_page_shows_the_findings_this_render_wrote(tmp_path: Path) -> None:
     reports = _reports(tmp_path)
+    paper_spec(reports)
     (reports / "findings.toml").write_text(FINDINGS, encoding="utf-8")
     args = ["paper", "--reports", str(reports), "--only", "tables,readme,site"]
     assert main([*args, "--data-root", str(reports / "no-data")]) == 0

@@ -47,7 +47,7 @@ from trajbench.paper.paper_jobs import (
     Plan,
     selected,
 )
-from trajbench.paper.runs import Run, row_runs
+from trajbench.paper.runs import Run, ordered, row_runs
 from trajbench.paper.spec import BenchmarkSpec, PairedPlan, SpecRow
 from trajbench.paper.spec_jobs import default_spec, predictions_dir, predictions_name
 from trajbench.protocols.metric_registry import list_metrics, resolve_metrics
@@ -217,7 +217,7 @@ def paired_jobs(
             seeds = {s.train_seed for s in (a, b) if s.train_seed is not None}
             if len(seeds) > 1:
                 continue
-            scenes = tuple(s for s in SCENES if s in a.scenes and s in b.scenes)
+            scenes = tuple(s for s in ordered(a.scenes) if s in b.scenes)
             if not scenes:
                 continue
             out.append(

@@ -90,6 +90,11 @@ def run_finished(model: str, folder: str, scene: str, seed: int, reports: Path) 
     return finished(run, Path(reports))
 
 
+def ordered(scenes) -> list[str]:
+    """ETH/UCY's scenes in their order, then any other dataset's as given."""
+    return [s for s in SCENES if s in scenes] + [s for s in scenes if s not in SCENES]
+
+
 def _seed_folders(root: Path) -> list[tuple[int, Path]]:
     found = []
     for d in sorted(root.glob("seed*")) if root.is_dir() else []:
@@ -114,7 +119,7 @@ def row_runs(row: SpecRow, reports: Path, *, unfinished: bool = False) -> list[R
     out = []
     for seed in seeds:
         ckpts = {}
-        for scene in (s for s in SCENES if s in scenes):
+        for scene in ordered(scenes):
             best = root / scene / f"seed{seed}" / "best"
             if (best / "weights.pt").is_file() and (
                 unfinished or run_finished(row.model, folder, scene, seed, reports)

@@ -205,27 +205,28 @@ def test_cvae_temperature_option_and_grid_parsing():
         parse_grid("1,-2")
 
 
-def test_refit_as_run_is_a_row_of_its_own(tmp_path: Path):
+@pytest.mark.parametrize("model", ["cvae_stgcnn.z10", "spp_cvae"])
+def test_refit_as_run_is_a_row_of_its_own(tmp_path: Path, model: str):
     from trajbench.paper.runs import find_runs
     from trajbench.train.refit_prior import as_run_dir
 
     runs = tmp_path / "reports" / "runs"
     windows = random_windows([2, 3, 4, 2, 3, 5, 2, 4], seed=6)
     data = TrainData.from_windows(windows[:6], windows[6:])
-    src = runs / "cvae_stgcnn.z10" / "eth" / "seed0"
+    src = runs / model / "eth" / "seed0"
     train(
-        TrainConfig(model="cvae_stgcnn.z10", epochs=1, batch_size=4, out_dir=str(src)),
+        TrainConfig(model=model, epochs=1, batch_size=4, out_dir=str(src)),
         data=data,
         progress=False,
     )
     out = as_run_dir(src)
-    assert out == runs / "cvae_stgcnn.z10.refit_prior" / "eth" / "seed0"
+    assert out == runs / f"{model}.refit_prior" / "eth" / "seed0"
     refit_prior(src, out_dir=out, refit=RefitConfig(epochs=1), data=data)
     found = {r.model: r for r in find_runs(tmp_path / "reports")}
-    assert set(found) == {"cvae_stgcnn.z10", "cvae_stgcnn.z10.refit_prior"}
-    run = found["cvae_stgcnn.z10.refit_prior"]
-    model = create_model(run.model, weights=str(run.checkpoints["eth"]), **run.overrides())
-    assert model.meta.name == "cvae_stgcnn.z10.refit_prior"
+    assert set(found) == {model, f"{model}.refit_prior"}
+    run = found[f"{model}.refit_prior"]
+    built = create_model(run.model, weights=str(run.checkpoints["eth"]), **run.overrides())
+    assert built.meta.name == f"{model}.refit_prior"
     with pytest.raises(ValueError, match="as-run"):
         as_run_dir(tmp_path / "somewhere")
 

@@ -170,12 +170,27 @@ class RefitPriorCVAE(CVAESTGCNN):
         )
 
 
+class RefitPriorSPP(SPPCVAE):
+    """The SPP ablation, named for checkpoints whose prior was refitted alone."""
+
+    def __init__(self, latent_dim: int = 20, **kwargs: Any):
+        super().__init__(latent_dim, **kwargs)
+        self.meta = _renamed(
+            self.meta,
+            "spp_cvae.refit_prior",
+            f"SPP-pooled 1-D latent CVAE ablation (latent {latent_dim}), prior refitted alone "
+            "to KL(q || p) (trajbench refit-prior)",
+            self.config,
+        )
+
+
 for _z in (10, 20, 30):
     _n = f"cvae_stgcnn_klbal.z{_z}"
     register_model(_n)(_factory(KLBalancedCVAE, _n, z_len=_z))
     _n = f"cvae_stgcnn.z{_z}.refit_prior"
     register_model(_n)(_factory(RefitPriorCVAE, _n, z_len=_z))
 register_model("spp_cvae.kl_agent")(_factory(PerAgentKLSPP, "spp_cvae.kl_agent"))
+register_model("spp_cvae.refit_prior")(_factory(RefitPriorSPP, "spp_cvae.refit_prior"))
 register_model("spp_cvae.bounded_logvar")(_factory(BoundedLogvarSPP, "spp_cvae.bounded_logvar"))
 
 __all__ = [
@@ -184,5 +199,6 @@ __all__ = [
     "KLBalancedCVAE",
     "PerAgentKLSPP",
     "RefitPriorCVAE",
+    "RefitPriorSPP",
     "stop_gradient",
 ]

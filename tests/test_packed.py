@@ -19,7 +19,14 @@ from trajbench.models.registry import create_model
 from trajbench.train.config import TrainConfig
 from trajbench.train.train import TrainData, Trainer, WindowStore, train
 
-MODELS = ["social_stgcnn", "cvae_stgcnn.z10", "spp_cvae"]
+MODELS = [
+    "social_stgcnn",
+    "cvae_stgcnn.z10",
+    "spp_cvae",
+    "cvae_stgcnn_klbal.z10",
+    "spp_cvae.kl_agent",
+    "spp_cvae.bounded_logvar",
+]
 EPOCH = 3  # w_KL > 0, so the KL term's gradient is checked too
 
 
@@ -132,6 +139,8 @@ def test_unsupported_models_fall_back_to_buckets():
     assert packed.supports(create_model("cvae_stgcnn.z20"))
     assert not packed.supports(create_model("cvae_stgcnn.z20", rng="batch"))
     assert not packed.supports(create_model("constant_velocity"))
+    for name in ("cvae_stgcnn_klbal.z20", "spp_cvae.kl_agent", "spp_cvae.bounded_logvar"):
+        assert packed.supports(create_model(name)), name
 
 
 def _data(seed: int = 0) -> TrainData:

@@ -40,6 +40,7 @@ from torch import nn
 
 from trajbench.datasets.batch import TrajBatch
 from trajbench.models.cvae_stgcnn import EMBED, LatentHeads, LatentSTGCNBase, WindowRandom
+from trajbench.models.cvae_variants import BoundedSPPHeads, KLBalancedCVAE, PerAgentKLSPP
 from trajbench.models.layers import STGCNBlock, WindowBatchNorm2d
 from trajbench.models.social_stgcnn import SocialSTGCNN
 from trajbench.models.spp_cvae import SPPHeads
@@ -572,7 +573,10 @@ def _heads(heads: nn.Module, emb: torch.Tensor, pb: PackedBatch, reshape: str) -
         logvar = pb.gather(txp_conv(heads.logvar, x) * pb.row_mask)
         return _Latent(mu, logvar, per_window=False)
     pooled = _spp(pb, _channel_rows(emb, "view"), heads.levels, heads.pool)
-    return _Latent(heads.mu(pooled), heads.logvar(pooled), per_window=True)
+    logvar = heads.logvar(pooled)
+    if isinstance(heads, BoundedSPPHeads):
+        logvar = heads.bound * torch.tanh(logvar / heads.bound)
+    return _Latent(heads.mu(pooled), logvar, per_window=True)
 
 
 def _spp(pb: PackedBatch, x: torch.Tensor, levels: tuple[int, ...], pool: str) -> torch.Tensor:
@@ -658,16 +662,36 @@ def latent_cvae_loss(
     raw = raw[:, frames]
     target = pb.rel[frames].transpose(0, 1)
     nll_w = _window_mean(pb, _nll(raw, target).sum(1), raw.shape[1])
+    w = model.kl_weight(epoch)
+    nll = nll_w.mean()
+    if isinstance(model, KLBalancedCVAE):
+        # the same split as KLBalancedCVAE.kl_loss: the recognition net and decoder see
+        # w * KL(q || sg(p)), the prior net prior_kl_weight * KL(sg(q) || p)
+        klm = _window_kl(model, pb, q, _detached(p)).mean()
+        prior = _window_kl(model, pb, _detached(q), p).mean()
+        loss = nll + (w * klm + model.prior_kl_weight * prior)
+    else:
+        klm = _window_kl(model, pb, q, p).mean()
+        loss = nll + w * klm
+    logs = {"loss": float(loss.detach()), "nll": float(nll.detach())}
+    logs.update({"kl": float(klm.detach()), "w_kl": float(w)})
+    return loss, logs
+
+
+def _window_kl(model: LatentSTGCNBase, pb: PackedBatch, q: _Latent, p: _Latent) -> torch.Tensor:
+    """(B,) the model's ``window_kl``: KL(q || p) summed over units, averaged over the
+    latent's agents (``PerAgentKLSPP``: a scene latent's KL over the window's agents)."""
     kl = 0.5 * (
         p.logvar - q.logvar + (torch.exp(q.logvar) + (q.mu - p.mu) ** 2) / torch.exp(p.logvar) - 1
     ).sum(1)
     kl_w = kl if q.per_window else _window_mean(pb, kl, 1)
-    w = model.kl_weight(epoch)
-    nll, klm = nll_w.mean(), kl_w.mean()
-    loss = nll + w * klm
-    logs = {"loss": float(loss.detach()), "nll": float(nll.detach())}
-    logs.update({"kl": float(klm.detach()), "w_kl": float(w)})
-    return loss, logs
+    if isinstance(model, PerAgentKLSPP):
+        kl_w = kl_w / pb.n.clamp_min(1)
+    return kl_w
+
+
+def _detached(d: _Latent) -> _Latent:
+    return _Latent(d.mu.detach(), d.logvar.detach(), d.per_window)
 
 
 def _unit_shape(model: LatentSTGCNBase, q: _Latent) -> tuple[int, ...]:
@@ -684,17 +708,17 @@ def supports(model: nn.Module) -> bool:
     if isinstance(model, SocialSTGCNN):
         return _plain_blocks(model.st_gcns)
     if isinstance(model, LatentSTGCNBase):
-        # exact types: a variant with its own heads or KL (cvae_variants) has its own loss,
-        # which the packed form does not compute, so it trains padded
+        # exact types and methods: a variant with heads or a KL this file does not
+        # compute (cvae_variants has its own) trains padded
         heads_ok = all(
-            type(h) in (LatentHeads, SPPHeads) for h in (model.prior_heads, model.recog_heads)
+            type(h) in (LatentHeads, SPPHeads, BoundedSPPHeads)
+            for h in (model.prior_heads, model.recog_heads)
         )
-        own_kl = (
-            type(model).kl_loss is not LatentSTGCNBase.kl_loss
-            or type(model).window_kl is not LatentSTGCNBase.window_kl
+        kl_ok = type(model).kl_loss in (LatentSTGCNBase.kl_loss, KLBalancedCVAE.kl_loss) and (
+            type(model).window_kl in (LatentSTGCNBase.window_kl, PerAgentKLSPP.window_kl)
         )
         blocks = list(model.prior_encoder.blocks) + list(model.recog_encoder.blocks)
-        return model.rng == "per_window" and heads_ok and not own_kl and _plain_blocks(blocks)
+        return model.rng == "per_window" and heads_ok and kl_ok and _plain_blocks(blocks)
     return False
 
 

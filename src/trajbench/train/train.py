@@ -345,10 +345,17 @@ class Trainer:
             data_sha256=data.sha256,
             seeds=[config.seed],
             device=self.device,
-        ) | {"worker": worker()}  # who trains this segment (a campaign spans machines)
+        ) | {"worker": worker(), "trainer": self.trainer_name()}
+        # worker: who trains this segment (a campaign spans machines); trainer: which
+        # path computed its steps (config.packing says what was asked, not what ran)
         wide = batch_wide_batchnorms(self.model)
         if wide and config.packing != "window":
             log.warning("BatchNorm layers %s are not per-window: results depend on packing", wide)
+
+    def trainer_name(self) -> dict[str, Any]:
+        """The path that computes this run's steps: ``packing`` as it ran (a model
+        without a packed form asked for "packed" runs "bucket")."""
+        return {"packing": self.packing}
 
     # -- one epoch
     def _loss(
@@ -520,7 +527,7 @@ class Trainer:
             return
         keys = (
             "commit", "dirty", "torch_version", "data_pipeline", "machine", "device", "worker",
-            "created",
+            "trainer", "created",
         )  # fmt: skip
         segment = {k: prev.get(k) for k in keys} | {"until_epoch": self.epoch - 1}
         earlier = [s for s in prev.get("earlier_segments", []) if s["until_epoch"] < self.epoch - 1]

@@ -26,6 +26,8 @@ MODELS = [
     "cvae_stgcnn_klbal.z10",
     "spp_cvae.kl_agent",
     "spp_cvae.bounded_logvar",
+    "cvae_stgcnn.z10:keyed",  # rng="keyed": one draw call per step
+    "spp_cvae:keyed",
 ]
 EPOCH = 3  # w_KL > 0, so the KL term's gradient is checked too
 
@@ -79,9 +81,15 @@ def _packed_loss(model, store, order, dtype):
     return loss
 
 
+def _model(name):
+    """``name`` or ``name:keyed`` (the CVAE with rng="keyed")."""
+    name, _, rng = name.partition(":")
+    return create_model(name, **({"rng": rng} if rng else {}))
+
+
 def _run(name, dtype, fn):
     torch.manual_seed(0)
-    model = create_model(name).train().to(dtype)
+    model = _model(name).train().to(dtype)
     loss = fn(model)
     loss.backward()
     grads = {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
@@ -139,6 +147,7 @@ def test_unsupported_models_fall_back_to_buckets():
     assert packed.supports(create_model("cvae_stgcnn.z20"))
     assert not packed.supports(create_model("cvae_stgcnn.z20", rng="batch"))
     assert not packed.supports(create_model("constant_velocity"))
+    assert packed.supports(create_model("cvae_stgcnn.z20", rng="keyed"))
     for name in ("cvae_stgcnn_klbal.z20", "spp_cvae.kl_agent", "spp_cvae.bounded_logvar"):
         assert packed.supports(create_model(name)), name
 

@@ -73,10 +73,11 @@ from trajbench.models.base import (
 from trajbench.models.checkpoint import load_state_dict
 from trajbench.models.layers import STGCNBlock, dense_mask, masked
 from trajbench.models.losses import bivariate_nll as bivariate_nll_per_window
-from trajbench.models.noise import WindowNoise
+from trajbench.models.noise import WindowNoise, keyed_normal, keyed_uniform
 from trajbench.models.registry import register_model
 
 PAPER = "Liu & Olaverri-Monreal, CVAE on Social-STGCNN (seed paper)"
+RNG_MODES = ("per_window", "batch", "keyed")
 EMBED = 5  # P^: upstream's output_feat; also the 5 bivariate parameters of the output
 PAPER_PARAMS = {10: 18_500, 20: 24_600, 30: 30_800}
 DECODE_ROWS = 1 << 14  # (latent draw, window, agent) rows per decoder pass: cache-sized
@@ -145,7 +146,11 @@ class WindowRandom:
     seeds instead, for a caller that regroups a step's windows into forward passes in
     another order (draw the step's seeds once, in draw order, and pass each pass its
     slice). ``batch``: draw padded tensors from the caller's generator directly (faster,
-    but the numbers depend on the padding).
+    but the numbers depend on the padding). ``keyed``: like ``per_window`` (one seed per
+    window, drawn in one call or given), but each number is a hash of (window seed, draw
+    number, position in the window's draw) (``noise.keyed_uniform``), so a whole batch,
+    or a packed step, draws in one call: other numbers than ``per_window``'s, the same
+    for a window alone or in any batch.
     """
 
     def __init__(
@@ -155,14 +160,19 @@ class WindowRandom:
         mode: str = "per_window",
         seeds: torch.Tensor | None = None,
     ) -> None:
-        if mode not in ("per_window", "batch"):
-            raise ValueError(f"rng must be 'per_window' or 'batch', got {mode!r}")
+        if mode not in RNG_MODES:
+            raise ValueError(f"rng must be one of {', '.join(RNG_MODES)}, got {mode!r}")
         if seeds is not None:
             if tuple(seeds.shape) != (batch_size,):
                 raise ValueError(f"window_seeds must be ({batch_size},), got {tuple(seeds.shape)}")
-            mode = "per_window"
+            mode = "per_window" if mode == "batch" else mode
         self.generator, self.mode = generator, mode
         self._gens: list[torch.Generator] = []
+        self.draws = 0  # keyed: the number of the next draw
+        if mode == "keyed":
+            if seeds is None:
+                seeds = torch.randint(0, 2**62, (batch_size,), generator=generator)
+            self.seeds = seeds.to("cpu", torch.int64)
         if mode == "per_window":
             dev = generator.device
             for i in range(batch_size):
@@ -179,6 +189,14 @@ class WindowRandom:
         if self.mode == "batch":
             x = fn((b, *pre, a), generator=self.generator, device=dev).to(mask.device)
             return x * mask.view(b, *([1] * len(pre)), a).to(x.dtype)
+        if self.mode == "keyed":
+            m = mask.cpu()
+            window, _ = torch.nonzero(m, as_tuple=True)
+            rank = (m.long().cumsum(-1) - 1)[m]  # agent j of its window's real agents
+            vals = self.keyed(kind, pre, self.seeds[window], rank)
+            out = torch.zeros((b, a, *pre))
+            out[m] = vals
+            return out.movedim(1, -1).to(mask.device)
         counts = mask.sum(-1).tolist()
         parts = [  # (*pre, n_i) per window, moved to (n_i, *pre) to fill the real rows
             fn((*pre, n), generator=g, device=dev).movedim(-1, 0)
@@ -189,6 +207,16 @@ class WindowRandom:
         if parts:
             out[mask] = torch.cat(parts).to(out.device)
         return out.movedim(1, -1)
+
+    def keyed(
+        self, kind: str, pre: tuple[int, ...], seeds: torch.Tensor, rank: torch.Tensor
+    ) -> torch.Tensor:
+        """``keyed``: the next draw (N, *pre) for rows of agents ``rank`` of the windows
+        seeded ``seeds``, in one call (the packed trainer calls this on its rows)."""
+        fn = keyed_normal if kind == "normal" else keyed_uniform
+        out = fn(seeds, self.draws, rank, pre)
+        self.draws += 1
+        return out
 
     def normal(self, pre: tuple[int, ...], mask: torch.Tensor) -> torch.Tensor:
         """Standard normal (B, *pre, A), zero at padded agents."""
@@ -366,7 +394,7 @@ class LatentSTGCNBase(nn.Module):
         kl_max: float | None = None,
         decode: Literal["sample", "mean"] = "sample",
         num_components: int | None = None,
-        rng: Literal["per_window", "batch"] = "per_window",
+        rng: Literal["per_window", "batch", "keyed"] = "per_window",
         reshape: Reshape = "view",
         prior_std_scale: float = 1.0,
     ):
@@ -379,6 +407,8 @@ class LatentSTGCNBase(nn.Module):
             raise ValueError(f"decode must be 'sample' or 'mean', got {decode!r}")
         if recog_noise_at not in ("embedding", "mean"):
             raise ValueError(f"recog_noise_at must be embedding or mean: {recog_noise_at!r}")
+        if rng not in RNG_MODES:
+            raise ValueError(f"rng must be one of {', '.join(RNG_MODES)}, got {rng!r}")
         self.obs_len, self.pred_len, self.seq_len = obs_len, pred_len, obs_len + pred_len
         self.recog_noise_std, self.recog_noise_at = recog_noise_std, recog_noise_at
         self.nll_frames, self.kl_anneal, self.kl_max = nll_frames, kl_anneal, kl_max
@@ -546,7 +576,7 @@ class LatentSTGCNBase(nn.Module):
         Draws come from each window's own stream of ``noise`` (``rng="batch"``: one
         padded draw from it as a generator). ``generator=`` is the old name of ``noise``."""
         noise = noise_argument(noise, generator)
-        per_window = isinstance(noise, WindowNoise) and self.rng == "per_window"
+        per_window = isinstance(noise, WindowNoise) and self.rng in ("per_window", "keyed")
         rng = noise if per_window else WindowRandom(noise, batch.batch_size, self.rng)
         m = self.num_components or num_samples
         p = self.encode_prior(batch)

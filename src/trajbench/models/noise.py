@@ -211,3 +211,72 @@ def as_window_noise(generator: torch.Generator, batch_size: int) -> WindowNoise:
     if isinstance(generator, WindowNoise):
         return generator
     return WindowNoise.anonymous(generator.initial_seed(), batch_size, device=generator.device)
+
+
+# -------------------------------------------------------------- keyed (counter) draws
+#
+# A training step's dropout masks and latent noise, for every window at once: each number
+# is a hash of (window seed, draw number, position in the window's draw), so one call
+# serves a whole step (or a stack of runs' steps) and a window's numbers still depend on
+# its seed alone. splitmix64's finaliser on int64 (torch's integer products wrap), with
+# logical shifts written as an arithmetic shift and a mask.
+
+_GOLDEN = 0x9E3779B97F4A7C15 - (1 << 64)
+_MIX1 = 0xBF58476D1CE4E5B9 - (1 << 64)
+_MIX2 = 0x94D049BB133111EB - (1 << 64)
+
+
+def _wrap(x: int) -> int:
+    """A Python integer as the int64 with the same low 64 bits."""
+    x &= (1 << 64) - 1
+    return x - (1 << 64) if x >= 1 << 63 else x
+
+
+def _shr(x: torch.Tensor, s: int) -> torch.Tensor:
+    return (x >> s) & ((1 << (64 - s)) - 1)
+
+
+def _mix(z: torch.Tensor) -> torch.Tensor:
+    z = (z ^ _shr(z, 30)) * _MIX1
+    z = (z ^ _shr(z, 27)) * _MIX2
+    return z ^ _shr(z, 31)
+
+
+def _keyed_halves(
+    seeds: torch.Tensor, draw: int, rank: torch.Tensor, per: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Two (N, ceil(per / 2)) 24-bit halves of one hash per pair of numbers: row i is
+    agent ``rank[i]`` of the window seeded ``seeds[i]``, in draw number ``draw``."""
+    pairs = -(-per // 2)
+    key = _mix(seeds.to(torch.int64) + _wrap((draw + 1) * _GOLDEN))
+    start = rank.to(torch.int64) * pairs + 1
+    counter = start[:, None] + torch.arange(pairs, dtype=torch.int64, device=seeds.device)
+    bits = _mix(key[:, None] + counter * _GOLDEN)
+    return _shr(bits, 40), (bits >> 8) & 0xFFFFFF
+
+
+def _pairs_to(x: torch.Tensor, y: torch.Tensor, pre: tuple[int, ...]) -> torch.Tensor:
+    """Pair k's two numbers are elements 2k and 2k + 1 of the window's draw."""
+    per = math.prod(pre)
+    return torch.stack([x, y], -1).flatten(1)[:, :per].reshape(-1, *pre)
+
+
+def keyed_uniform(
+    seeds: torch.Tensor, draw: int, rank: torch.Tensor, pre: tuple[int, ...]
+) -> torch.Tensor:
+    """U[0, 1) float32 (N, *pre), 24-bit (exact in float32)."""
+    hi, lo = _keyed_halves(seeds, draw, rank, math.prod(pre))
+    scale = 2.0**-24
+    return _pairs_to(hi.to(torch.float32) * scale, lo.to(torch.float32) * scale, pre)
+
+
+def keyed_normal(
+    seeds: torch.Tensor, draw: int, rank: torch.Tensor, pre: tuple[int, ...]
+) -> torch.Tensor:
+    """Standard normal float32 (N, *pre): Box-Muller on a pair's two 24-bit uniforms
+    gives both of its numbers (|z| <= 5.8: the tails beyond, 1e-8, are cut)."""
+    hi, lo = _keyed_halves(seeds, draw, rank, math.prod(pre))
+    u1 = (hi + 1).to(torch.float32) * 2.0**-24  # (0, 1]
+    theta = lo.to(torch.float32) * (2 * math.pi * 2.0**-24)
+    r = torch.sqrt(-2 * torch.log(u1))
+    return _pairs_to(r * torch.cos(theta), r * torch.sin(theta), pre)

@@ -543,9 +543,14 @@ class _Latent:
     per_window: bool
 
 
-def _draws(rng: WindowRandom, kind: str, pre: tuple[int, ...], counts: list[int]) -> torch.Tensor:
-    """Each window's draws from its own generator, in the order ``WindowRandom`` makes
-    them for a padded batch: (sum(counts), *pre), rows of window 0 first."""
+def _draws(
+    rng: WindowRandom, kind: str, pre: tuple[int, ...], counts: list[int], units: _Units
+) -> torch.Tensor:
+    """Each window's draws, in the order ``WindowRandom`` makes them for a padded batch:
+    (sum(counts), *pre), rows of window 0 first. ``per_window``: from each window's own
+    generator; ``keyed``: one call for the step's rows (``units``)."""
+    if rng.mode == "keyed":
+        return rng.keyed(kind, pre, rng.seeds.index_select(0, units.window), units.rank)
     fn = torch.randn if kind == "normal" else torch.rand
     dev = rng.generator.device
     parts = [
@@ -556,12 +561,29 @@ def _draws(rng: WindowRandom, kind: str, pre: tuple[int, ...], counts: list[int]
     return torch.cat(parts)
 
 
-def _encoder(enc: nn.Module, x: torch.Tensor, graph, pb: PackedBatch, rng, counts) -> torch.Tensor:
+@dataclass
+class _Units:
+    """The rows a draw covers (CPU): each row's window and its rank in that window."""
+
+    window: torch.Tensor
+    rank: torch.Tensor
+
+    @classmethod
+    def agents(cls, counts: torch.Tensor) -> _Units:
+        window = torch.repeat_interleave(torch.arange(counts.numel()), counts)
+        return cls(window, torch.arange(window.numel()) - _exclusive_cumsum(counts)[window])
+
+    @classmethod
+    def windows(cls, b: int) -> _Units:
+        return cls(torch.arange(b), torch.zeros(b, dtype=torch.long))
+
+
+def _encoder(enc: nn.Module, x: torch.Tensor, graph, pb: PackedBatch, rng, counts, units):
     for block in enc.blocks:
         x = stgcn_block(block, x, graph, pb)
         if enc.training and enc.dropout > 0 and rng is not None:
             t, _, c = x.shape
-            keep = _draws(rng, "uniform", (c, t), counts) >= enc.dropout  # (R, C, T)
+            keep = _draws(rng, "uniform", (c, t), counts, units) >= enc.dropout  # (R, C, T)
             x = x * keep.permute(2, 0, 1).to(x.dtype, copy=False).to(x.device) / (1 - enc.dropout)
     return x
 
@@ -632,26 +654,29 @@ def latent_cvae_loss(
     """``LatentSTGCNBase.training_loss`` on a packed batch, the same draws included."""
     b, obs = pb.batch_size, pb.obs_len
     rng = WindowRandom(generator, b, model.rng, window_seeds)
-    counts = pb.counts.tolist()
+    counts_cpu = pb.counts.cpu()
+    counts = counts_cpu.tolist()
+    agents = _Units.agents(counts_cpu)
     dev = pb.rel.device
     # q(z | past, future)
-    emb = _encoder(model.recog_encoder, pb.rel, pb.graphs[model.seq_len], pb, rng, counts)
+    emb = _encoder(model.recog_encoder, pb.rel, pb.graphs[model.seq_len], pb, rng, counts, agents)
     noisy = model.training and model.recog_noise_std > 0
     if noisy and model.recog_noise_at == "embedding":
         t, _, c = emb.shape
-        noise = _draws(rng, "normal", (c, t), counts).permute(2, 0, 1)
+        noise = _draws(rng, "normal", (c, t), counts, agents).permute(2, 0, 1)
         emb = emb + model.recog_noise_std * noise.to(device=dev, dtype=emb.dtype)
     q = _heads(model.recog_heads, emb, pb, model.reshape)
     unit_counts = [1] * b if q.per_window else counts
+    units = _Units.windows(b) if q.per_window else agents
     unit_shape = _unit_shape(model, q)
     if noisy and model.recog_noise_at == "mean":
-        noise = _draws(rng, "normal", unit_shape, unit_counts).flatten(1)
+        noise = _draws(rng, "normal", unit_shape, unit_counts, units).flatten(1)
         q = _Latent(q.mu + model.recog_noise_std * noise.to(q.mu), q.logvar, q.per_window)
     # p(z | past)
-    emb_p = _encoder(model.prior_encoder, pb.rel[:obs], pb.graphs[obs], pb, None, counts)
+    emb_p = _encoder(model.prior_encoder, pb.rel[:obs], pb.graphs[obs], pb, None, counts, agents)
     p = _heads(model.prior_heads, emb_p, pb, model.reshape)
     # z ~ q, decoded
-    eps = _draws(rng, "normal", (1, *unit_shape), unit_counts).flatten(1).to(q.mu)
+    eps = _draws(rng, "normal", (1, *unit_shape), unit_counts, units).flatten(1).to(q.mu)
     z = q.mu + torch.exp(0.5 * q.logvar) * eps
     if q.per_window:  # the scene vector at every agent and every embedding row
         zmap = pb.bcast(z)[:, :, None].expand(-1, -1, EMBED).flatten(1)
@@ -718,7 +743,7 @@ def supports(model: nn.Module) -> bool:
             type(model).window_kl in (LatentSTGCNBase.window_kl, PerAgentKLSPP.window_kl)
         )
         blocks = list(model.prior_encoder.blocks) + list(model.recog_encoder.blocks)
-        return model.rng == "per_window" and heads_ok and kl_ok and _plain_blocks(blocks)
+        return model.rng in ("per_window", "keyed") and heads_ok and kl_ok and _plain_blocks(blocks)
     return False
 
 

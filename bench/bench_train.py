@@ -26,6 +26,11 @@ made every loop slower (OpenMP threads spin-wait while other processes hold the 
 medians over the repeats; on a loaded machine the CPU time is the steadier of the two
 (``loadavg_before``/``loadavg_after`` say how loaded it was).
 
+The stacked section (``--stack 1,3,5,15``) times ``train.stack.StackTrainer`` epochs of R
+runs (seeds 0..R-1, ETH) against solo packed epochs, taking turns, per run-epoch: CPU and
+wall seconds of one stacked epoch divided by R (the CVAE with ``rng="keyed"``, whose draws
+are one call per stacked step, and with the default per-window streams).
+
 ``python bench/bench_train.py [--threads N] [--json FILE]`` prints the numbers;
 ``measure_train_epoch()`` returns them; under pytest-benchmark (``tox -e bench``) each
 loop is a benchmark.
@@ -250,6 +255,77 @@ def measure_train_epoch(
         torch.set_num_threads(previous)
 
 
+STACK_MODELS = (
+    ("social_stgcnn", {}),
+    ("cvae_stgcnn.z20", {"rng": "keyed"}),
+    ("cvae_stgcnn.z20", {}),
+)
+
+
+def measure_stacked(
+    data_root: str | Path | None = None,
+    *,
+    sizes: tuple[int, ...] = (1, 3, 5, 15),
+    repeats: int = 2,
+    threads: int = 1,
+    models=STACK_MODELS,
+) -> dict[str, Any]:
+    """Seconds per run-epoch, solo packed vs stacked at each R, on the ETH train split."""
+    from trajbench.train.stack import StackTrainer
+
+    root = Path(data_root) if data_root is not None else _default_root()
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        data = load_data(TrainConfig(scene="eth", data_root=str(root)))
+        load_before = os.getloadavg()
+        rows = []
+        for model, kwargs in models:
+
+            def cfg(seed: int, model=model, kwargs=kwargs) -> TrainConfig:
+                return TrainConfig(model=model, scene="eth", seed=seed, model_kwargs=kwargs)
+
+            solo = Trainer(cfg(0), data, progress=False)
+            for r in sizes:
+                stack = StackTrainer([Trainer(cfg(k), data, progress=False) for k in range(r)])
+                runs = list(range(r))
+                stack.train_epoch(runs)  # warm-up
+                fns = {"solo": _epochs(solo), "stacked": lambda s=stack, n=runs: s.train_epoch(n)}
+                timed = _interleaved(fns, repeats)
+                rows.append({
+                    "model": model,
+                    "model_kwargs": kwargs,
+                    "R": r,
+                    "solo_cpu_s": timed["solo"]["cpu_median_s"],
+                    "solo_wall_s": timed["solo"]["median_s"],
+                    "stacked_cpu_per_run_s": timed["stacked"]["cpu_median_s"] / r,
+                    "stacked_wall_per_run_s": timed["stacked"]["median_s"] / r,
+                    "runs": timed,
+                })  # fmt: skip
+                print(_stack_line(rows[-1]), flush=True)
+        return {
+            "benchmark": "training epoch per run, solo vs stacked, ETH train split",
+            "threads": threads,
+            "rows": rows,
+            "loadavg_before": load_before,
+            "loadavg_after": os.getloadavg(),
+            "machine": machine(),
+            "torch": torch.__version__,
+        }
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _stack_line(row: dict[str, Any]) -> str:
+    kw = ",".join(f"{k}={v}" for k, v in row["model_kwargs"].items())
+    name = row["model"] + (f" ({kw})" if kw else "")
+    return (
+        f"  {name:32s} R={row['R']:3d}  solo cpu {row['solo_cpu_s']:7.3f} s wall "
+        f"{row['solo_wall_s']:7.3f} s | stacked per run: cpu {row['stacked_cpu_per_run_s']:7.3f}"
+        f" s wall {row['stacked_wall_per_run_s']:7.3f} s"
+    )
+
+
 # ---------------------------------------------------------------- pytest-benchmark
 
 
@@ -264,6 +340,20 @@ def _threads():
 
 def _bench_data(data_root: Path) -> TrainData:
     return load_data(TrainConfig(scene="eth", data_root=str(data_root)))
+
+
+@pytest.mark.parametrize("r", [1, 3, 5, 15])
+@pytest.mark.parametrize("model", ["social_stgcnn", "cvae_stgcnn.z20"])
+def test_train_epoch_stacked(benchmark, data_root, model, r):
+    """One stacked epoch of r runs (the per-run figure is the time divided by r)."""
+    from trajbench.train.stack import StackTrainer
+
+    data = _bench_data(data_root)
+    kw = {"rng": "keyed"} if model != "social_stgcnn" else {}
+    cfgs = [TrainConfig(model=model, scene="eth", seed=k, model_kwargs=kw) for k in range(r)]
+    stack = StackTrainer([Trainer(c, data, progress=False) for c in cfgs])
+    runs = list(range(r))
+    benchmark.pedantic(lambda: stack.train_epoch(runs), rounds=2, warmup_rounds=1)
 
 
 @pytest.mark.parametrize("packing", ["packed", "bucket"])
@@ -295,7 +385,24 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cvae-epochs", type=int, default=3, help="0 skips the CVAE section")
     p.add_argument("--all", action="store_true", help="also the uncached loop and graph build")
     p.add_argument("--json", type=Path, default=None, help="also write the numbers here")
+    p.add_argument(
+        "--stack",
+        default=None,
+        metavar="R,R,...",
+        help="instead: solo vs stacked epochs per run at these stack sizes (e.g. 1,3,5,15)",
+    )
+    p.add_argument("--stack-repeats", type=int, default=2)
     args = p.parse_args(argv)
+    if args.stack:
+        sizes = tuple(int(x) for x in args.stack.split(","))
+        out = measure_stacked(
+            args.data_root, sizes=sizes, repeats=args.stack_repeats, threads=args.threads
+        )
+        print(f"load before {out['loadavg_before']}, after {out['loadavg_after']}")
+        if args.json is not None:
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps(out, indent=2) + "\n")
+        return 0
     out = measure_train_epoch(
         args.data_root,
         threads=args.threads,

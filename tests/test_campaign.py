@@ -208,3 +208,45 @@ def test_compare_names_runs_whose_weights_differ(tmp_path: Path, capsys) -> None
     assert "same: social_stgcnn eth seed0" in out
     assert "DIFFERENT last/state.pt: social_stgcnn hotel seed0" in out
     assert "2 runs done in both, 1 with different weights" in out  # univ is in neither
+
+
+def test_stacks_group_one_models_runs_in_order(tmp_path: Path) -> None:
+    grid = paper_grid(2)
+    groups = campaign.stacks(grid, 3, tmp_path)
+    assert sorted((r for g in groups for r in g), key=grid.index) == grid  # nothing lost
+    assert all(len(g) <= 3 and len({(r.model, r.folder, r.sets) for r in g}) == 1 for g in groups)
+    assert groups[0] == [Run("social_stgcnn", "eth", 0)] + [
+        Run("social_stgcnn", s, 0) for s in ("hotel", "univ")
+    ]
+    assert campaign.stacks(grid, 1, tmp_path) == [[r] for r in grid]
+    old = Run("social_stgcnn", "eth", 0)  # begun with the bucketed trainer: it stays alone
+    old.dir(tmp_path).mkdir(parents=True)
+    (old.dir(tmp_path) / "config.toml").write_text('model = "social_stgcnn"\npacking = "bucket"\n')
+    assert campaign.stacks(grid[:3], 3, tmp_path)[0] == [old]
+
+
+def test_a_stack_is_one_job_and_its_runs_end_each_with_their_own_state(
+    tmp_path: Path, monkeypatch
+) -> None:
+    import sys
+
+    runs = [Run("social_stgcnn", s, 0) for s in ("eth", "hotel", "univ")]
+    started = []
+
+    def fake_stack(group, reports, data_root, extra=()):
+        from trajbench.datasets import PIPELINE_VERSION
+
+        started.append(list(group))
+        _state(reports, group[0], 2, 2)  # done
+        meta = group[0].dir(reports) / "last" / "meta.json"
+        doc = json.loads(meta.read_text()) | {"provenance": {"data_pipeline": PIPELINE_VERSION}}
+        meta.write_text(json.dumps(doc))
+        (group[1].dir(reports) / "diverged.json").write_text("{}")
+        return [sys.executable, "-c", "raise SystemExit(3)"]
+
+    monkeypatch.setattr(campaign, "stack_command", fake_stack)
+    pause = campaign.time.sleep
+    monkeypatch.setattr(campaign.time, "sleep", lambda s: pause(min(s, 0.05)))
+    finished = campaign.run_campaign(runs, tmp_path, jobs=1, stack=2, epochs=2, retries=2)
+    assert started[0] == runs[:2]
+    assert dict(finished)[runs[0]] == 0 and dict(finished)[runs[1]] == 3

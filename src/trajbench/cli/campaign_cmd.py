@@ -14,6 +14,7 @@ from tabulate import tabulate
 from trajbench.cli.args import positive_int
 from trajbench.datasets.scenes import SCENES
 from trajbench.train.campaign import (
+    DEFAULT_STACK,
     ETH_ONLY,
     FULL,
     Run,
@@ -61,6 +62,14 @@ def register(sub) -> None:
         "--device",
         default=None,
         help="cpu (default), cuda or cuda:N for training (under Ray: a GPU per run)",
+    )
+    p.add_argument(
+        "--stack",
+        type=positive_int,
+        default=DEFAULT_STACK,
+        help="local executor: train up to this many runs of one model as one process "
+        f"(trajbench train-stack; counts as one job; CPU only; default {DEFAULT_STACK}, "
+        "the fastest measured here, docs/training.md)",
     )
     p.add_argument("--against", default=None, help="compare: the other reports folder")
     p.set_defaults(func=run)
@@ -132,7 +141,9 @@ def run(args) -> int:
     else:
         if args.address:
             raise SystemExit("--address is a Ray cluster's; add --executor ray")
-        finished = run_campaign(runs, reports, retries=args.retries, device=args.device, **common)
+        finished = run_campaign(
+            runs, reports, retries=args.retries, device=args.device, stack=args.stack, **common
+        )
     return 1 if any(rc != 0 for _, rc in finished) else 0
 
 

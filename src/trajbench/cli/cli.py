@@ -15,6 +15,7 @@ COMMANDS = {
     "eval": "trajbench.cli.eval_cmd",
     "data": "trajbench.cli.data_cmd",
     "train": "trajbench.cli.train_cmd",
+    "train-stack": "trajbench.cli.train_stack_cmd",
     "campaign": "trajbench.cli.campaign_cmd",
     "compare": "trajbench.cli.compare_cmd",
     "spread-match": "trajbench.cli.temperature_cmd",

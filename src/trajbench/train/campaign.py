@@ -9,6 +9,7 @@ still has one seed of every cell.
 
 from __future__ import annotations
 
+import functools
 import json
 import shutil
 import statistics
@@ -56,6 +57,9 @@ def paper_grid(seeds: int = 3) -> list[Run]:
 
 
 TO_TRAIN = ("new", "partial", "stale")
+# ``campaign run --stack``'s default: runs per stacked process (bench/bench_train.py
+# --stack; docs/training.md has the table it was chosen from)
+DEFAULT_STACK = 1
 
 
 def retire(run: Run, reports: Path) -> Path:
@@ -191,6 +195,62 @@ def command(
     return cmd + list(extra) + (["--resume"] if resume else [])
 
 
+def stack_command(
+    group: list[Run], reports: Path, data_root: str | None, extra: tuple[str, ...] = ()
+) -> list[str]:
+    """The ``trajbench train-stack`` command line training ``group`` (one model, one
+    row's ``--set`` flags) as one stack; runs with a state resume, the others start."""
+    first = group[0]
+    cmd = [sys.executable, "-m", "trajbench.cli.cli", "train-stack", "--model", first.model]
+    cmd += ["--threads", "1", "--no-progress"]
+    if data_root:
+        cmd += ["--data-root", data_root]
+    cmd += [f for s in first.sets for f in ("--set", s)]
+    cmd += [f"{r.scene}:{r.seed}:{r.dir(reports)}" for r in group]
+    return cmd + list(extra) + ["--resume"]
+
+
+def stackable(run: Run, reports: Path) -> bool:
+    """Whether ``run`` may train in a stack: its model has a stacked form, and a run
+    begun before asked for the packed trainer (its ``config.toml``) and keeps it."""
+    from trajbench.train.config import TrainConfig
+
+    saved = run.dir(reports) / "config.toml"
+    if saved.is_file() and TrainConfig.from_toml(saved).packing != "packed":
+        return False
+    return _stackable_model(run.model, run.sets)
+
+
+@functools.lru_cache(maxsize=64)
+def _stackable_model(model: str, sets: tuple[str, ...]) -> bool:
+    from trajbench.models import packed_stack
+    from trajbench.models.registry import create_model
+    from trajbench.train.config import TrainConfig, parse_assignment
+
+    cfg = TrainConfig(model=model).with_overrides(dict(parse_assignment(s) for s in sets))
+    return cfg.packing == "packed" and packed_stack.supports(
+        create_model(cfg.model, **cfg.model_kwargs)
+    )
+
+
+def stacks(runs: list[Run], size: int, reports: Path) -> list[list[Run]]:
+    """``runs`` in groups of up to ``size`` that can share a stack (one model and one
+    row's flags), in the order of each group's first run; unstackable runs alone."""
+    open_groups: dict[tuple, list[Run]] = {}
+    out: list[list[Run]] = []
+    for r in runs:
+        if size <= 1 or not stackable(r, reports):
+            out.append([r])
+            continue
+        key = (r.model, r.folder, r.sets)
+        group = open_groups.get(key)
+        if group is None or len(group) >= size:
+            group = open_groups[key] = []
+            out.append(group)
+        group.append(r)
+    return out
+
+
 def train_flags(epochs: int | None = None, device: str | None = None) -> tuple[str, ...]:
     """Flags every run of a campaign passes to ``trajbench train`` besides its cell's."""
     flags = ("--epochs", str(epochs)) if epochs is not None else ()
@@ -212,57 +272,85 @@ def run_campaign(
     epochs: int | None = None,
     retries: int = 0,
     device: str | None = None,
+    stack: int = 1,
 ) -> list[tuple[Run, int]]:
     """Train ``runs`` as local subprocesses, ``jobs`` at a time; a run that fails (other
     than by diverging) is started again, resuming, up to ``retries`` more times. Each run
-    trains on ``device`` (cpu when None; checked before the first run starts)."""
+    trains on ``device`` (cpu when None; checked before the first run starts). With
+    ``stack`` > 1, up to that many runs of one model train as one process
+    (``trajbench train-stack``, CPU only), which counts as one job."""
     if device is not None:
         resolve_device(device)
+        if resolve_device(device).type != "cpu":
+            stack = 1
     tries: dict[Run, int] = {}
     states = {r: status(r, reports) for r in runs}
-    todo = [r for r in runs if states[r] in TO_TRAIN]
+    todo = stacks([r for r in runs if states[r] in TO_TRAIN], stack, reports)
     elsewhere = [r for r in runs if states[r] == "running"]
     done = sum(s == "done" for s in states.values())
     print(
-        f"{done} of {len(runs)} runs done, {len(elsewhere)} running elsewhere; {len(todo)} to go",
+        f"{done} of {len(runs)} runs done, {len(elsewhere)} running elsewhere; "
+        f"{sum(map(len, todo))} to go",
         flush=True,
     )
-    active: list[tuple[Run, subprocess.Popen]] = []
+    active: list[tuple[list[Run], subprocess.Popen]] = []
     finished: list[tuple[Run, int]] = []
     while todo or active:
         elsewhere = [r for r in elsewhere if running(r, reports)]
         while todo and len(active) + len(elsewhere) < jobs:
-            run = todo.pop(0)
-            now = status(run, reports)
-            if now == "running":  # another campaign took it since this one started
-                elsewhere.append(run)
-                continue
-            if now not in TO_TRAIN:
-                continue
-            if now == "stale":
-                print(f"retire {retire(run, reports)} (trained on an older data pipeline)")
-            out = run.dir(reports)
-            out.mkdir(parents=True, exist_ok=True)
-            resume = now == "partial"
-            log = open(out / "stdout.log", "a")
-            cmd = command(run, reports, data_root, resume, train_flags(epochs, device))
-            proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
-            tries[run] = tries.get(run, 0) + 1
-            (out / "campaign.pid").write_text(str(proc.pid))
-            active.append((run, proc))
-            print(f"start {run.model} {run.scene} seed{run.seed}", flush=True)
-        time.sleep(5)
-        for run, proc in list(active):
-            if proc.poll() is not None:
-                active.remove((run, proc))
-                rc = proc.returncode
-                print(f"end {run.model} {run.scene} seed{run.seed}: rc={rc}", flush=True)
-                if rc != 0 and tries[run] <= retries and retryable(run, reports, rc):
-                    todo.insert(0, run)
-                    print(f"retry {run.model} {run.scene} seed{run.seed}", flush=True)
+            group = []
+            for run in todo.pop(0):
+                now = status(run, reports)
+                if now == "running":  # another campaign took it since this one started
+                    elsewhere.append(run)
                     continue
-                finished.append((run, rc))
+                if now not in TO_TRAIN:
+                    continue
+                if now == "stale":
+                    print(f"retire {retire(run, reports)} (trained on an older data pipeline)")
+                run.dir(reports).mkdir(parents=True, exist_ok=True)
+                group.append((run, now == "partial"))
+            if not group:
+                continue
+            runs_now = [r for r, _ in group]
+            log = open(runs_now[0].dir(reports) / "stdout.log", "a")
+            flags = train_flags(epochs, device)
+            if len(group) == 1:
+                cmd = command(runs_now[0], reports, data_root, group[0][1], flags)
+            else:
+                cmd = stack_command(runs_now, reports, data_root, flags)
+            proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+            for run in runs_now:
+                tries[run] = tries.get(run, 0) + 1
+                (run.dir(reports) / "campaign.pid").write_text(str(proc.pid))
+            active.append((runs_now, proc))
+            names = ", ".join(f"{r.scene} seed{r.seed}" for r in runs_now)
+            print(f"start {runs_now[0].model} {names}", flush=True)
+        time.sleep(5)
+        for group, proc in list(active):
+            if proc.poll() is None:
+                continue
+            active.remove((group, proc))
+            rc = proc.returncode
+            names = ", ".join(f"{r.scene} seed{r.seed}" for r in group)
+            print(f"end {group[0].model} {names}: rc={rc}", flush=True)
+            again = []
+            for run in group:
+                # a stack's exit 3 says some run diverged: each run's own status tells
+                run_rc = rc if len(group) == 1 or rc not in (0, 3) else _stacked_rc(run, reports)
+                if run_rc != 0 and tries[run] <= retries and retryable(run, reports, run_rc):
+                    again.append(run)
+                    continue
+                finished.append((run, run_rc))
+            if again:
+                todo.insert(0, again)
+                names = ", ".join(f"{r.scene} seed{r.seed}" for r in again)
+                print(f"retry {group[0].model} {names}", flush=True)
     return finished
+
+
+def _stacked_rc(run: Run, reports: Path) -> int:
+    return {"done": 0, "diverged": 3}.get(status(run, reports), 1)
 
 
 WEIGHT_FILES = ("last/state.pt", "best/weights.pt")

@@ -214,3 +214,22 @@ def test_stack_mates_must_share_the_model_and_step_shape():
     with pytest.raises(ConfigError, match="twice"):
         check_stackable([a, a])
     check_stackable([a, a.with_overrides({"seed": 1, "scene": "hotel", "out_dir": "/tmp/x/b"})])
+
+
+def test_train_stack_command_trains_two_scenes_in_one_process(tmp_path):
+    """``trajbench train-stack`` with runs of two scenes (different data): two ordinary
+    run folders, each naming the other as its stack-mate."""
+    from synthetic_root import synthetic_root
+
+    from trajbench.cli.cli import main
+
+    root = synthetic_root(tmp_path / "data")
+    a, b = tmp_path / "runs" / "a", tmp_path / "runs" / "b"
+    args = ["train-stack", "--model", "social_stgcnn", "--epochs", "1", "--threads", "1"]
+    args += ["--data-root", str(root), "--set", "batch_size=8", f"eth:0:{a}", f"hotel:1:{b}"]
+    assert main(args) == 0
+    for run, mate, scene in ((a, b, "eth"), (b, a, "hotel")):
+        meta = (run / "last" / "meta.json").read_text()
+        assert str(mate) in meta and f'"scene": "{scene}"' in meta
+        assert (run / "best" / "weights.pt").is_file() and (run / "config.toml").is_file()
+    assert main(args) == 2  # the folders hold runs: --resume or another --out

@@ -246,7 +246,10 @@ def test_variants_train_their_own_loss_under_the_default_packing(name, kwargs, t
         history[packing] = (out / "history.jsonl").read_text().splitlines()
     default = TrainConfig().packing
     for k, v in weights[default].items():
-        torch.testing.assert_close(v, weights["window"][k], rtol=1e-4, atol=1e-6)
+        # float32 rounding of two paths over 4 steps (tests/test_packed.py ties the packed
+        # step to the one-window loop in float64): the tolerances of the packed-vs-bucket
+        # trainer test; a path that trains the paper's loss instead misses them by far
+        torch.testing.assert_close(v, weights["window"][k], rtol=1e-4, atol=1e-5)
     import json
 
     for a, b in zip(history[default], history["window"], strict=True):

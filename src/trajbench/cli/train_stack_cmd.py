@@ -16,7 +16,6 @@ import sys
 from pathlib import Path
 
 from trajbench.cli.args import positive_int
-from trajbench.train.config import TrainConfig, parse_assignment
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -37,7 +36,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def configs(args: argparse.Namespace) -> list[TrainConfig]:
+def configs(args: argparse.Namespace) -> list:
+    from trajbench.train.config import TrainConfig, parse_assignment  # torch: not for --help
+
     sets = dict(parse_assignment(a) for a in args.set)
     out = []
     for text in args.runs:

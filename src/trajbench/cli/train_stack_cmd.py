@@ -31,6 +31,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true", help="continue runs that have a state")
     p.add_argument("--data-root", help="folder holding eth_ucy/ (default $TRAJBENCH_DATA)")
     p.add_argument("--threads", type=positive_int, help="torch CPU threads")
+    p.add_argument("--device", help="cpu only (a stack trains on the CPU)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--no-progress", action="store_true", help="accepted for train's sake")
     p.set_defaults(func=run)
@@ -54,6 +55,7 @@ def configs(args: argparse.Namespace) -> list:
             "epochs": args.epochs,
             "data_root": args.data_root,
             "num_threads": args.threads,
+            "device": args.device,
         }
         saved = Path(folder) / "config.toml"
         base = TrainConfig.from_toml(saved) if args.resume and saved.is_file() else TrainConfig()

@@ -256,15 +256,21 @@ def _train_stack_locked(configs, *, resume, data, progress) -> list[Path]:
             if configs[0].num_threads is not None:
                 torch.set_num_threads(configs[0].num_threads)
             torch.use_deterministic_algorithms(True, warn_only=True)
-            trainers = []
+            trainers, loaded = [], {}
             for j, c in enumerate(configs):
-                d = data[j] if data is not None else load_data(c)
+                if data is not None:
+                    d = data[j]
+                else:  # one scene's splits read once
+                    key = (c.scene, c.data_root, c.strict)
+                    d = loaded[key] = loaded.get(key) or load_data(c)
                 with _only(handlers[j]):
                     log.info(
                         "run %s: %d train / %d val windows, in a stack of %d",
                         c.run_dir, len(d.train), len(d.val), len(configs),
                     )  # fmt: skip
-                trainers.append(Trainer(c, d, progress=progress))
+                same = [t for t in trainers if t.data.sha256 == d.sha256]
+                like = same[0] if same else None  # one scene's windows stored once
+                trainers.append(Trainer(c, d, progress=progress, like=like))
             stack = StackTrainer(trainers)
             _resume(trainers, handlers)
             for c in configs:

@@ -303,7 +303,16 @@ def build_model(config: TrainConfig) -> nn.Module:
 class Trainer:
     """State of one run; :func:`train` is the entry point."""
 
-    def __init__(self, config: TrainConfig, data: TrainData, *, progress: bool = True):
+    def __init__(
+        self,
+        config: TrainConfig,
+        data: TrainData,
+        *,
+        progress: bool = True,
+        like: Trainer | None = None,
+    ):
+        """``like``: a trainer of the same data and kernel whose window stores (read-only
+        after construction) this one shares, as runs of one stack do."""
         self.config, self.data, self.progress = config, data, progress
         self.run_dir = config.run_dir
         self.device = resolve_device(config.device)
@@ -320,16 +329,21 @@ class Trainer:
         )
         self.shuffle_gen = torch.Generator().manual_seed(derive_seed(config.seed, "shuffle"))
         self.noise_gen = torch.Generator().manual_seed(derive_seed(config.seed, "noise"))
-        self.train_store = WindowStore(data.train, config.kernel)
-        self.val_store = WindowStore(data.val, config.kernel)
+        same = like is not None and (like.data.sha256, like.config.kernel) == (
+            data.sha256,
+            config.kernel,
+        )
+        self.train_store = like.train_store if same else WindowStore(data.train, config.kernel)
+        self.val_store = like.val_store if same else WindowStore(data.val, config.kernel)
         # "packed" for a model without a packed form falls back to agent-count buckets
         self.packed = config.packing == "packed" and packed.supports(self.model)
         self.packing = config.packing if config.packing != "packed" or self.packed else "bucket"
         if self.packed:
             self.graph_frames = packed.graph_frames(self.model)
             most = max(self.graph_frames)
-            self.packed_train = self.train_store.packed(most)
-            self.packed_val = self.val_store.packed(most)
+            reuse = same and like.packed and max(like.graph_frames) == most
+            self.packed_train = like.packed_train if reuse else self.train_store.packed(most)
+            self.packed_val = like.packed_val if reuse else self.val_store.packed(most)
         val_gen = torch.Generator().manual_seed(derive_seed(config.seed, "val"))
         # common random numbers: the same per-window seeds for validation every epoch
         self.val_seeds = torch.randint(0, 2**62, (len(self.val_store),), generator=val_gen)

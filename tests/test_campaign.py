@@ -219,10 +219,13 @@ def test_stacks_group_one_models_runs_in_order(tmp_path: Path) -> None:
         Run("social_stgcnn", s, 0) for s in ("hotel", "univ")
     ]
     assert campaign.stacks(grid, 1, tmp_path) == [[r] for r in grid]
-    old = Run("social_stgcnn", "eth", 0)  # begun with the bucketed trainer: it stays alone
-    old.dir(tmp_path).mkdir(parents=True)
-    (old.dir(tmp_path) / "config.toml").write_text('model = "social_stgcnn"\npacking = "bucket"\n')
-    assert campaign.stacks(grid[:3], 3, tmp_path)[0] == [old]
+    old = Run("social_stgcnn", "eth", 0)  # begun solo: it resumes solo
+    _state(tmp_path, old, 3)
+    assert campaign.stacks(grid[:6], 3, tmp_path)[0] == [old]
+    meta = old.dir(tmp_path) / "last" / "meta.json"  # begun in a stack: it stacks again
+    doc = json.loads(meta.read_text()) | {"provenance": {"trainer": {"stack": ["a", "b"]}}}
+    meta.write_text(json.dumps(doc))
+    assert campaign.stacks(grid[:6], 3, tmp_path)[0] == [grid[0], grid[3], grid[5]]
 
 
 def test_a_stack_is_one_job_and_its_runs_end_each_with_their_own_state(

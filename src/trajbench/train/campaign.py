@@ -57,9 +57,10 @@ def paper_grid(seeds: int = 3) -> list[Run]:
 
 
 TO_TRAIN = ("new", "partial", "stale")
-# ``campaign run --stack``'s default: runs per stacked process (bench/bench_train.py
-# --stack; docs/training.md has the table it was chosen from)
-DEFAULT_STACK = 1
+# ``campaign run --stack``'s default: runs per stacked process. In bench_train.py --stack
+# (docs/training.md) R = 3..15 were alike for the CVAE and R = 15 best for Social-STGCNN;
+# 5 keeps both cores busy to the end of a grid of 15-run cells
+DEFAULT_STACK = 5
 
 
 def retire(run: Run, reports: Path) -> Path:
@@ -230,12 +231,16 @@ def stack_command(
 
 def stackable(run: Run, reports: Path) -> bool:
     """Whether ``run`` may train in a stack: its model has a stacked form, and a run
-    begun before asked for the packed trainer (its ``config.toml``) and keeps it."""
-    from trajbench.train.config import TrainConfig
-
-    saved = run.dir(reports) / "config.toml"
-    if saved.is_file() and TrainConfig.from_toml(saved).packing != "packed":
-        return False
+    begun before was begun in a stack (a solo run resumes solo, so that it stays bit
+    for bit what an uninterrupted solo run gives)."""
+    meta = run.dir(reports) / "last" / "meta.json"
+    if meta.is_file():
+        try:
+            trainer = (json.loads(meta.read_text()).get("provenance") or {}).get("trainer")
+        except ValueError:
+            return False
+        if not (isinstance(trainer, dict) and trainer.get("stack")):
+            return False
     return _stackable_model(run.model, run.sets)
 
 

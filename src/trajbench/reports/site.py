@@ -45,7 +45,7 @@ class SiteModel:
     """One measured row of Table I: its label there, what made it and its results."""
 
     label: str
-    kind: str  # official / trained / baseline / spec / other (as the paper's rows)
+    kind: str  # official / trained / baseline / weights / predictions (the spec row's kind)
     model: str
     results: tuple[EvalResult, ...]
     stale: tuple[str, ...] = ()  # why the row is older than the current code, in words

@@ -187,6 +187,12 @@ class StackTrainer:
                         t._end_epoch(t.epoch, record)
                     except TrainingDiverged:
                         t.stopped = True  # the others go on; the campaign sees diverged.json
+        for t, h in zip(self.trainers, handlers, strict=True):
+            with _only(h):
+                log.info(
+                    "done: best epoch %d, val %s %.6f",
+                    t.best["epoch"], t.config.select_on, t.best["value"],
+                )  # fmt: skip
         return [t.run_dir for t in self.trainers]
 
 

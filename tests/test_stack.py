@@ -131,6 +131,36 @@ def test_a_run_does_not_depend_on_its_stack_mates(name):
         assert _err(with_mates[1], alone[1]) < 1e-12
 
 
+@pytest.mark.parametrize("name", ["social_stgcnn", "cvae_stgcnn.z10", "spp_cvae"])
+def test_a_diverged_mate_does_not_reach_a_runs_numbers(name):
+    """Three runs by rows: the fewest (a), a diverged one with NaN weights (b), the most
+    (c), so that a's and b's blocks both have padding rows: a's loss and gradients are
+    those it has alone, finite."""
+    steps = _steps()
+    rows = [int(s[0].counts[s[1]].sum()) for s in steps]
+    a, b, c = sorted(range(3), key=rows.__getitem__)
+    assert rows[a] < rows[b] < rows[c]
+    alone = _stacked(name, torch.float64, steps, [a])[0]
+    runs = [a, b, c]
+    models = [_model(name, k, torch.float64) for k in runs]
+    with torch.no_grad():
+        for p in models[1].parameters():
+            p.fill_(float("nan"))
+    s = packed_stack.Stack(models)
+    sb = packed_stack.stack_batch(
+        [steps[k][0] for k in runs], [steps[k][1] for k in runs],
+        packed.graph_frames(models[0]), dtype=torch.float64,
+    )  # fmt: skip
+    seeds = torch.cat([_seeds(k, steps[k][1].numel()) for k in runs])
+    losses, _ = packed_stack.training_losses(
+        s, sb, epochs=[3 + k for k in runs], window_seeds=seeds
+    )
+    losses.sum().backward()
+    s.scatter_grads()
+    assert float(losses[0].detach()) == pytest.approx(alone[0], rel=1e-12)
+    assert _err(_grads(models[0]), alone[1]) < 1e-12
+
+
 def _data(seed: int) -> TrainData:
     g = torch.Generator().manual_seed(seed)
     counts = torch.randint(2, 10, (40 + 3 * seed,), generator=g).tolist()

@@ -81,8 +81,9 @@ class Stack:
 class StackBatch:
     """K runs' steps as one set of rows (see the module docstring).
 
-    Windows are numbered run after run (run k's b-th window is ``win_off[k] + b``), one
-    more index (``windows``) for the padding rows. ``rows`` is the K * R_max compact
+    Windows are numbered run after run (run k's b-th window is ``win_off[k] + b``), then
+    one per run for its padding rows (``windows + k``: padding never pools two runs'
+    rows, so a diverged run's NaNs stay its own). ``rows`` is the K * R_max compact
     layout, ``real`` its real rows in run-major order (``models.packed``'s order of each
     run's rows), ``sep`` the K * S_max separator layout."""
 
@@ -91,11 +92,11 @@ class StackBatch:
     s_max: int
     b_max: int
     counts: torch.Tensor  # (W,) agents per real window, long
-    n: torch.Tensor  # (W + 1,) float, the padding window counted as 1
+    n: torch.Tensor  # (W + K,) float, each run's padding window counted as 1
     win_off: list[int]
     win_counts: list[int]
     run_of_window: torch.Tensor  # (W,) long
-    window_of_row: torch.Tensor  # (K * R_max,) long, padding rows -> W
+    window_of_row: torch.Tensor  # (K * R_max,) long, run k's padding rows -> W + k
     real: torch.Tensor  # (sum R_k,) compact positions of the real rows
     real_sep: torch.Tensor  # (sum R_k,) their separator-layout positions
     win_slot: torch.Tensor  # (W,) k * B_max + b: windows in a (K, B_max) layout
@@ -113,12 +114,12 @@ class StackBatch:
         return self.windows
 
     def seg_sum(self, x: torch.Tensor) -> torch.Tensor:
-        """(K * R_max, C) -> (W + 1, C): sums over each window's rows (the last: padding)."""
-        out = x.new_zeros(self.windows + 1, x.shape[1])
+        """(K * R_max, C) -> (W + K, C): sums over each window's rows (then padding's)."""
+        out = x.new_zeros(self.windows + self.k, x.shape[1])
         return out.index_add_(0, self.window_of_row, x)
 
     def bcast(self, x: torch.Tensor) -> torch.Tensor:
-        """(W + 1, C) -> (K * R_max, C)."""
+        """(W + K, C) -> (K * R_max, C)."""
         return x.index_select(0, self.window_of_row)
 
     def spread(self, x: torch.Tensor) -> torch.Tensor:
@@ -176,7 +177,7 @@ def stack_batch(
         w0 += bk[j]
     w = w0
     real_t, real_sep_t = torch.cat(real), torch.cat(real_sep)
-    window_of_row = torch.full((k * r_max,), w, dtype=torch.long)
+    window_of_row = (w + torch.arange(k)).repeat_interleave(r_max)
     window_of_row[real_t] = torch.cat(wor)
     counts = torch.cat(ns)
     row_mask = torch.zeros(k * s_max, 1, dtype=dtype)
@@ -194,7 +195,7 @@ def stack_batch(
         s_max=s_max,
         b_max=b_max,
         counts=counts,
-        n=torch.cat([counts, torch.ones(1, dtype=torch.long)]).to(dtype),
+        n=torch.cat([counts, torch.ones(k, dtype=torch.long)]).to(dtype),
         win_off=win_off,
         win_counts=bk,
         run_of_window=torch.repeat_interleave(torch.arange(k), torch.tensor(bk)),
@@ -326,7 +327,7 @@ class _WindowNorm(torch.autograd.Function):
         rstd = torch.rsqrt(var + eps)
         # padding rows are not normalised (their spread is rounding, and rsqrt(eps) per
         # layer would blow them up): they stay finite and small, and get no gradient
-        rstd[-1] = 0
+        rstd[sb.windows :] = 0
         xhat = xc * sb.bcast(rstd).view(k, 1, r, c)
         ctx.sb, ctx.count = sb, count
         ctx.save_for_backward(xhat, rstd, weight)
@@ -340,8 +341,8 @@ class _WindowNorm(torch.autograd.Function):
         k, t, r, c = grad.shape
         g_rows = grad.sum(1)  # (K, R, C)
         gx_rows = (grad * xhat).sum(1)
-        w_win = torch.cat([weight.index_select(0, sb.run_of_window), weight.new_zeros(1, c)])
-        scale = rstd * w_win / count[:, None]  # (W + 1, C)
+        w_win = torch.cat([weight.index_select(0, sb.run_of_window), weight.new_zeros(k, c)])
+        scale = rstd * w_win / count[:, None]  # (W + K, C)
         m1 = sb.bcast(sb.seg_sum(g_rows.reshape(k * r, c)) * scale).view(k, 1, r, c)
         m2 = sb.bcast(sb.seg_sum(gx_rows.reshape(k * r, c)) * scale).view(k, 1, r, c)
         w_rows = sb.bcast(rstd * w_win).view(k, 1, r, c)
@@ -482,8 +483,8 @@ def social_stgcnn_loss(s: Stack, sb: StackBatch):
 
 def _window_means(sb: StackBatch, per_row: torch.Tensor, per_row_count: int) -> torch.Tensor:
     """(K * R,) row sums -> (W,) means over each real window's rows x ``per_row_count``."""
-    sums = sb.seg_sum(per_row[:, None])[:-1, 0]
-    return sums / (sb.n[:-1] * per_row_count)
+    sums = sb.seg_sum(per_row[:, None])[: sb.windows, 0]
+    return sums / (sb.n[: sb.windows] * per_row_count)
 
 
 # --------------------------------------------------------------------- the CVAEs
@@ -573,7 +574,7 @@ def _window_kl(model, sb: StackBatch, q: _Latent, p: _Latent) -> torch.Tensor:
     ).sum(1)
     kl_w = kl if q.per_window else _window_means(sb, kl, 1)
     if isinstance(model, PerAgentKLSPP):
-        kl_w = kl_w / sb.n[:-1].clamp_min(1)
+        kl_w = kl_w / sb.n[: sb.windows].clamp_min(1)
     return kl_w
 
 
@@ -612,7 +613,7 @@ def latent_cvae_loss(s: Stack, sb: StackBatch, epochs: list[int], window_seeds: 
     eps = _draws(rng, "normal", (1, *unit_shape), unit_counts, units, sb, q.per_window)
     z = q.mu + torch.exp(0.5 * q.logvar) * eps.flatten(1).to(q.mu)
     if q.per_window:  # the scene vector at every agent and embedding row (0 at padding)
-        z_rows = torch.cat([z, z.new_zeros(1, z.shape[1])]).index_select(0, sb.window_of_row)
+        z_rows = torch.cat([z, z.new_zeros(sb.k, z.shape[1])]).index_select(0, sb.window_of_row)
         zmap = z_rows[:, :, None].expand(-1, -1, EMBED).flatten(1)
     else:
         zmap = z

@@ -263,3 +263,21 @@ def test_train_stack_command_trains_two_scenes_in_one_process(tmp_path):
         assert str(mate) in meta and f'"scene": "{scene}"' in meta
         assert (run / "best" / "weights.pt").is_file() and (run / "config.toml").is_file()
     assert main(args) == 2  # the folders hold runs: --resume or another --out
+
+
+def test_a_run_that_diverges_leaves_the_stack_and_the_others_finish(tmp_path):
+    """Run b (lr 1e9) diverges: it stops with diverged.json, run a trains its epochs and
+    ends where it ends alone."""
+    base = dict(model="social_stgcnn", batch_size=16, num_threads=1, epochs=3)
+    a = TrainConfig(**base, seed=0, out_dir=str(tmp_path / "a"))
+    b = TrainConfig(**base, seed=1, lr=1e9, out_dir=str(tmp_path / "b"))
+    data = [_data(0), _data(1)]
+    train_stack([a, b], data=data)
+    assert (b.run_dir / "diverged.json").is_file()
+    assert not (a.run_dir / "diverged.json").is_file()
+    assert len((a.run_dir / "history.jsonl").read_text().splitlines()) == 3
+    alone = train(a.with_overrides({"out_dir": str(tmp_path / "alone")}), data=data[0],
+                  progress=False)  # fmt: skip
+    ref, got = _weights(alone), _weights(a.run_dir)
+    for n in ref:
+        torch.testing.assert_close(got[n], ref[n], rtol=1e-4, atol=1e-5, msg=n)

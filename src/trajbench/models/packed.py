@@ -40,6 +40,7 @@ from torch import nn
 
 from trajbench.datasets.batch import TrajBatch
 from trajbench.models.cvae_stgcnn import EMBED, LatentHeads, LatentSTGCNBase, WindowRandom
+from trajbench.models.cvae_variants import BoundedSPPHeads, KLBalancedCVAE, PerAgentKLSPP
 from trajbench.models.layers import STGCNBlock, WindowBatchNorm2d
 from trajbench.models.social_stgcnn import SocialSTGCNN
 from trajbench.models.spp_cvae import SPPHeads
@@ -542,9 +543,14 @@ class _Latent:
     per_window: bool
 
 
-def _draws(rng: WindowRandom, kind: str, pre: tuple[int, ...], counts: list[int]) -> torch.Tensor:
-    """Each window's draws from its own generator, in the order ``WindowRandom`` makes
-    them for a padded batch: (sum(counts), *pre), rows of window 0 first."""
+def _draws(
+    rng: WindowRandom, kind: str, pre: tuple[int, ...], counts: list[int], units: _Units
+) -> torch.Tensor:
+    """Each window's draws, in the order ``WindowRandom`` makes them for a padded batch:
+    (sum(counts), *pre), rows of window 0 first. ``per_window``: from each window's own
+    generator; ``keyed``: one call for the step's rows (``units``)."""
+    if rng.mode == "keyed":
+        return rng.keyed(kind, pre, rng.seeds.index_select(0, units.window), units.rank)
     fn = torch.randn if kind == "normal" else torch.rand
     dev = rng.generator.device
     parts = [
@@ -555,12 +561,29 @@ def _draws(rng: WindowRandom, kind: str, pre: tuple[int, ...], counts: list[int]
     return torch.cat(parts)
 
 
-def _encoder(enc: nn.Module, x: torch.Tensor, graph, pb: PackedBatch, rng, counts) -> torch.Tensor:
+@dataclass
+class _Units:
+    """The rows a draw covers (CPU): each row's window and its rank in that window."""
+
+    window: torch.Tensor
+    rank: torch.Tensor
+
+    @classmethod
+    def agents(cls, counts: torch.Tensor) -> _Units:
+        window = torch.repeat_interleave(torch.arange(counts.numel()), counts)
+        return cls(window, torch.arange(window.numel()) - _exclusive_cumsum(counts)[window])
+
+    @classmethod
+    def windows(cls, b: int) -> _Units:
+        return cls(torch.arange(b), torch.zeros(b, dtype=torch.long))
+
+
+def _encoder(enc: nn.Module, x: torch.Tensor, graph, pb: PackedBatch, rng, counts, units):
     for block in enc.blocks:
         x = stgcn_block(block, x, graph, pb)
         if enc.training and enc.dropout > 0 and rng is not None:
             t, _, c = x.shape
-            keep = _draws(rng, "uniform", (c, t), counts) >= enc.dropout  # (R, C, T)
+            keep = _draws(rng, "uniform", (c, t), counts, units) >= enc.dropout  # (R, C, T)
             x = x * keep.permute(2, 0, 1).to(x.dtype, copy=False).to(x.device) / (1 - enc.dropout)
     return x
 
@@ -572,7 +595,10 @@ def _heads(heads: nn.Module, emb: torch.Tensor, pb: PackedBatch, reshape: str) -
         logvar = pb.gather(txp_conv(heads.logvar, x) * pb.row_mask)
         return _Latent(mu, logvar, per_window=False)
     pooled = _spp(pb, _channel_rows(emb, "view"), heads.levels, heads.pool)
-    return _Latent(heads.mu(pooled), heads.logvar(pooled), per_window=True)
+    logvar = heads.logvar(pooled)
+    if isinstance(heads, BoundedSPPHeads):
+        logvar = heads.bound * torch.tanh(logvar / heads.bound)
+    return _Latent(heads.mu(pooled), logvar, per_window=True)
 
 
 def _spp(pb: PackedBatch, x: torch.Tensor, levels: tuple[int, ...], pool: str) -> torch.Tensor:
@@ -628,26 +654,29 @@ def latent_cvae_loss(
     """``LatentSTGCNBase.training_loss`` on a packed batch, the same draws included."""
     b, obs = pb.batch_size, pb.obs_len
     rng = WindowRandom(generator, b, model.rng, window_seeds)
-    counts = pb.counts.tolist()
+    counts_cpu = pb.counts.cpu()
+    counts = counts_cpu.tolist()
+    agents = _Units.agents(counts_cpu)
     dev = pb.rel.device
     # q(z | past, future)
-    emb = _encoder(model.recog_encoder, pb.rel, pb.graphs[model.seq_len], pb, rng, counts)
+    emb = _encoder(model.recog_encoder, pb.rel, pb.graphs[model.seq_len], pb, rng, counts, agents)
     noisy = model.training and model.recog_noise_std > 0
     if noisy and model.recog_noise_at == "embedding":
         t, _, c = emb.shape
-        noise = _draws(rng, "normal", (c, t), counts).permute(2, 0, 1)
+        noise = _draws(rng, "normal", (c, t), counts, agents).permute(2, 0, 1)
         emb = emb + model.recog_noise_std * noise.to(device=dev, dtype=emb.dtype)
     q = _heads(model.recog_heads, emb, pb, model.reshape)
     unit_counts = [1] * b if q.per_window else counts
+    units = _Units.windows(b) if q.per_window else agents
     unit_shape = _unit_shape(model, q)
     if noisy and model.recog_noise_at == "mean":
-        noise = _draws(rng, "normal", unit_shape, unit_counts).flatten(1)
+        noise = _draws(rng, "normal", unit_shape, unit_counts, units).flatten(1)
         q = _Latent(q.mu + model.recog_noise_std * noise.to(q.mu), q.logvar, q.per_window)
     # p(z | past)
-    emb_p = _encoder(model.prior_encoder, pb.rel[:obs], pb.graphs[obs], pb, None, counts)
+    emb_p = _encoder(model.prior_encoder, pb.rel[:obs], pb.graphs[obs], pb, None, counts, agents)
     p = _heads(model.prior_heads, emb_p, pb, model.reshape)
     # z ~ q, decoded
-    eps = _draws(rng, "normal", (1, *unit_shape), unit_counts).flatten(1).to(q.mu)
+    eps = _draws(rng, "normal", (1, *unit_shape), unit_counts, units).flatten(1).to(q.mu)
     z = q.mu + torch.exp(0.5 * q.logvar) * eps
     if q.per_window:  # the scene vector at every agent and every embedding row
         zmap = pb.bcast(z)[:, :, None].expand(-1, -1, EMBED).flatten(1)
@@ -658,16 +687,36 @@ def latent_cvae_loss(
     raw = raw[:, frames]
     target = pb.rel[frames].transpose(0, 1)
     nll_w = _window_mean(pb, _nll(raw, target).sum(1), raw.shape[1])
+    w = model.kl_weight(epoch)
+    nll = nll_w.mean()
+    if isinstance(model, KLBalancedCVAE):
+        # the same split as KLBalancedCVAE.kl_loss: the recognition net and decoder see
+        # w * KL(q || sg(p)), the prior net prior_kl_weight * KL(sg(q) || p)
+        klm = _window_kl(model, pb, q, _detached(p)).mean()
+        prior = _window_kl(model, pb, _detached(q), p).mean()
+        loss = nll + (w * klm + model.prior_kl_weight * prior)
+    else:
+        klm = _window_kl(model, pb, q, p).mean()
+        loss = nll + w * klm
+    logs = {"loss": float(loss.detach()), "nll": float(nll.detach())}
+    logs.update({"kl": float(klm.detach()), "w_kl": float(w)})
+    return loss, logs
+
+
+def _window_kl(model: LatentSTGCNBase, pb: PackedBatch, q: _Latent, p: _Latent) -> torch.Tensor:
+    """(B,) the model's ``window_kl``: KL(q || p) summed over units, averaged over the
+    latent's agents (``PerAgentKLSPP``: a scene latent's KL over the window's agents)."""
     kl = 0.5 * (
         p.logvar - q.logvar + (torch.exp(q.logvar) + (q.mu - p.mu) ** 2) / torch.exp(p.logvar) - 1
     ).sum(1)
     kl_w = kl if q.per_window else _window_mean(pb, kl, 1)
-    w = model.kl_weight(epoch)
-    nll, klm = nll_w.mean(), kl_w.mean()
-    loss = nll + w * klm
-    logs = {"loss": float(loss.detach()), "nll": float(nll.detach())}
-    logs.update({"kl": float(klm.detach()), "w_kl": float(w)})
-    return loss, logs
+    if isinstance(model, PerAgentKLSPP):
+        kl_w = kl_w / pb.n.clamp_min(1)
+    return kl_w
+
+
+def _detached(d: _Latent) -> _Latent:
+    return _Latent(d.mu.detach(), d.logvar.detach(), d.per_window)
 
 
 def _unit_shape(model: LatentSTGCNBase, q: _Latent) -> tuple[int, ...]:
@@ -684,17 +733,17 @@ def supports(model: nn.Module) -> bool:
     if isinstance(model, SocialSTGCNN):
         return _plain_blocks(model.st_gcns)
     if isinstance(model, LatentSTGCNBase):
-        # exact types: a variant with its own heads or KL (cvae_variants) has its own loss,
-        # which the packed form does not compute, so it trains padded
+        # exact types and methods: a variant with heads or a KL this file does not
+        # compute (cvae_variants has its own) trains padded
         heads_ok = all(
-            type(h) in (LatentHeads, SPPHeads) for h in (model.prior_heads, model.recog_heads)
+            type(h) in (LatentHeads, SPPHeads, BoundedSPPHeads)
+            for h in (model.prior_heads, model.recog_heads)
         )
-        own_kl = (
-            type(model).kl_loss is not LatentSTGCNBase.kl_loss
-            or type(model).window_kl is not LatentSTGCNBase.window_kl
+        kl_ok = type(model).kl_loss in (LatentSTGCNBase.kl_loss, KLBalancedCVAE.kl_loss) and (
+            type(model).window_kl in (LatentSTGCNBase.window_kl, PerAgentKLSPP.window_kl)
         )
         blocks = list(model.prior_encoder.blocks) + list(model.recog_encoder.blocks)
-        return model.rng == "per_window" and heads_ok and not own_kl and _plain_blocks(blocks)
+        return model.rng in ("per_window", "keyed") and heads_ok and kl_ok and _plain_blocks(blocks)
     return False
 
 

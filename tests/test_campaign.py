@@ -307,3 +307,17 @@ def test_a_complete_stale_run_still_feeds_the_tables_until_retrained(tmp_path: P
         True, False, False]  # fmt: skip
     with run_lock(complete.dir(tmp_path)):  # being retrained now: not finished
         assert not campaign.finished(complete, tmp_path)
+
+
+def test_without_spec_the_campaign_trains_the_reports_folders_own_spec(tmp_path: Path, capsys):
+    (tmp_path / "paper.toml").write_text(
+        '[[row]]\nname = "klbal"\nmodel = "cvae_stgcnn_klbal.z20"\ntables = ["table1_compare"]\n'
+        '[row.train]\nscenes = ["hotel"]\nseeds = [4]\n',
+        encoding="utf-8",
+    )
+    assert main(["campaign", "status", "--reports", str(tmp_path)]) == 0
+    rows = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("| klbal")]
+    assert rows == ["| klbal   | hotel   |      4 | new      |          | ?      |"]
+    # --seeds asks for the built-in grid instead
+    assert main(["campaign", "status", "--reports", str(tmp_path), "--seeds", "1"]) == 0
+    assert "| klbal" not in capsys.readouterr().out

@@ -33,7 +33,12 @@ def register(sub) -> None:
     p = sub.add_parser("campaign", help="train the paper's grid of runs (resumable)")
     p.add_argument("action", choices=("run", "status", "compare"))
     p.add_argument("--reports", default="reports", help="reports folder holding runs/")
-    p.add_argument("--seeds", type=positive_int, default=3, help="training seeds 0..N-1")
+    p.add_argument(
+        "--seeds",
+        type=positive_int,
+        default=None,
+        help="training seeds 0..N-1 of the built-in grid (then no spec is read; default 3)",
+    )
     p.add_argument("--seed", type=int, default=None, help="only this training seed")
     p.add_argument("--jobs", type=positive_int, default=2, help="runs at a time (one thread each)")
     p.add_argument("--models", default=None, help="comma-separated subset of models")
@@ -77,10 +82,16 @@ def register(sub) -> None:
 
 
 def select(args) -> list[Run]:
-    """The grid's (or --spec's) runs that the --seeds/--seed/--models/--scenes filters keep."""
+    """The runs of --spec (default: ``<reports>/paper.toml`` where it exists, the spec
+    ``trajbench paper`` plans from; else the built-in grid) that the filters keep."""
+    if not getattr(args, "spec", None) and getattr(args, "seeds", None) is None:
+        default = Path(args.reports) / "paper.toml"
+        if default.is_file():
+            args.spec = str(default)
     if getattr(args, "spec", None):
         return _spec_runs(args)
-    seeds = args.seeds if args.seed is None else max(args.seeds, args.seed + 1)
+    base = args.seeds or 3
+    seeds = base if args.seed is None else max(base, args.seed + 1)
     runs = paper_grid(seeds)
     for name, field, known in (
         ("models", "model", FULL + ETH_ONLY),

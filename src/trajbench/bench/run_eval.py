@@ -171,15 +171,17 @@ def run_eval(
     progress: Callable[[int], None] | None = None,
     keep_stats: dict | None = None,
 ) -> EvalResult:
-    """Evaluate ``spec`` on every scene; ``keep_stats[(scene, seed)]`` receives raw stats."""
+    """Evaluate ``spec`` on every scene; ``keep_stats[(scene, seed)]`` receives raw stats.
+    ``windows_by_scene`` (scene -> the windows of ``spec.split`` under ``data_root``) skips
+    loading them again; the split's files are checksummed either way."""
     resolve_device(spec.device)  # a clear error before any data is read
     scenes_out, checksums, weights_used = [], {}, {}
     for scene in spec.scenes:
+        files = split_files(data_root, scene, spec.split)
+        checksums.update(data_checksums(files, root=data_root))
         if windows_by_scene is not None:
             windows = windows_by_scene[scene]
         else:
-            files = split_files(data_root, scene, spec.split)
-            checksums.update(data_checksums(files, root=data_root))
             windows = load_split(data_root, scene, spec.split, strict=spec.strict)
         model, path = build_model(spec, scene, data_root)
         weights_used[scene] = path

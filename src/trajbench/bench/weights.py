@@ -57,12 +57,8 @@ def load_model(name: str, weights: str | None, overrides: dict | None = None):
     from trajbench.models.registry import create_model
 
     overrides = dict(overrides or {})
-    try:
-        bare = create_model(name, **overrides)
-    except TypeError as e:
-        raise ValueError(f"model options {overrides} do not fit {name}: {e}") from None
     if weights is None:
-        return bare
+        return _bare(name, overrides)
     try:
         return create_model(name, weights=weights, **overrides)
     except (
@@ -79,7 +75,19 @@ def load_model(name: str, weights: str | None, overrides: dict | None = None):
     ) as e:  # fmt: skip  (arbitrary bytes make torch's weights-only unpickler raise any)
         if isinstance(e, (FileNotFoundError, PermissionError)):
             raise  # their messages name the file already
+        # built only now, not before every load (issue 23): a bad option is named as such,
+        # else the model's own state dict says what the checkpoint should have held
+        bare = _bare(name, overrides)
         raise CheckpointError(_describe(weights, name, bare, e)) from None
+
+
+def _bare(name: str, overrides: dict):
+    from trajbench.models.registry import create_model
+
+    try:
+        return create_model(name, **overrides)
+    except TypeError as e:
+        raise ValueError(f"model options {overrides} do not fit {name}: {e}") from None
 
 
 def _describe(weights: str, name: str, bare, error: Exception) -> str:

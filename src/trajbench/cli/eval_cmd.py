@@ -147,7 +147,7 @@ def run(args) -> int:
     windows = {s: load_split(data_root, s, spec.split, strict=spec.strict) for s in spec.scenes}
     total = sum(len(w) for w in windows.values()) * len(spec.seeds)
     with tqdm(total=total, unit="win", disable=args.no_progress, file=sys.stderr) as bar:
-        result = run_eval(spec, data_root, progress=bar.update)
+        result = run_eval(spec, data_root, windows_by_scene=windows, progress=bar.update)
     extra = f"  {spec.overrides}" if spec.overrides else ""
     print(f"{spec.model}  split={spec.split}  K={spec.k}  seeds={spec.seeds}{extra}")
     print(result_table(result))

@@ -180,16 +180,23 @@ def collate(
         if w.positions.shape[0] != seq_len or w.obs_len != obs_len:
             raise ValueError(f"window from {w.source} has a different length than the first")
     b, v = len(windows), max(w.num_agents for w in windows)
-    positions = torch.zeros(b, seq_len, v, 2)
-    rel = torch.zeros(b, seq_len, v, 2)
-    mask = torch.zeros(b, v, dtype=torch.bool)
-    scored = torch.zeros(b, v, dtype=torch.bool)
-    for i, w in enumerate(windows):
-        n = w.num_agents
-        positions[i, :, :n] = w.positions
-        rel[i, :, :n] = w.rel  # upstream's float64-then-float32 values, not re-derived
-        mask[i, :n] = True
-        scored[i, :n] = w.scored
+    if all(w.num_agents == v for w in windows):  # evaluation's groups: no padding
+        # one stack per field rather than four copies per window (issue 23)
+        positions = torch.stack([w.positions for w in windows]).float()
+        rel = torch.stack([w.rel for w in windows])
+        mask = torch.ones(b, v, dtype=torch.bool)
+        scored = torch.stack([w.scored for w in windows]).bool()
+    else:
+        positions = torch.zeros(b, seq_len, v, 2)
+        rel = torch.zeros(b, seq_len, v, 2)
+        mask = torch.zeros(b, v, dtype=torch.bool)
+        scored = torch.zeros(b, v, dtype=torch.bool)
+        for i, w in enumerate(windows):
+            n = w.num_agents
+            positions[i, :, :n] = w.positions
+            rel[i, :, :n] = w.rel  # upstream's float64-then-float32 values, not re-derived
+            mask[i, :n] = True
+            scored[i, :n] = w.scored
     t = seq_len if graph_frames is None else graph_frames
     laplacian = build_laplacian(rel[:, :t], positions[:, :t], mask, kernel)
     return TrajBatch(positions, rel, laplacian, mask, scored, obs_len=obs_len)

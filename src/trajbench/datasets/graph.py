@@ -27,7 +27,7 @@ def inverse_distance_adjacency(x: torch.Tensor, mask: torch.Tensor | None = None
     norm = sq.sqrt()
     a = torch.where(norm > 0, 1.0 / norm.clamp_min(1e-300), 0.0)
     a.diagonal(dim1=-2, dim2=-1).fill_(1.0)
-    if mask is not None:
+    if mask is not None and not bool(mask.all()):  # all real: the products change nothing
         m = mask.to(a.dtype)
         a = a * m.unsqueeze(-1) * m.unsqueeze(-2)
     return a

@@ -113,17 +113,32 @@ def sample_displacements(
     each window's standard normals come from its own stream (padding-independent); a
     plain generator draws one padded tensor.
     """
-    m = g.mu.shape[0]
-    idx = torch.arange(num_samples) % m
-    mu, sigma, rho = g.mu[idx], g.sigma[idx], g.rho[idx]
+    m, b, t = g.mu.shape[:3]
     if isinstance(noise, WindowNoise) and mask is not None:
-        t = mu.shape[2]  # (B, S, T, 2, V) -> (S, B, T, V, 2)
-        eps = noise.normal((num_samples, t, 2), mask, mu.dtype).permute(1, 0, 2, 4, 3)
+        eps = noise.normal((num_samples, t, 2), mask, g.mu.dtype)  # (B, S, T, 2, V)
     else:
-        eps = torch.randn(mu.shape, generator=noise, dtype=mu.dtype, device=mu.device)
-    x = sigma[..., 0] * eps[..., 0]
-    y = sigma[..., 1] * (rho * eps[..., 0] + torch.sqrt(1 - rho * rho) * eps[..., 1])
-    return mu + torch.stack([x, y], -1)
+        shape = (num_samples, b, t, g.mu.shape[3], 2)
+        eps = torch.randn(shape, generator=noise, dtype=g.mu.dtype, device=g.mu.device)
+        eps = eps.permute(1, 0, 2, 4, 3)
+    # The arithmetic runs in the noise's own (B, S, T, 2, V) layout, contiguous, with the
+    # Gaussians broadcast over the samples rather than copied S times (issue 23); the
+    # same operations in the same order as before, so the same values bit for bit.
+    e0, e1 = eps[:, :, :, 0], eps[:, :, :, 1]
+    spread = _per_sample(torch.sqrt(1 - g.rho * g.rho), num_samples)
+    rho = _per_sample(g.rho, num_samples)
+    x = _per_sample(g.sigma[..., 0], num_samples) * e0
+    y = _per_sample(g.sigma[..., 1], num_samples) * (rho * e0 + spread * e1)
+    xy = torch.stack([x, y], -1).transpose(0, 1)  # (S, B, T, V, 2)
+    return torch.add(_per_sample(g.mu, num_samples).transpose(0, 1), xy).contiguous()
+
+
+def _per_sample(x: torch.Tensor, num_samples: int) -> torch.Tensor:
+    """(M, B, ...) per component -> (B, S, ...) per sample (sample s: component s mod M),
+    a broadcast view for one component."""
+    m = x.shape[0]
+    if m == 1:
+        return x[0].unsqueeze(1)
+    return x[torch.arange(num_samples, device=x.device) % m].transpose(0, 1)
 
 
 def to_absolute(displacements: torch.Tensor, last_obs: torch.Tensor) -> torch.Tensor:

@@ -37,14 +37,26 @@ from typing import Any
 
 from trajbench.atomic import atomic_write_bytes
 from trajbench.bench.provenance import WORKER_ENV
-from trajbench.train.campaign import Run, command, epochs, retryable, running, status, train_flags
+from trajbench.train.campaign import (
+    Run,
+    command,
+    epochs,
+    retire,
+    retryable,
+    running,
+    status,
+    train_flags,
+)
 from trajbench.train.campaign_state import HEARTBEAT_S, CampaignState, load_state
+from trajbench.train.runlock import LOCK_FILE, RunLocked, run_lock
 from trajbench.train.train import STATE_FILE
 
 EXTRA_HINT = "pip install -e '.[ray]'"
 RESULTS = ("auto", "shared", "ship")
 COMMIT = f"last/{STATE_FILE}"  # the trainer writes it last in every epoch: the commit point
-NOT_SHIPPED = ("campaign.pid",)
+# a run folder's lock is the holder's own (and an atomic write over it would replace the
+# file another process has locked); campaign.pid: what older campaigns wrote
+NOT_SHIPPED = ("campaign.pid", LOCK_FILE)
 RETRY_WAIT_S = 30.0
 RAY_MEMORY_MONITOR = "RAY_memory_monitor_refresh_ms"
 # sets the parent-death signal, then becomes the trainer: a worker killed by Ray, the
@@ -188,9 +200,8 @@ def train_task(
             changes = None if shared else _Changes(run_dir)
             if changes:
                 changes(commits_only=False)  # what the driver sent is not sent back
+            # in a shared folder the trainer's own run lock marks the run taken
             proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
-        if shared:
-            (run_dir / "campaign.pid").write_text(str(proc.pid))
         yield {"event": "started", "host": host, "node": node, "pid": os.getpid(),
                "train_pid": proc.pid, "shared": shared, "resume": resume}  # fmt: skip
         progress = epochs(run, root)
@@ -234,21 +245,37 @@ def _write_back(run_dir: Path, files: dict[str, bytes]) -> None:
         atomic_write_bytes(run_dir / rel, files[rel])
 
 
-# The driver's claim on a run it trains through a worker's scratch folder, so that
-# another campaign on this filesystem sees it taken (`campaign.running`). The same pid
-# file the local executor writes; a run-directory lock can replace both here.
-def _claim(run_dir: Path) -> None:
-    run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "campaign.pid").write_text(str(os.getpid()))
+class _Claims:
+    """The driver's claims on the runs it trains through a worker's scratch folder: it
+    holds each one's run lock (``train.runlock``), the lock a trainer holds on a run it
+    trains in place, so another campaign on this filesystem sees the run taken
+    (``campaign.running``) and the kernel drops the claim if the driver dies."""
 
+    def __init__(self) -> None:
+        self._held: dict[Run, Any] = {}
 
-def _release(run_dir: Path) -> None:
-    pid_file = run_dir / "campaign.pid"
-    try:
-        if pid_file.read_text().strip() == str(os.getpid()):
-            pid_file.unlink()
-    except OSError:
-        pass
+    def __contains__(self, run: Run) -> bool:
+        return run in self._held
+
+    def __iter__(self) -> Iterator[Run]:
+        return iter(list(self._held))
+
+    def take(self, run: Run, reports: Path) -> bool:
+        """Claim ``run``; False if another live process holds it."""
+        if run in self._held:
+            return True
+        lock = run_lock(run.dir(reports))
+        try:
+            lock.__enter__()
+        except RunLocked:
+            return False
+        self._held[run] = lock
+        return True
+
+    def release(self, run: Run) -> None:
+        lock = self._held.pop(run, None)
+        if lock is not None:
+            lock.__exit__(None, None, None)
 
 
 def _say(run: Run, what: str) -> None:
@@ -336,7 +363,7 @@ def _drive(ray, runs, reports, data_root, epochs, retries, device, results, poll
     task = ray.remote(**options)(train_task)
     flags = train_flags(epochs, device)  # the trainer's --device, where it has one
     inflight: dict[Any, Run] = {}
-    claimed: set[Run] = set()
+    claimed = _Claims()
     finished: list[tuple[Run, int]] = []
 
     def submit(run: Run) -> None:
@@ -344,6 +371,11 @@ def _drive(ray, runs, reports, data_root, epochs, retries, device, results, poll
         # a retry's run may look taken by its own killed attempt for a moment: the worker
         # waits for that to clear (a run trained in a scratch folder has no pid file here)
         if attempts == 1 and running(run, reports):
+            state.set(run, state="elsewhere")
+            _say(run, "running elsewhere:")
+            return
+        # known to train elsewhere: claim it now, not once it starts
+        if results == "ship" and not claimed.take(run, reports):
             state.set(run, state="elsewhere")
             _say(run, "running elsewhere:")
             return
@@ -355,14 +387,9 @@ def _drive(ray, runs, reports, data_root, epochs, retries, device, results, poll
         )
         inflight[gen] = run
         state.set(run, state="queued", attempts=attempts, host=None, node=None)
-        if results == "ship":  # known to train elsewhere: claim it now, not once it starts
-            claimed.add(run)
-            _claim(run.dir(reports))
 
     def end(run: Run, rc: int, tail: str) -> None:
-        if run in claimed:
-            claimed.discard(run)
-            _release(run.dir(reports))
+        claimed.release(run)
         print(f"end {run.model} {run.scene} seed{run.seed}: rc={rc}", flush=True)
         if rc == 0:
             state.set(run, state="done", error=None)
@@ -402,9 +429,13 @@ def _drive(ray, runs, reports, data_root, epochs, retries, device, results, poll
                     _write_back(run.dir(reports), event["files"])
                 if kind == "started":
                     state.set(run, state="running", host=event["host"], node=event["node"])
-                    if not event["shared"] and run not in claimed:
-                        claimed.add(run)
-                        _claim(run.dir(reports))
+                    if not event["shared"] and not claimed.take(run, reports):
+                        # taken here since the task was sent: the other one trains it
+                        del inflight[gen]
+                        ray.cancel(gen, force=True)
+                        state.set(run, state="elsewhere")
+                        _say(run, "running elsewhere:")
+                        continue
                     how = "resume" if event["resume"] else "start"
                     _say(run, f"{how} on {event['host']} ({event['node'][:8]}):")
                 elif kind in ("progress", "files") and event.get("epochs"):
@@ -423,6 +454,6 @@ def _drive(ray, runs, reports, data_root, epochs, retries, device, results, poll
             except Exception:  # best effort on the way out
                 pass
         for run in claimed:
-            _release(run.dir(reports))
+            claimed.release(run)
         state.close()
     return finished

@@ -83,15 +83,20 @@ def running(run: Run, reports: Path) -> bool:
 
 def trained_pipeline(run: Run, reports: Path) -> int | None:
     """The data pipeline (``trajbench.datasets.PIPELINE_VERSION``) the run's epochs were
-    trained on, from its ``last/`` (else ``best/``) meta; 1 where the meta predates the
-    field, None where the run has no meta."""
+    trained on, from its ``last/`` (else ``best/``) meta: 1 where the provenance predates
+    the field, None where the run has no meta or no provenance to tell."""
     for kind in ("last", "best"):
         try:
             with open(run.dir(reports) / kind / "meta.json") as f:
-                prov = json.load(f).get("provenance") or {}
+                prov = json.load(f).get("provenance")
         except (OSError, ValueError, AttributeError):
             continue
-        return int(prov.get("data_pipeline", 1))
+        if not isinstance(prov, dict):
+            return None
+        try:
+            return int(prov.get("data_pipeline", 1))
+        except (TypeError, ValueError):
+            return None
     return None
 
 
@@ -112,6 +117,19 @@ def status(run: Run, reports: Path) -> str:
     with open(meta) as f:
         m = json.load(f)
     return "done" if m["epochs_done"] >= m["config"]["epochs"] else "partial"
+
+
+def finished(run: Run, reports: Path) -> bool:
+    """Whether the run trained all its epochs and is not running: 'done', or 'stale' but
+    complete (not diverged). The tables keep a stale run's rows, labelled with the data
+    pipeline it was trained on, until ``campaign run`` has trained it again."""
+    state = status(run, reports)
+    if state != "stale":
+        return state == "done"
+    if (run.dir(reports) / "diverged.json").is_file():
+        return False
+    done = epochs(run, reports)
+    return done is not None and done[0] >= done[1]
 
 
 def epochs(run: Run, reports: Path) -> tuple[int, int] | None:

@@ -8,23 +8,14 @@ registered model; an own row's runs in ``runs/<row>/<scene>/seed<k>/``, see
 from __future__ import annotations
 
 from pathlib import Path
-
-from tabulate import tabulate
+from typing import TYPE_CHECKING
 
 from trajbench.cli.args import positive_int
-from trajbench.datasets.scenes import SCENES
-from trajbench.train.campaign import (
-    ETH_ONLY,
-    FULL,
-    Run,
-    differing_weights,
-    epochs,
-    paper_grid,
-    run_campaign,
-    status,
-    time_left,
-)
-from trajbench.train.campaign_state import is_live, load_state, shown
+
+# the campaign's modules (torch among them) are imported where they are used, so that
+# `trajbench campaign --help` stays cheap (issue 23)
+if TYPE_CHECKING:
+    from trajbench.train.campaign import Run
 
 
 def register(sub) -> None:
@@ -68,6 +59,9 @@ def register(sub) -> None:
 
 def select(args) -> list[Run]:
     """The grid's (or --spec's) runs that the --seeds/--seed/--models/--scenes filters keep."""
+    from trajbench.datasets.scenes import SCENES
+    from trajbench.train.campaign import ETH_ONLY, FULL, paper_grid
+
     if getattr(args, "spec", None):
         return _spec_runs(args)
     seeds = args.seeds if args.seed is None else max(args.seeds, args.seed + 1)
@@ -90,6 +84,7 @@ def select(args) -> list[Run]:
 
 
 def _spec_runs(args) -> list[Run]:
+    from trajbench.datasets.scenes import SCENES
     from trajbench.paper.spec import SpecError, load_spec
     from trajbench.paper.spec_jobs import campaign_runs, checked, select_runs
 
@@ -116,6 +111,8 @@ def run(args) -> int:
         return 0
     if args.action == "compare":
         return compare(runs, reports, args.against)
+    from trajbench.train.campaign import run_campaign
+
     common = dict(jobs=args.jobs, data_root=args.data_root, epochs=args.epochs)
     if args.executor == "ray":
         from trajbench.train.campaign_ray import run_campaign_ray  # Ray only if asked for
@@ -139,6 +136,8 @@ def run(args) -> int:
 def compare(runs: list[Run], reports: Path, against: str | None) -> int:
     """Whether the finished runs of two reports folders have bitwise the same weights
     (one campaign on Ray, one local, say); 1 if any differ or none could be compared."""
+    from trajbench.train.campaign import differing_weights, status
+
     if not against:
         raise SystemExit("campaign compare: --against DIR names the reports folder to compare with")
     other, compared, differ = Path(against), 0, 0
@@ -166,6 +165,11 @@ def _duration(seconds: float | None) -> str:
 def print_status(runs: list[Run], reports: Path, jobs: int, planned: int = 250) -> None:
     """The run table, the counts by state, and an estimate of the training left; with a
     Ray campaign's state file, also queued and failed runs and where each one runs."""
+    from tabulate import tabulate
+
+    from trajbench.train.campaign import epochs, status, time_left
+    from trajbench.train.campaign_state import is_live, load_state, shown
+
     left = time_left(runs, reports, planned)
     doc = load_state(reports)
     rows, counts = [], {}

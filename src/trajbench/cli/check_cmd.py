@@ -11,19 +11,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from tabulate import tabulate
-
-from trajbench.atomic import atomic_write_json
-from trajbench.bench.gates import (
-    evaluate_case,
-    load_cases,
-    measure_ratios,
-    metric_gate,
-    save_cases,
-    timing_gate,
-)
-from trajbench.datasets.scenes import resolve_data_root
-
 METRIC_FILE = "metric_gate.json"
 TIMING_FILE = "timing_bounds.json"
 
@@ -40,6 +27,20 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    # imported here, not above, so that `trajbench check --help` stays cheap (issue 23)
+    from tabulate import tabulate
+
+    from trajbench.atomic import atomic_write_json
+    from trajbench.bench.gates import (
+        evaluate_case,
+        load_cases,
+        measure_ratios,
+        metric_gate,
+        save_cases,
+        timing_gate,
+    )
+    from trajbench.datasets.scenes import resolve_data_root
+
     data_root = resolve_data_root(args.data_root)
     gates = Path(args.gates)
     metric_file, timing_file = gates / METRIC_FILE, gates / TIMING_FILE

@@ -13,19 +13,14 @@ import sys
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from tabulate import tabulate
-from tqdm import tqdm
-
-from trajbench.atomic import atomic_write_json
-from trajbench.bench.device import device_info, resolve_device
-from trajbench.bench.provenance import git_commit, machine
-from trajbench.bench.run_eval import EvalSpec, parse_scenes, run_eval
 from trajbench.cli.args import check_output, check_sample_memory, open_unit, positive_int
-from trajbench.datasets.scenes import load_split, resolve_data_root
-from trajbench.datasets.window import Window
-from trajbench.protocols.metric_registry import get_metric, resolve_metrics
-from trajbench.protocols.stats import paired_bootstrap
+
+# the evaluation's modules (torch among them) are imported where they are used, so that
+# `trajbench compare --help` stays cheap (issue 23)
+if TYPE_CHECKING:
+    from trajbench.datasets.window import Window
 
 
 def register(sub) -> None:
@@ -53,6 +48,9 @@ def compare_rows(
     stats_a: dict, stats_b: dict, scene: str, *, bootstrap: int, seed: int, level: float
 ) -> list[dict]:
     """One record per metric of a scene: values, difference and its CI."""
+    from trajbench.protocols.metric_registry import get_metric
+    from trajbench.protocols.stats import paired_bootstrap
+
     rows = []
     for name, sa in stats_a.items():
         metric, sb = get_metric(name), stats_b[name]
@@ -101,6 +99,9 @@ def compare_models(
 ) -> list[dict]:
     """A and B on the same test windows of every scene: the records of ``compare_rows``.
     ``windows`` (scene -> test windows) skips loading them again."""
+    from trajbench.bench.run_eval import EvalSpec, run_eval
+    from trajbench.datasets.scenes import load_split
+
     if windows is None:
         windows = {s: load_split(data_root, s, "test", strict=strict) for s in scenes}
     stats: dict[str, dict] = {"a": {}, "b": {}}
@@ -139,6 +140,16 @@ def _fmt(x: float | None) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from tabulate import tabulate
+    from tqdm import tqdm
+
+    from trajbench.atomic import atomic_write_json
+    from trajbench.bench.device import device_info, resolve_device
+    from trajbench.bench.provenance import git_commit, machine
+    from trajbench.bench.run_eval import parse_scenes
+    from trajbench.datasets.scenes import load_split, resolve_data_root
+    from trajbench.protocols.metric_registry import resolve_metrics
+
     check_sample_memory(args.k, args.batch_size)
     check_output(args.output)  # before the work, not after it
     resolve_device(args.device)

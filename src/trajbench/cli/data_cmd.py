@@ -6,10 +6,7 @@ import argparse
 import sys
 from collections import Counter
 
-from tabulate import tabulate
-
-from trajbench.datasets.fetch import GROUPS, FetchError, fetch, verify
-from trajbench.datasets.scenes import resolve_data_root
+from trajbench.datasets.fetch import GROUPS
 
 _ROOT_HELP = "data folder (default: $TRAJBENCH_DATA, else ./data)"
 
@@ -31,6 +28,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _fetch(args: argparse.Namespace) -> int:
+    from trajbench.datasets.fetch import FetchError, fetch
+    from trajbench.datasets.scenes import resolve_data_root
+
     root = resolve_data_root(args.data_root, must_exist=False)
     print(f"fetching into {root}", file=sys.stderr)
 
@@ -48,6 +48,11 @@ def _fetch(args: argparse.Namespace) -> int:
 
 
 def _verify(args: argparse.Namespace) -> int:
+    from tabulate import tabulate
+
+    from trajbench.datasets.fetch import verify
+    from trajbench.datasets.scenes import resolve_data_root
+
     root = resolve_data_root(args.data_root)
     rows = verify(root, only=args.only)
     print(tabulate(rows, headers=["file", "status"]))

@@ -4,22 +4,20 @@ from __future__ import annotations
 
 import argparse
 import sys
+from typing import TYPE_CHECKING
 
-from tabulate import tabulate
-from tqdm import tqdm
-
-from trajbench.bench.device import resolve_device
-from trajbench.bench.run_eval import EvalSpec, average_row, parse_scenes, run_eval
 from trajbench.cli.args import (
     check_metric_options,
     check_output,
     check_sample_memory,
     positive_int,
 )
-from trajbench.datasets.scenes import load_split, resolve_data_root
-from trajbench.protocols.metric_registry import resolve_metrics
-from trajbench.protocols.results import EvalResult
-from trajbench.train.config import parse_assignment
+
+# The evaluation's modules (torch among them) are imported where they are used, so that
+# `trajbench eval --help` and the other commands' parsers stay cheap (issue 23).
+if TYPE_CHECKING:
+    from trajbench.bench.run_eval import EvalSpec
+    from trajbench.protocols.results import EvalResult
 
 
 def add_common(p: argparse.ArgumentParser, *, model_required: bool = True) -> None:
@@ -88,6 +86,10 @@ def register(sub) -> None:
 
 
 def spec_from_args(args) -> EvalSpec:
+    from trajbench.bench.run_eval import EvalSpec, parse_scenes
+    from trajbench.protocols.metric_registry import resolve_metrics
+    from trajbench.train.config import parse_assignment
+
     check_sample_memory(args.k, args.batch_size)
     options = dict(parse_assignment(a) for a in args.metric_option)
     check_metric_options(options)
@@ -115,6 +117,10 @@ def fmt(value: float | None, std: float | None = None) -> str:
 
 
 def result_table(result: EvalResult, average: bool = True) -> str:
+    from tabulate import tabulate
+
+    from trajbench.bench.run_eval import average_row
+
     names = list(result.scenes[0].metrics)
     rows = [
         [s.scene, s.num_windows, s.num_agents]
@@ -128,6 +134,12 @@ def result_table(result: EvalResult, average: bool = True) -> str:
 
 
 def run(args) -> int:
+    from tqdm import tqdm
+
+    from trajbench.bench.device import resolve_device
+    from trajbench.bench.run_eval import run_eval
+    from trajbench.datasets.scenes import load_split, resolve_data_root
+
     check_output(args.output)  # before the work, not after it
     if args.protocol == "robot":
         if args.split != "test":
@@ -159,7 +171,10 @@ def run(args) -> int:
 
 def run_predictions(args, data_root) -> int:
     """Prediction files as a predictor: the same evaluation, metrics and JSON as --model."""
-    from trajbench.datasets.scenes import SCENES
+    from tqdm import tqdm
+
+    from trajbench.bench.run_eval import run_eval
+    from trajbench.datasets.scenes import SCENES, load_split
     from trajbench.models.file_predictions import FilePredictions, scenes_in
 
     if args.weights or args.model_option:

@@ -3,10 +3,6 @@ only, for models that live in other code bases (the file format: docs/plugins.md
 
 from __future__ import annotations
 
-from trajbench.bench.run_eval import SPLIT_CHOICES, parse_scenes
-from trajbench.datasets.export import export_windows
-from trajbench.datasets.scenes import load_split, resolve_data_root
-
 
 def register(sub) -> None:
     p = sub.add_parser(
@@ -15,7 +11,7 @@ def register(sub) -> None:
         description=__doc__,
     )
     p.add_argument("--scene", required=True, help="a scene, comma-separated scenes, or 'all'")
-    p.add_argument("--split", choices=SPLIT_CHOICES, default="test")
+    p.add_argument("--split", choices=("test", "val"), default="test")
     p.add_argument("--out", required=True, help="folder for <scene>.windows.json")
     p.add_argument("--data-root", default=None, help="data folder (default $TRAJBENCH_DATA)")
     p.add_argument("--strict", action="store_true", help="windows may not span frame gaps")
@@ -23,6 +19,11 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    # imported here, so that `trajbench export-windows --help` stays cheap (issue 23)
+    from trajbench.bench.run_eval import parse_scenes
+    from trajbench.datasets.export import export_windows
+    from trajbench.datasets.scenes import load_split, resolve_data_root
+
     data_root = resolve_data_root(args.data_root)
     for scene in parse_scenes(args.scene):
         windows = load_split(data_root, scene, args.split, strict=args.strict)

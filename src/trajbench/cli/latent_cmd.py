@@ -12,15 +12,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from tabulate import tabulate
-
-from trajbench.atomic import atomic_write_json
-from trajbench.bench.provenance import provenance
-from trajbench.bench.run_eval import parse_scenes
-from trajbench.bench.weights import load_model, resolve_weights
 from trajbench.cli.args import check_output, positive_int
-from trajbench.datasets.scenes import data_checksums, load_split, resolve_data_root, split_files
-from trajbench.train.config import parse_assignment
 
 # what the printed table shows: (key in LatentDiagnostics, header, digits)
 SHOWN = (
@@ -70,7 +62,9 @@ def measure(
     """``LatentDiagnostics.to_dict()`` of one checkpoint on one scene's split."""
     import torch
 
+    from trajbench.bench.weights import load_model
     from trajbench.datasets.batch import collate
+    from trajbench.datasets.scenes import load_split
     from trajbench.protocols.evaluate import prediction_groups
     from trajbench.protocols.latent import latent_diagnostics
 
@@ -96,7 +90,20 @@ def _fmt(value: Any, digits: int) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    # imported here, not above, so that `trajbench latent --help` stays cheap (issue 23)
     import torch
+    from tabulate import tabulate
+
+    from trajbench.atomic import atomic_write_json
+    from trajbench.bench.provenance import provenance
+    from trajbench.bench.run_eval import parse_scenes
+    from trajbench.bench.weights import resolve_weights
+    from trajbench.datasets.scenes import (
+        data_checksums,
+        resolve_data_root,
+        split_files,
+    )
+    from trajbench.train.config import parse_assignment
 
     check_output(args.output)  # before the work, not after it
     torch.set_num_threads(args.threads)

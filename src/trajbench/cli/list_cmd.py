@@ -2,12 +2,6 @@
 
 from __future__ import annotations
 
-from tabulate import tabulate
-
-from trajbench.datasets.scenes import SCENES
-from trajbench.models.registry import broken_plugins, create_model, list_models, model_source
-from trajbench.protocols.metric_registry import get_metric, list_metrics
-
 
 def parameter_count(model) -> int:
     params = getattr(model, "parameters", None)
@@ -20,6 +14,13 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    # imported here, so that `trajbench list --help` stays cheap (issue 23)
+    from tabulate import tabulate
+
+    from trajbench.datasets.scenes import SCENES
+    from trajbench.models.registry import broken_plugins, create_model, list_models, model_source
+    from trajbench.protocols.metric_registry import get_metric, list_metrics
+
     rows = []
     for name in list_models():
         src = model_source(name)

@@ -17,12 +17,14 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from trajbench.atomic import atomic_write_text
 from trajbench.cli.args import positive_int
-from trajbench.datasets.scenes import resolve_data_root
-from trajbench.paper import findings, paper, paper_figures, paper_jobs, staging
-from trajbench.train.runlock import run_lock
+
+# the paper's modules (torch, scipy, matplotlib) are imported where they are used, so that
+# `trajbench paper --help` stays cheap (issue 23)
+if TYPE_CHECKING:
+    from trajbench.paper import paper_jobs
 
 STEPS = ("results", "latent", "timing", "tables", "figures", "readme")
 RENDER = ("tables", "figures", "readme")
@@ -54,7 +56,9 @@ def register(sub) -> None:
         default=[],
         help="only jobs matching this glob (repeatable; commas separate several globs)",
     )
-    p.add_argument("--protocols", default=",".join(paper_jobs.PROTOCOLS))
+    p.add_argument(
+        "--protocols", default=None, help="comma-separated: eth_ucy, robot (default: both)"
+    )
     p.add_argument("--metrics", default=None, help="'core', 'all' or names, for every job")
     p.add_argument(
         "--unfinished",
@@ -89,6 +93,8 @@ def parse_steps(only: str | None, recompute: bool, reports: Path, force: bool) -
 
 
 def dry_run(plan: paper_jobs.Plan, reports: Path, data_root: Path) -> None:
+    from trajbench.paper import paper_jobs
+
     for job in plan.jobs:
         try:
             digests = paper_jobs.checkpoint_digests(job, data_root)
@@ -125,6 +131,10 @@ def load_paper_spec(path: str | None, reports: Path):
 
 
 def run(args) -> int:
+    from trajbench.datasets.scenes import resolve_data_root
+    from trajbench.paper import paper, paper_jobs, staging
+    from trajbench.train.runlock import run_lock
+
     if args.threads:
         import torch
 
@@ -137,11 +147,12 @@ def run(args) -> int:
     data = data_root if data_root.is_dir() else None
     spec = load_paper_spec(args.spec, reports)
     status = 0
+    protocols = args.protocols or ",".join(paper_jobs.PROTOCOLS)
     if {"results", "latent"} & set(steps) or args.dry_run:
         plan = paper_jobs.plan_jobs(
             reports,
             data_root,
-            protocols=[p.strip() for p in args.protocols.split(",") if p.strip()],
+            protocols=[p.strip() for p in protocols.split(",") if p.strip()],
             metrics=args.metrics,
             rows=[g for value in args.rows for g in value.split(",") if g],
             latent="latent" in steps or args.dry_run,
@@ -189,6 +200,9 @@ def run(args) -> int:
 
 def _render(inp, built, steps, reports: Path, out: Path, stage: Path, data) -> None:
     """Tables, figures and the README of ``steps`` into ``stage`` (named as in ``out``)."""
+    from trajbench.atomic import atomic_write_text
+    from trajbench.paper import findings, paper, paper_figures
+
     if "tables" in steps:
         paths = paper.write_tables(built, stage) + paper.write_timing(inp, stage)
         print(f"tables: {len(paths)} files in {out / 'tables'}")

@@ -13,8 +13,6 @@ import argparse
 import json
 import sys
 
-from trajbench.train.refit_prior import RefitConfig, as_run_dir, refit_prior
-
 
 def register(sub) -> None:
     p = sub.add_parser(
@@ -31,8 +29,10 @@ def register(sub) -> None:
         help="write <runs>/<model>.refit_prior/<scene>/seedK, a run folder trajbench paper "
         "evaluates as its own row (model <model>.refit_prior)",
     )
-    p.add_argument("--epochs", type=int, default=RefitConfig.epochs)
-    p.add_argument("--lr", type=float, default=RefitConfig.lr)
+    # None: RefitConfig's fixed budget (in the description above), which is not imported
+    # here so that `--help` stays cheap (issue 23)
+    p.add_argument("--epochs", type=int, default=None, help="default: the fixed budget's")
+    p.add_argument("--lr", type=float, default=None, help="default: the fixed budget's")
     p.add_argument("--batch-size", type=int, default=None, help="default: the run's")
     p.add_argument("--seed", type=int, default=None, help="shuffle seed (default: the run's)")
     p.add_argument("--data-root", default=None, help="folder holding eth_ucy/")
@@ -41,7 +41,14 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    refit = RefitConfig(epochs=args.epochs, lr=args.lr, batch_size=args.batch_size, seed=args.seed)
+    from trajbench.train.refit_prior import RefitConfig, as_run_dir, refit_prior
+
+    given = {"epochs": args.epochs, "lr": args.lr}
+    refit = RefitConfig(
+        **{k: v for k, v in given.items() if v is not None},
+        batch_size=args.batch_size,
+        seed=args.seed,
+    )
     if args.as_run and args.out:
         raise ValueError("--as-run and --out both name the output; give one")
     out_dir = as_run_dir(args.run) if args.as_run else args.out

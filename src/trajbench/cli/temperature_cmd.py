@@ -11,14 +11,7 @@ from __future__ import annotations
 
 import argparse
 
-from trajbench.bench.temperature import (
-    DEFAULT_CRITERION,
-    DEFAULT_GRID,
-    parse_grid,
-    spread_matched_eval,
-)
 from trajbench.cli.eval_cmd import add_common, result_table, spec_from_args
-from trajbench.datasets.scenes import resolve_data_root
 
 
 def register(sub) -> None:
@@ -31,27 +24,38 @@ def register(sub) -> None:
     add_common(p)
     p.add_argument(
         "--grid",
-        default=",".join(f"{t:g}" for t in DEFAULT_GRID),
-        help="comma-separated temperatures to choose from (default %(default)s)",
+        default=None,
+        # None: bench.temperature's DEFAULT_GRID, not imported here (it brings torch) so
+        # that `--help` stays cheap (issue 23)
+        help="comma-separated temperatures to choose from (default: the grid fixed in "
+        "trajbench.bench.temperature, docs/cvae.md)",
     )
     p.add_argument(
         "--criterion",
-        default=DEFAULT_CRITERION,
-        help="validation metric the temperature minimises (default %(default)s)",
+        default=None,
+        help="validation metric the temperature minimises (default: bench.temperature's)",
     )
     p.add_argument("--output", default=None, help="write results JSON here")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
+    from trajbench.bench.temperature import (
+        DEFAULT_CRITERION,
+        DEFAULT_GRID,
+        parse_grid,
+        spread_matched_eval,
+    )
+    from trajbench.datasets.scenes import resolve_data_root
+
     if args.split == "val":
         raise ValueError("spread-match chooses on the validation split; --split must be test")
     spec = spec_from_args(args)
     result = spread_matched_eval(
         spec,
         resolve_data_root(args.data_root),
-        grid=parse_grid(args.grid),
-        criterion=args.criterion,
+        grid=parse_grid(args.grid) if args.grid is not None else DEFAULT_GRID,
+        criterion=args.criterion or DEFAULT_CRITERION,
     )
     chosen = result.config["temperature"]["chosen"]
     option = result.config["temperature"]["option"]

@@ -11,11 +11,14 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from trajbench.bench.weights import load_model
 from trajbench.cli.args import positive_int
-from trajbench.models.checkpoint import load_meta
-from trajbench.train.config import TrainConfig, parse_assignment
+
+# the trainer's modules (torch among them) are imported where they are used, so that
+# `trajbench train --help` stays cheap (issue 23)
+if TYPE_CHECKING:
+    from trajbench.train.config import TrainConfig
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -48,6 +51,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def resolve_config(args: argparse.Namespace) -> TrainConfig:
     """Defaults < --config (or the resumed run's config.toml) < flags < --set."""
+    from trajbench.train.config import TrainConfig, parse_assignment
+
     base = TrainConfig()
     if args.config is not None:
         base = TrainConfig.from_toml(args.config)
@@ -69,6 +74,8 @@ def resolve_config(args: argparse.Namespace) -> TrainConfig:
 
 
 def run(args: argparse.Namespace) -> int:
+    from trajbench.bench.weights import load_model
+    from trajbench.models.checkpoint import load_meta
     from trajbench.train.runlock import RunLocked
     from trajbench.train.train import TrainingDiverged, train
 

@@ -7,7 +7,6 @@ checked on load, so a stale, foreign or corrupt entry is rebuilt, never trusted.
 
 from __future__ import annotations
 
-import hashlib
 import io
 import os
 import warnings
@@ -18,6 +17,10 @@ import numpy as np
 import torch
 
 from trajbench.atomic import atomic_write_bytes
+
+# file_sha256 lives in the light datasets.digest; callers still import it from here
+from trajbench.datasets.digest import file_sha256 as file_sha256
+from trajbench.datasets.digest import sha256_bytes
 from trajbench.datasets.parse import parse_trajectory
 from trajbench.datasets.windows import DEFAULT_PARAMS, WindowParams, WindowTable, window_table
 
@@ -26,19 +29,6 @@ from trajbench.datasets.windows import DEFAULT_PARAMS, WindowParams, WindowTable
 # 3: entries also carry the displacements subtracted in float64, as upstream (issue 14).
 CODE_VERSION = 3
 _TENSORS = ("positions", "agent_ids", "counts", "start_frames", "rel")
-
-
-def sha256_bytes(data: bytes) -> str:
-    return hashlib.sha256(data).hexdigest()
-
-
-def file_sha256(path: str | os.PathLike) -> str:
-    """Hex sha256 of a file's bytes."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def cache_root() -> Path:

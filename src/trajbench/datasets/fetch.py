@@ -6,18 +6,15 @@ only after its sha256 matches, so a data root holds verified bytes or nothing.
 
 from __future__ import annotations
 
-import http.client
 import json
 import os
-import urllib.error
-import urllib.request
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
 from trajbench.atomic import atomic_write_bytes
-from trajbench.datasets.cache import file_sha256, sha256_bytes
+from trajbench.datasets.digest import file_sha256, sha256_bytes
 
 GROUPS = ("eth_ucy", "pamela")
 
@@ -113,6 +110,10 @@ def verify(root: str | os.PathLike, *, only: Iterable[str] | None = None) -> lis
 
 
 def _download(url: str, timeout: float) -> bytes:
+    # the network modules cost 80 ms; only a download needs them (`data --help` does not)
+    import http.client
+    import urllib.request
+
     try:
         with urllib.request.urlopen(url, timeout=timeout) as response:
             return response.read()

@@ -23,9 +23,9 @@ from __future__ import annotations
 
 import hashlib
 import math
+import struct
 from collections.abc import Sequence
 
-import numpy as np
 import torch
 
 WindowKey = tuple[str, float]
@@ -53,7 +53,7 @@ def window_key(window) -> WindowKey:
 
 def _key_words(key: WindowKey) -> tuple[int, ...]:
     digest = hashlib.sha256(f"{key[0]}\0{key[1]!r}".encode()).digest()
-    return tuple(np.frombuffer(digest[:16], dtype=np.uint32).tolist())
+    return struct.unpack("=4I", digest[:16])  # native order, as np.frombuffer(uint32) reads
 
 
 def _seed_words(seed: int) -> tuple[int, int]:
@@ -66,7 +66,8 @@ def stream_seed(seed: int, salt: Sequence[int], *words: Sequence[int]) -> int:
     flat = [*_seed_words(seed), len(salt), *(int(s) & 0xFFFFFFFF for s in salt)]
     for w in words:
         flat += w
-    digest = hashlib.blake2b(np.asarray(flat, dtype="<u4").tobytes(), digest_size=8).digest()
+    # the bytes of np.asarray(flat, "<u4"), packed without building an array (issue 23)
+    digest = hashlib.blake2b(struct.pack(f"<{len(flat)}I", *flat), digest_size=8).digest()
     return int.from_bytes(digest, "little") >> 1
 
 
@@ -167,7 +168,12 @@ class WindowNoise(torch.Generator):
         counts = mask.sum(-1).tolist()
         gens = self.generators()
         if a and all(n == a for n in counts):  # no padding (evaluation's groups): no scatter
-            out = torch.stack([self._window_draw(kind, g, pre, a) for g in gens])
+            if kind == "normal" and self.sampler == "qmc" and pre:
+                out = torch.stack([self._window_draw(kind, g, pre, a) for g in gens])
+            else:  # each window's draw straight into its row, not stacked after (issue 23)
+                out = torch.empty((b, *pre, a), device=self.device)
+                for g, row in zip(gens, out, strict=True):
+                    self._window_draw(kind, g, pre, a, out=row)
             out = out.to(mask.device)
             return out if dtype is None else out.to(dtype)
         parts = []  # (n_i, *pre) per window: fills the window's real agents
@@ -181,12 +187,14 @@ class WindowNoise(torch.Generator):
         return out if dtype is None else out.to(dtype)
 
     def _window_draw(
-        self, kind: str, g: torch.Generator, pre: tuple[int, ...], n: int
+        self, kind: str, g: torch.Generator, pre: tuple[int, ...], n: int, out=None
     ) -> torch.Tensor:
+        """(*pre, n) from stream ``g``; ``out``, a contiguous tensor of that shape, receives
+        the same numbers as a fresh tensor would (not for the Sobol draws)."""
         if kind == "uniform":
-            return torch.rand((*pre, n), generator=g, device=self.device)
+            return torch.rand((*pre, n), generator=g, device=self.device, out=out)
         if self.sampler == "mc" or not pre:
-            return torch.randn((*pre, n), generator=g, device=self.device)
+            return torch.randn((*pre, n), generator=g, device=self.device, out=out)
         return _sobol_normal(g, pre, n)
 
 

@@ -95,6 +95,9 @@ def check_prediction(
 
 def check_finite(samples: torch.Tensor, mask: torch.Tensor, windows, model) -> None:
     """samples (S, B, T, V, 2); mask (B, V). Names the first windows that diverged."""
+    # a finite sum has only finite terms: one reduction answers the usual case (issue 23)
+    if bool(torch.isfinite(samples.sum())):
+        return
     bad = (~torch.isfinite(samples)).any(-1).any(2).any(0) & mask.bool()  # (B, V)
     if not bad.any():
         return

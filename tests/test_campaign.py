@@ -13,10 +13,19 @@ from trajbench.train.campaign import Run, epochs, paper_grid, status
 from trajbench.train.runlock import run_lock
 
 
-def _state(reports: Path, run: Run, done: int, planned: int = 250) -> None:
+def _state(
+    reports: Path, run: Run, done: int, planned: int = 250, packing: str = "packed"
+) -> None:
+    """A run folder's last/meta.json, as today's trainer writes it (packed, pipeline now)."""
+    from trajbench.datasets import PIPELINE_VERSION
+
     last = run.dir(reports) / "last"
     last.mkdir(parents=True)
-    meta = {"epochs_done": done, "config": {"epochs": planned}}
+    meta = {
+        "epochs_done": done,
+        "config": {"epochs": planned, "packing": packing},
+        "provenance": {"data_pipeline": PIPELINE_VERSION},
+    }
     (last / "meta.json").write_text(json.dumps(meta))
 
 
@@ -77,6 +86,26 @@ def test_time_left_reads_the_epoch_times(tmp_path: Path, capsys) -> None:
     out = capsys.readouterr().out
     assert "| cvae_stgcnn.z20 | eth     |      0 | partial  | 240/250  | 1 min  |" in out
     assert "training left: about 1 min of one core, 0 min at --jobs 2" in out
+
+
+def test_time_left_uses_only_epochs_of_the_trainer_a_run_would_get_now(tmp_path: Path):
+    today, bucketed = Run("spp_cvae", "eth", 0), Run("spp_cvae", "eth", 1)
+    stale, new = Run("spp_cvae", "eth", 2), Run("spp_cvae", "hotel", 0)
+    _state(tmp_path, today, 250)
+    _history(tmp_path, today, [4.0] * 250)
+    _state(tmp_path, bucketed, 250, packing="bucket")  # before the packed trainer
+    _history(tmp_path, bucketed, [40.0] * 250)
+    _state(tmp_path, stale, 100)
+    _provenance(tmp_path, stale, 1)  # trained on data pipeline 1: retrained from scratch
+    _history(tmp_path, stale, [30.0] * 100)
+    assert campaign.trainer_of(bucketed, tmp_path)[0] == "bucket"
+    assert campaign.trainer_of(today, tmp_path) == campaign.current_trainer(new)
+    left = campaign.time_left([today, bucketed, stale, new], tmp_path)
+    assert left[today] == left[bucketed] == 0.0
+    # 0 of 250 epochs done, at the median epoch of today's trainer: not 40 s, nor 30 s
+    assert left[stale] == left[new] == 250 * 4.0
+    only_old = campaign.time_left([bucketed, new], tmp_path)
+    assert only_old[new] is None  # nothing measured with today's trainer
 
 
 def test_a_run_another_campaign_took_meanwhile_is_not_started_twice(tmp_path: Path, monkeypatch):

@@ -17,6 +17,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from trajbench.bench.device import resolve_device
 from trajbench.datasets import PIPELINE_VERSION
@@ -156,17 +157,50 @@ def epoch_seconds(run: Run, reports: Path) -> list[float]:
     return out
 
 
+def trainer_of(run: Run, reports: Path) -> tuple[str, int] | None:
+    """(packing, data pipeline) that the run's logged epochs were trained with, from its
+    ``last/`` (else ``best/``) meta: a meta without ``packing`` predates the packed
+    trainer (issue 15), one without a pipeline predates pipeline 2. None: no meta."""
+    for kind in ("last", "best"):
+        try:
+            with open(run.dir(reports) / kind / "meta.json") as f:
+                meta = json.load(f)
+            config, prov = meta.get("config") or {}, meta.get("provenance") or {}
+            return str(config.get("packing", "bucket")), int(prov.get("data_pipeline", 1))
+        except (OSError, ValueError, AttributeError, TypeError):
+            continue
+    return None
+
+
+def current_trainer(run: Run) -> tuple[str, int]:
+    """(packing, data pipeline) a run of this campaign starting now trains with."""
+    from trajbench.train.config import TrainConfig
+
+    packing = TrainConfig.packing
+    for s in run.sets:  # a spec row's --set packing=...
+        key, _, value = s.partition("=")
+        if key.strip() == "packing":
+            packing = value.strip().strip("\"'")
+    return packing, PIPELINE_VERSION
+
+
 def time_left(runs: list[Run], reports: Path, planned: int = 250) -> dict[Run, float | None]:
     """Estimated seconds of training left per run; None where nothing to estimate from.
 
-    A run that has epochs uses the median of its own last 20. A new run uses the median
-    epoch of the finished runs of the same model and scene (any seed), else of the same
-    model. The times are those of the machine and load the runs had, so this is a guide,
-    not a measurement."""
+    A run that has epochs uses the median of its own last 20 (it resumes with its own
+    settings). A new or stale run (0 epochs done: it trains again from scratch) uses the
+    median epoch of the runs of the same model and scene (any seed), else of the same
+    model, counting only runs trained with the trainer it would get now
+    (``current_trainer``): epochs of an older trainer or data pipeline say little about
+    today's. The times are those of the machine and load the runs had, so this is a
+    guide, not a measurement."""
     logged = {r: epoch_seconds(r, reports) for r in runs}
-    pooled: dict[tuple[str, ...], list[float]] = {}
+    pooled: dict[tuple[Any, ...], list[float]] = {}
     for r, times in logged.items():
-        for key in ((r.model, r.scene), (r.model,)):
+        made = trainer_of(r, reports)
+        if made is None:
+            continue
+        for key in ((made, r.model, r.scene), (made, r.model)):
             pooled.setdefault(key, []).extend(times)
     out: dict[Run, float | None] = {}
     for r in runs:
@@ -177,7 +211,8 @@ def time_left(runs: list[Run], reports: Path, planned: int = 250) -> dict[Run, f
         fresh = state in ("new", "stale")
         done, total = (0, planned) if fresh else (epochs(r, reports) or (0, planned))
         own = [] if fresh else logged[r][-20:]
-        times = own or pooled.get((r.model, r.scene)) or pooled.get((r.model,))
+        now = current_trainer(r)
+        times = own or pooled.get((now, r.model, r.scene)) or pooled.get((now, r.model))
         out[r] = (total - done) * statistics.median(times) if times else None
     return out
 

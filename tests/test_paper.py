@@ -373,6 +373,9 @@ def test_recompute_writes_then_skips_current_results(
     assert result.scene("eth").metrics["ade"] == pytest.approx(0.0, abs=1e-4)  # straight lines
     assert "calibration_curve" in result.scene("eth").extra
     assert result.config["paper_job"]["name"] == "constant_velocity"
+    assert result.provenance["job_time"]["cpu_s"] > 0  # each job's CPU time (issue 23)
+    jobs_md = (reports / "timing" / "jobs.md").read_text("utf-8")
+    assert "| eth_ucy/constant_velocity |" in jobs_md
     before = path.stat().st_mtime_ns
     assert main(args) == 0
     assert "0 run, 2 already current" in capsys.readouterr().out

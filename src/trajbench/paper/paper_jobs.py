@@ -933,9 +933,13 @@ def recompute(
     """Run every job of ``plan`` whose stored result is missing or stale (all if force).
 
     Each result is written atomically as soon as it is done; a failing job is reported
-    and the others still run.
+    and the others still run. Each job's CPU and wall time go to its result's provenance
+    (``job_time``) and to ``<reports>/timing/jobs.json`` / ``jobs.md`` (``job_times``).
     """
+    from trajbench.paper import job_times
+
     summary = Summary()
+    times: dict[str, dict[str, Any]] = {}
     todo: list[tuple[Job, dict[str, str]]] = []
     for job in plan.jobs:
         try:
@@ -959,8 +963,11 @@ def recompute(
             bar.set_description(f"{job.where}/{job.name}")
             failure = failure_path(reports, job.where, job.name)
             try:
-                result = run_job(job, data_root, digests, bar.update)
+                with job_times.clock() as took:
+                    result = run_job(job, data_root, digests, bar.update)
+                result.provenance["job_time"] = took
                 result.save(job.path(reports))
+                times[f"{job.where}/{job.name}"] = took
             except (FileNotFoundError, ValueError, KeyError, RuntimeError) as e:
                 error = f"{type(e).__name__}: {e}"
                 summary.failed.append((f"{job.where}/{job.name}", error))
@@ -980,10 +987,13 @@ def recompute(
                 continue
             bar.set_description(name)
             try:
-                run_doc(job, data_root, reports)
+                with job_times.clock() as took:
+                    run_doc(job, data_root, reports)
+                times[name] = took
             except (FileNotFoundError, ValueError, KeyError, RuntimeError) as e:
                 summary.failed.append((name, f"{type(e).__name__}: {e}"))
                 continue
             summary.ran.append(name)
             bar.write(f"wrote {job.path(reports)}")
+    job_times.write(reports / "timing", times)
     return summary

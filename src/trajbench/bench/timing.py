@@ -3,11 +3,15 @@
 - **Latency per step**: one ``predict`` call on one prepared ETH test window (batch 1,
   graph already built), the forward that produces the 12-step prediction, as the paper's
   Table II "inference time per step". ``num_samples=1`` by default (one forward); the
-  K = 20 latency an evaluation pays is recorded beside it. Warm-up first, then
-  ``rounds`` rounds of ``calls`` calls timed with ``time.perf_counter`` (synchronised on
-  GPU); mean ± std over the rounds' per-call times.
+  K = 20 latency an evaluation pays is recorded beside it. Warm-up first, then rounds of
+  ``calls`` calls timed with ``time.perf_counter`` (synchronised on GPU).
 - **Throughput**: windows/s of ``predict(K=20)`` over the ETH val split in batches of
   128 windows sorted by agent count (as the evaluation packs them), graphs prebuilt.
+- Latency and throughput are measured in alternation (``measure_alternating``): each
+  round times every model once, so a change of the shared machine's load falls on all
+  models alike; the table shows the median of the rounds, the JSON min and median too.
+  The load average is read before, during and after; a report measured above
+  ``LOADED_PER_CORE`` per core (1.5 on 2 cores) says so in its first note.
 - **Training epoch**: ``trajbench.train.train.Trainer.train_epoch`` on the ETH train
   split with the paper's config (batches of 128, SGD), after one warm-up epoch; the
   per-epoch validation pass is not included. CPU only.
@@ -57,6 +61,8 @@ BASELINE = "social_stgcnn"
 RATIOS = ((CVAE, BASELINE), ("cvae_stgcnn.z10", BASELINE), ("cvae_stgcnn.z30", BASELINE))
 BATCH = 128
 K = 20
+ROUNDS = 7  # alternation rounds of latency and throughput
+LOADED_PER_CORE = 0.75  # load average per core above which a timing report is marked
 
 
 def _sync(device: torch.device) -> None:
@@ -65,15 +71,29 @@ def _sync(device: torch.device) -> None:
 
 
 def summary(values: Sequence[float]) -> dict[str, float | int]:
-    """mean, std (sample; 0 for one value), median and n of a list of timings."""
+    """mean, std (sample; 0 for one value), median, min and n of a list of timings."""
     vals = list(values)
     std = statistics.stdev(vals) if len(vals) > 1 else 0.0
     return {
         "mean": statistics.fmean(vals),
         "std": std,
         "median": statistics.median(vals),
+        "min": min(vals),
         "n": len(vals),
     }
+
+
+def load_average() -> float | None:
+    """The 1-minute load average, or None where the system has none."""
+    return os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+
+
+def loaded(load: dict[str, Any] | None) -> bool:
+    """Whether a timing document's load record says the machine was busy: the highest
+    1-minute load average seen above ``LOADED_PER_CORE`` per core."""
+    if not load or not load.get("max") or not load.get("cpu_count"):
+        return False
+    return load["max"] > LOADED_PER_CORE * load["cpu_count"]
 
 
 def make_model(name: str, device: torch.device | str = "cpu") -> Any:
@@ -195,56 +215,68 @@ def measure_train_epoch(trainer: Any, *, rounds: int = 2) -> dict[str, float | i
     return summary(times)
 
 
-def measure_model(
-    name: str,
-    window: Window,
-    throughput_batches: Sequence[TrajBatch],
-    train_val: tuple[Sequence[Window], Sequence[Window]] | None,
+def measure_alternating(
+    models: dict[str, Any],
+    one: TrajBatch,
+    batches: Sequence[TrajBatch],
     *,
-    device: torch.device,
-    log: Callable[[str], None] = lambda s: None,
-) -> dict[str, Any]:
-    """Every timing of one model; ``train_val`` None skips training."""
-    model = make_model(name, device)
-    one = eval_batch([window], device)
-    row: dict[str, Any] = {"params": parameter_count(model)}
-    row["latency_s"] = measure_latency(model, one, num_samples=1)
-    row["latency_k20_s"] = measure_latency(model, one, num_samples=K, rounds=5)
-    row["throughput_windows_per_s"] = measure_throughput(model, throughput_batches)
-    trainer = make_trainer(name, *train_val, device) if train_val is not None else None
-    row["train_epoch_s"] = measure_train_epoch(trainer) if trainer is not None else None
-    if trainer is not None and trainer.packed:  # today's trainer before issue 15, same run
-        old = make_trainer(name, *train_val, device, packing="bucket")
-        row["train_epoch_bucket_s"] = measure_train_epoch(old, rounds=1)
-    log(
-        f"{name}: {row['params']:,} params, {row['latency_s']['mean'] * 1e3:.3f} ms/step, "
-        f"{row['throughput_windows_per_s']['mean']:.0f} windows/s"
-        + (
-            f", {row['train_epoch_s']['mean']:.1f} s/epoch"
-            if row["train_epoch_s"] is not None
-            else ""
-        )
-    )
-    return row
-
-
-def interleaved_latency_ratio(
-    num: str, den: str, batch: TrajBatch, device: torch.device, *, rounds: int = 7
-) -> dict[str, float]:
-    """Batch-1 latency of ``num`` over ``den``, the two measured in alternation (medians
-    of ``rounds`` turns each), so that the shared machine's changing load cancels out of
-    the ratio; the per-model rows are measured minutes apart."""
-    models = {num: make_model(num, device), den: make_model(den, device)}
-    times: dict[str, list[float]] = {num: [], den: []}
+    rounds: int = ROUNDS,
+    calls: int = 20,
+    loads: list[float] | None = None,
+) -> dict[str, dict[str, dict[str, float | int]]]:
+    """Latency (K = 1 and K = 20) and throughput of every model, in alternation: each of
+    ``rounds`` rounds times every model once, latency then throughput, after a warm-up.
+    ``loads`` receives the load average after each round."""
+    for model in models.values():
+        for _ in range(10):
+            predict_once(model, one, 1)
+        predict_all(model, batches[:1])
+    keys = ("latency_s", "latency_cpu_s", "latency_k20_s", "throughput_windows_per_s")
+    times = {m: {k: [] for k in keys} for m in models}
     for _ in range(rounds):
         for name, model in models.items():
-            times[name].append(measure_latency(model, batch, rounds=3)["median"])
-    a, b = statistics.median(times[num]), statistics.median(times[den])
-    return {"ratio": a / b, f"{num}_s": a, f"{den}_s": b, "rounds": rounds}
+            t = times[name]
+            cpu = time.process_time()
+            k1 = measure_latency(model, one, warmup=0, rounds=1, calls=calls)
+            # CPU seconds per call too: on a busy machine wall time counts the waits
+            t["latency_cpu_s"].append((time.process_time() - cpu) / calls)
+            k20 = measure_latency(model, one, num_samples=K, warmup=0, rounds=1, calls=calls // 4)
+            t["latency_s"].append(k1["mean"])
+            t["latency_k20_s"].append(k20["mean"])
+            start = time.perf_counter()
+            n = predict_all(model, batches)
+            t["throughput_windows_per_s"].append(n / (time.perf_counter() - start))
+        if loads is not None and load_average() is not None:
+            loads.append(load_average())
+    return {m: {k: summary(v) for k, v in t.items()} for m, t in times.items()}
+
+
+def alternated_ratio(doc_models: dict[str, Any], num: str, den: str) -> dict[str, float]:
+    """Latency of ``num`` over ``den`` from the alternated rounds: medians and minima."""
+    a, b = doc_models[num]["latency_s"], doc_models[den]["latency_s"]
+    ca, cb = doc_models[num]["latency_cpu_s"], doc_models[den]["latency_cpu_s"]
+    return {
+        "ratio": a["median"] / b["median"],
+        "ratio_of_min": a["min"] / b["min"],
+        "cpu_ratio": ca["median"] / cb["median"],
+        f"{num}_s": a["median"],
+        f"{den}_s": b["median"],
+        "rounds": a["n"],
+    }
+
+
+def _describe(name: str, row: dict[str, Any]) -> str:
+    epoch = row.get("train_epoch_s")
+    return (
+        f"{name}: {row['params']:,} params, {row['latency_s']['median'] * 1e3:.3f} ms/step, "
+        f"{row['throughput_windows_per_s']['median']:.0f} windows/s"
+        + (f", {epoch['mean']:.1f} s/epoch" if epoch is not None else "")
+    )
 
 
 def _cell(d: dict[str, Any] | None) -> Cell | None:
-    return None if d is None else Cell(d["mean"], d["std"], d["n"])
+    """The table's value: the median of the rounds where recorded (older documents: mean)."""
+    return None if d is None else Cell(d.get("median", d["mean"]), d["std"], d["n"])
 
 
 def timing_rows(doc: dict[str, Any]) -> list[TimingRow]:
@@ -267,9 +299,8 @@ def latency_ratios(doc: dict[str, Any]) -> dict[str, float]:
     out = {}
     for num, den in RATIOS:
         if num in models and den in models:
-            out[f"{num} / {den}"] = (
-                models[num]["latency_s"]["mean"] / models[den]["latency_s"]["mean"]
-            )
+            a, b = models[num]["latency_s"], models[den]["latency_s"]
+            out[f"{num} / {den}"] = a.get("median", a["mean"]) / b.get("median", b["mean"])
     return out
 
 
@@ -297,16 +328,42 @@ def render_timing(doc: dict[str, Any], out_dir: Path, name: str = "timing") -> l
         if load
         else ""
     )
+    record = doc.get("load")
+    warning: tuple[str, ...] = ()
+    if loaded(record):
+        warning = (
+            f"MEASURED ON A LOADED MACHINE: load average {record['min']:g} to "
+            f"{record['max']:g} on {record['cpu_count']} cores (quiet: at most "
+            f"{LOADED_PER_CORE * record['cpu_count']:g}). Times are inflated and noisy; "
+            "only ratios measured in the same alternated rounds compare.",
+        )
+        busy = ""
+    elif record:
+        busy = (
+            f" Load average {record['min']:g} to {record['max']:g} on "
+            f"{record['cpu_count']} cores when measured."
+        )
     extra_notes = (
         f"Device {doc['device']}.{busy} Latency window: {settings['latency_window']}; throughput: "
         f"{settings['throughput_split']}, batches of {BATCH}, K = {K}; training: "
         f"{settings['train_split']}, batches of {BATCH}. {settings['train_note']}",
         "Latency at K = 20 (what an evaluation pays per window): "
         + ", ".join(
-            f"{m} {r['latency_k20_s']['mean'] * 1e3:.2f} ms" for m, r in doc["models"].items()
+            f"{m} {r['latency_k20_s'].get('median', r['latency_k20_s']['mean']) * 1e3:.2f} ms"
+            for m, r in doc["models"].items()
         )
         + ".",
     )
+    cpu = [
+        f"{m} {r['latency_cpu_s']['median'] * 1e3:.2f} ms"
+        for m, r in doc["models"].items()
+        if r.get("latency_cpu_s")
+    ]
+    if cpu:
+        extra_notes += (
+            "Latency in CPU time of this process (median; less moved by other processes' "
+            "load than wall time): " + ", ".join(cpu) + ".",
+        )
     before = [
         f"{m} {r['train_epoch_bucket_s']['mean']:.2f} s "
         f"({r['train_epoch_bucket_s']['mean'] / r['train_epoch_s']['mean']:.1f}×)"
@@ -322,10 +379,21 @@ def render_timing(doc: dict[str, Any], out_dir: Path, name: str = "timing") -> l
     if inter:
         extra_notes += (
             "Latency ratios measured in alternation (steadier on a shared machine): "
-            + ", ".join(f"{k} {v['ratio']:.2f}×" for k, v in inter.items())
+            + ", ".join(
+                f"{k} {v['ratio']:.2f}×"
+                + (f" (ratio of minima {v['ratio_of_min']:.2f}×)" if "ratio_of_min" in v else "")
+                + (f", in CPU time {v['cpu_ratio']:.2f}×" if "cpu_ratio" in v else "")
+                for k, v in inter.items()
+            )
             + ".",
         )
-    table = replace(table, notes=table.notes + extra_notes)
+    notes = list(table.notes)
+    if doc.get("load"):  # measured by measure_alternating: medians, not means
+        notes = [
+            n.replace("mean ± std over repeats", f"median ± std of {ROUNDS} alternated rounds")
+            for n in notes
+        ]
+    table = replace(table, notes=warning + tuple(notes) + extra_notes)
     paths = [out_dir / f"{name}.md", out_dir / f"{name}.tex"]
     atomic_write_text(paths[0], to_markdown(table))
     atomic_write_text(paths[1], to_latex(table))
@@ -353,6 +421,7 @@ def run_timing(
     if threads:
         torch.set_num_threads(threads)
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
+    loads = [load[0]] if load else []
     out_dir = Path(out_dir)
     root = resolve_data_root(data_root)
     dev = resolve_device(device)
@@ -363,9 +432,21 @@ def run_timing(
     thr = eval_batches(val, dev)
     train = load_split(root, "eth", "train")
     train_val = (train, val)
+    names = list(models or list_models())
+    one = eval_batch([window], dev)
+    built = {m: make_model(m, dev) for m in names}
+    timed = measure_alternating(built, one, thr, loads=loads)
     rows = {}
-    for m in models or list_models():
-        rows[m] = measure_model(m, window, thr, train_val, device=dev, log=log)
+    for m in names:
+        rows[m] = {"params": parameter_count(built[m]), **timed[m]}
+        trainer = make_trainer(m, *train_val, dev)
+        rows[m]["train_epoch_s"] = measure_train_epoch(trainer) if trainer is not None else None
+        if trainer is not None and trainer.packed:  # the trainer before issue 15, same run
+            old = make_trainer(m, *train_val, dev, packing="bucket")
+            rows[m]["train_epoch_bucket_s"] = measure_train_epoch(old, rounds=1)
+        if load_average() is not None:
+            loads.append(load_average())
+        log(_describe(m, rows[m]))
     mach = machine()
     if load is not None:
         mach["load_average"] = [round(x, 2) for x in load]
@@ -379,7 +460,8 @@ def run_timing(
         "settings": {
             "latency_window": f"ETH test, {window.source} frame {window.start_frame:g}, "
             f"{window.num_agents} agents",
-            "latency": "predict(num_samples=1), batch 1, 10 warm-up calls, 10 rounds of 20",
+            "latency": f"predict(num_samples=1), batch 1, 10 warm-up calls, {ROUNDS} rounds of "
+            "20 calls alternated across models with the throughput passes",
             "throughput_split": f"ETH val ({len(val)} windows)",
             "train_split": f"ETH train ({len(train)} windows)",
             "train_note": "Training: trajbench.train.train.Trainer.train_epoch with the "
@@ -389,10 +471,14 @@ def run_timing(
         "models": rows,
         "created": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
     }
+    if loads:
+        cores = mach.get("cpu_count") or os.cpu_count()
+        doc["load"] = {"min": round(min(loads), 2), "max": round(max(loads), 2),
+                       "readings": [round(x, 2) for x in loads], "cpu_count": cores}  # fmt: skip
+        doc["load"]["loaded"] = loaded(doc["load"])
     doc["latency_ratios"] = latency_ratios(doc)
-    one = eval_batch([window], dev)
     doc["latency_ratios_interleaved"] = {
-        f"{num} / {den}": interleaved_latency_ratio(num, den, one, dev)
+        f"{num} / {den}": alternated_ratio(rows, num, den)
         for num, den in RATIOS
         if num in rows and den in rows
     }
@@ -400,6 +486,8 @@ def run_timing(
     path = out_dir / f"{name}.json"
     atomic_write_json(path, doc)
     render_timing(doc, out_dir, name)
+    if doc.get("load", {}).get("loaded"):
+        log(f"note: measured at load {doc['load']['min']}-{doc['load']['max']}: marked as loaded")
     for k, v in doc["latency_ratios"].items():
         rep = doc["paper_latency_ratio"].get(k)
         alt = doc["latency_ratios_interleaved"].get(k)

@@ -291,3 +291,18 @@ def test_a_complete_stale_run_still_feeds_the_tables_until_retrained(tmp_path: P
         True, False, False]  # fmt: skip
     with run_lock(complete.dir(tmp_path)):  # being retrained now: not finished
         assert not campaign.finished(complete, tmp_path)
+
+
+def test_the_ray_driver_claims_a_shipped_run_with_its_run_lock(tmp_path: Path) -> None:
+    from trajbench.train.campaign_ray import NOT_SHIPPED, _Claims
+
+    run = Run("social_stgcnn", "eth", 0)
+    mine, other = _Claims(), _Claims()
+    assert mine.take(run, tmp_path) and run in mine
+    assert status(run, tmp_path) == "running"  # what another campaign sees
+    assert not other.take(run, tmp_path)  # held: a second driver leaves it alone
+    assert not (run.dir(tmp_path) / "campaign.pid").exists()
+    assert "run.lock" in NOT_SHIPPED  # a worker's lock file never replaces the driver's
+    mine.release(run)
+    assert status(run, tmp_path) == "new" and other.take(run, tmp_path)
+    other.release(run)

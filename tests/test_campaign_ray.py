@@ -22,6 +22,7 @@ from trajbench.cli.cli import main
 from trajbench.models.checkpoint import load_meta
 from trajbench.train.campaign import Run, command, differing_weights, train_flags
 from trajbench.train.campaign_state import load_state
+from trajbench.train.runlock import is_locked
 from trajbench.train.train import STATE_FILE
 
 ray = pytest.importorskip("ray", reason="the Ray extra is not installed (pip install -e '.[ray]')")
@@ -179,6 +180,7 @@ def test_without_a_shared_folder_results_are_shipped_back(cluster, reference):
     run_dir = KILLED.dir(reports)
     _assert_resumed_on_a_worker(run_dir)
     _assert_same_weights(run_dir, KILLED.dir(reference))
-    assert not (run_dir / "campaign.pid").exists()  # the driver's claim is released
+    assert not (run_dir / "campaign.pid").exists()  # claims are run locks, not pid files
+    assert not is_locked(run_dir)  # the driver's claim is released
     assert "best: epoch" in (run_dir / "stdout.log").read_text()
     assert not list(run_dir.rglob(".*.tmp"))

@@ -476,6 +476,8 @@ def run_timing(
         doc["load"] = {"min": round(min(loads), 2), "max": round(max(loads), 2),
                        "readings": [round(x, 2) for x in loads], "cpu_count": cores}  # fmt: skip
         doc["load"]["loaded"] = loaded(doc["load"])
+        if doc["load"]["loaded"]:  # said wherever the machine is named (Table II too)
+            mach["loaded"] = {"min": doc["load"]["min"], "max": doc["load"]["max"]}
     doc["latency_ratios"] = latency_ratios(doc)
     doc["latency_ratios_interleaved"] = {
         f"{num} / {den}": alternated_ratio(rows, num, den)

@@ -78,6 +78,12 @@ def machine_text(machine: Mapping[str, Any] | str | None) -> str:
         parts.append(str(machine["platform"]))
     if machine.get("python"):
         parts.append(f"Python {machine['python']}")
+    busy = machine.get("loaded")
+    if isinstance(busy, Mapping):  # bench.timing's mark of a busy machine (issue 23)
+        parts.append(
+            f"MEASURED UNDER LOAD (load average {busy.get('min')} to {busy.get('max')}; "
+            "times inflated)"
+        )
     return ", ".join(parts)
 
 

@@ -10,15 +10,23 @@ import json
 from pathlib import Path
 
 import pytest
+from helpers import paper_spec
 from test_paper import _checkpoint, _result
 
 from trajbench.cli.cli import main
+
+
+@pytest.fixture(autouse=True)
+def _paper_spec(tmp_path: Path) -> None:
+    paper_spec(tmp_path, tmp_path / "reports")  # the reports folders these tests make
+
 
 SPEC = "reports/runs/cvae_stgcnn.z20/{scene}/seed%d/best"
 
 
 def _reports(tmp_path: Path) -> Path:
     reports = tmp_path / "reports"
+    paper_spec(reports)  # the paper's rows, as reports/paper.toml gives them
     eth = reports / "results" / "eth_ucy"
     for seed, base in ((0, 0.44), (1, 0.46)):
         for scene in ("eth", "hotel", "univ", "zara1", "zara2"):

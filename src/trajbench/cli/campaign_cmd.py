@@ -84,16 +84,17 @@ def select(args) -> list[Run]:
 
 
 def _spec_runs(args) -> list[Run]:
-    from trajbench.datasets.scenes import SCENES
+    from trajbench.datasets import registry
     from trajbench.paper.spec import SpecError, load_spec
     from trajbench.paper.spec_jobs import campaign_runs, checked, select_runs
 
+    # the spec's scene names are those of the command's data root (and the shipped ones)
+    registry.resolve_data_root(getattr(args, "data_root", None), must_exist=False)
     if args.scenes:
-        unknown = sorted(set(args.scenes.split(",")) - set(SCENES))
+        known = registry.scene_names()  # a spec may train on any described dataset
+        unknown = sorted(set(args.scenes.split(",")) - set(known))
         if unknown:
-            raise SystemExit(
-                f"--scenes: unknown {', '.join(unknown)}; expected {', '.join(SCENES)}"
-            )
+            raise SystemExit(f"--scenes: unknown {', '.join(unknown)}; expected {', '.join(known)}")
     try:
         runs = campaign_runs(checked(load_spec(args.spec, check_models=True)), Path(args.reports))
     except SpecError as e:
@@ -104,6 +105,8 @@ def _spec_runs(args) -> list[Run]:
 
 
 def run(args) -> int:
+    from trajbench.train.campaign import run_campaign
+
     reports = Path(args.reports)
     runs = select(args)
     if args.action == "status":
@@ -111,8 +114,6 @@ def run(args) -> int:
         return 0
     if args.action == "compare":
         return compare(runs, reports, args.against)
-    from trajbench.train.campaign import run_campaign
-
     common = dict(jobs=args.jobs, data_root=args.data_root, epochs=args.epochs)
     if args.executor == "ray":
         from trajbench.train.campaign_ray import run_campaign_ray  # Ray only if asked for

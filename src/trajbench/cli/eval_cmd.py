@@ -13,8 +13,8 @@ from trajbench.cli.args import (
     positive_int,
 )
 
-# The evaluation's modules (torch among them) are imported where they are used, so that
-# `trajbench eval --help` and the other commands' parsers stay cheap (issue 23).
+# the evaluation's modules (torch among them) are imported where they are used, so that
+# `trajbench eval --help` stays cheap (issue 23)
 if TYPE_CHECKING:
     from trajbench.bench.run_eval import EvalSpec
     from trajbench.protocols.results import EvalResult
@@ -25,7 +25,12 @@ def add_common(p: argparse.ArgumentParser, *, model_required: bool = True) -> No
         "--model", required=model_required, help="registered model name (see trajbench list)"
     )
     p.add_argument("--weights", default=None, help="checkpoint file/dir, or 'official'")
-    p.add_argument("--scenes", default="all", help="'all' or comma-separated scene names")
+    p.add_argument(
+        "--scenes",
+        default="all",
+        help="'all' (the five ETH/UCY scenes) or comma-separated scene or dataset names "
+        "(sdd, eth_ucy, a described dataset's: trajbench list)",
+    )
     p.add_argument(
         "--split",
         choices=("test", "val"),
@@ -144,8 +149,6 @@ def run(args) -> int:
     if args.protocol == "robot":
         if args.split != "test":
             raise SystemExit("--split applies to ETH/UCY; the robot protocol scores every window")
-        from trajbench.bench.robot_eval import run_robot_cmd
-
         if args.predictions:
             raise SystemExit("--predictions scores ETH/UCY windows; drop --protocol robot")
         return run_robot_cmd(args)
@@ -174,13 +177,14 @@ def run_predictions(args, data_root) -> int:
     from tqdm import tqdm
 
     from trajbench.bench.run_eval import run_eval
-    from trajbench.datasets.scenes import SCENES, load_split
+    from trajbench.datasets.registry import scene_names
+    from trajbench.datasets.scenes import load_split
     from trajbench.models.file_predictions import FilePredictions, scenes_in
 
     if args.weights or args.model_option:
         raise SystemExit("--weights and --model-option apply to --model, not --predictions")
     if args.scenes == "all":  # every scene the folder has files for (printed below)
-        found = scenes_in(args.predictions, SCENES)
+        found = scenes_in(args.predictions, scene_names(data_root))  # any described scene
         if not found:
             raise FileNotFoundError(
                 f"no <scene>.npz or <scene>.jsonl prediction files in {args.predictions}"
@@ -205,6 +209,27 @@ def run_predictions(args, data_root) -> int:
     result.weights = f"predictions:{args.predictions}"
     print(f"{spec.model} (predictions from {args.predictions})  split={spec.split}  K={spec.k}")
     print(result_table(result))
+    if args.output:
+        result.save(args.output)
+        print(f"wrote {args.output}")
+    return 0
+
+
+def run_robot_cmd(args) -> int:
+    from tqdm import tqdm
+
+    from trajbench.bench.robot_eval import run_robot
+    from trajbench.datasets.scenes import resolve_data_root
+
+    data_root = resolve_data_root(args.data_root)
+    spec = spec_from_args(args)
+    with tqdm(unit="win", disable=args.no_progress, file=sys.stderr) as bar:
+        result = run_robot(
+            spec, data_root, include_robot=not args.no_robot_node, progress=bar.update
+        )
+    label = "without" if args.no_robot_node else "with"
+    print(f"{spec.model} on the robot set ({label} the robot node), K={spec.k}")
+    print(result_table(result, average=False))
     if args.output:
         result.save(args.output)
         print(f"wrote {args.output}")

@@ -53,6 +53,16 @@ def register(sub) -> None:
         default=None,
         help="cpu (default), cuda or cuda:N for training (under Ray: a GPU per run)",
     )
+    p.add_argument(
+        "--stack",
+        type=positive_int,
+        default=None,
+        # None: train.campaign.DEFAULT_STACK, not imported here (it brings torch) so that
+        # `--help` stays cheap (issue 23)
+        help="local executor: train up to this many runs of one model as one process "
+        "(trajbench train-stack; counts as one job; CPU only; default: "
+        "train.campaign.DEFAULT_STACK, the fastest measured here, docs/training.md)",
+    )
     p.add_argument("--against", default=None, help="compare: the other reports folder")
     p.set_defaults(func=run)
 
@@ -105,7 +115,7 @@ def _spec_runs(args) -> list[Run]:
 
 
 def run(args) -> int:
-    from trajbench.train.campaign import run_campaign
+    from trajbench.train.campaign import DEFAULT_STACK, run_campaign
 
     reports = Path(args.reports)
     runs = select(args)
@@ -130,7 +140,14 @@ def run(args) -> int:
     else:
         if args.address:
             raise SystemExit("--address is a Ray cluster's; add --executor ray")
-        finished = run_campaign(runs, reports, retries=args.retries, device=args.device, **common)
+        finished = run_campaign(
+            runs,
+            reports,
+            retries=args.retries,
+            device=args.device,
+            stack=args.stack or DEFAULT_STACK,
+            **common,
+        )
     return 1 if any(rc != 0 for _, rc in finished) else 0
 
 

@@ -8,25 +8,14 @@ registered model; an own row's runs in ``runs/<row>/<scene>/seed<k>/``, see
 from __future__ import annotations
 
 from pathlib import Path
-
-from tabulate import tabulate
+from typing import TYPE_CHECKING
 
 from trajbench.cli.args import positive_int
-from trajbench.datasets import registry
-from trajbench.datasets.scenes import SCENES
-from trajbench.train.campaign import (
-    DEFAULT_STACK,
-    ETH_ONLY,
-    FULL,
-    Run,
-    differing_weights,
-    epochs,
-    paper_grid,
-    run_campaign,
-    status,
-    time_left,
-)
-from trajbench.train.campaign_state import is_live, load_state, shown
+
+# the campaign's modules (torch among them) are imported where they are used, so that
+# `trajbench campaign --help` stays cheap (issue 23)
+if TYPE_CHECKING:
+    from trajbench.train.campaign import Run
 
 
 def register(sub) -> None:
@@ -72,10 +61,12 @@ def register(sub) -> None:
     p.add_argument(
         "--stack",
         type=positive_int,
-        default=DEFAULT_STACK,
+        default=None,
+        # None: train.campaign.DEFAULT_STACK, not imported here (it brings torch) so that
+        # `--help` stays cheap (issue 23)
         help="local executor: train up to this many runs of one model as one process "
-        f"(trajbench train-stack; counts as one job; CPU only; default {DEFAULT_STACK}, "
-        "the fastest measured here, docs/training.md)",
+        "(trajbench train-stack; counts as one job; CPU only; default: "
+        "train.campaign.DEFAULT_STACK, the fastest measured here, docs/training.md)",
     )
     p.add_argument("--against", default=None, help="compare: the other reports folder")
     p.set_defaults(func=run)
@@ -88,6 +79,9 @@ def select(args) -> list[Run]:
         default = Path(args.reports) / "paper.toml"
         if default.is_file():
             args.spec = str(default)
+    from trajbench.datasets.scenes import SCENES
+    from trajbench.train.campaign import ETH_ONLY, FULL, paper_grid
+
     if getattr(args, "spec", None):
         return _spec_runs(args)
     base = args.seeds or 3
@@ -111,6 +105,7 @@ def select(args) -> list[Run]:
 
 
 def _spec_runs(args) -> list[Run]:
+    from trajbench.datasets import registry
     from trajbench.paper.spec import SpecError, load_spec
     from trajbench.paper.spec_jobs import campaign_runs, checked, select_runs
 
@@ -131,6 +126,8 @@ def _spec_runs(args) -> list[Run]:
 
 
 def run(args) -> int:
+    from trajbench.train.campaign import DEFAULT_STACK, run_campaign
+
     reports = Path(args.reports)
     runs = select(args)
     if args.action == "status":
@@ -155,7 +152,12 @@ def run(args) -> int:
         if args.address:
             raise SystemExit("--address is a Ray cluster's; add --executor ray")
         finished = run_campaign(
-            runs, reports, retries=args.retries, device=args.device, stack=args.stack, **common
+            runs,
+            reports,
+            retries=args.retries,
+            device=args.device,
+            stack=args.stack or DEFAULT_STACK,
+            **common,
         )
     return 1 if any(rc != 0 for _, rc in finished) else 0
 
@@ -163,6 +165,8 @@ def run(args) -> int:
 def compare(runs: list[Run], reports: Path, against: str | None) -> int:
     """Whether the finished runs of two reports folders have bitwise the same weights
     (one campaign on Ray, one local, say); 1 if any differ or none could be compared."""
+    from trajbench.train.campaign import differing_weights, status
+
     if not against:
         raise SystemExit("campaign compare: --against DIR names the reports folder to compare with")
     other, compared, differ = Path(against), 0, 0
@@ -190,6 +194,11 @@ def _duration(seconds: float | None) -> str:
 def print_status(runs: list[Run], reports: Path, jobs: int, planned: int = 250) -> None:
     """The run table, the counts by state, and an estimate of the training left; with a
     Ray campaign's state file, also queued and failed runs and where each one runs."""
+    from tabulate import tabulate
+
+    from trajbench.train.campaign import epochs, status, time_left
+    from trajbench.train.campaign_state import is_live, load_state, shown
+
     left = time_left(runs, reports, planned)
     doc = load_state(reports)
     rows, counts = [], {}

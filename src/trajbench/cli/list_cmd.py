@@ -2,22 +2,11 @@
 
 from __future__ import annotations
 
-from tabulate import tabulate
-
-from trajbench.datasets import registry
-from trajbench.datasets.scenes import SCENES
-from trajbench.models.registry import (
-    broken_plugins,
-    create_model,
-    list_models,
-    model_source,
-    parameter_count,
-)
-from trajbench.protocols.metric_registry import get_metric, list_metrics
-
 
 def dataset_rows() -> list[list[str]]:
     """One row per dataset of the data roots known here (``datasets.registry``)."""
+    from trajbench.datasets import registry
+
     rows = []
     for d in registry.known_datasets(None):
         desc = d.description
@@ -32,6 +21,18 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    from tabulate import tabulate
+
+    from trajbench.datasets.scenes import SCENES
+    from trajbench.models.registry import (
+        broken_plugins,
+        create_model,
+        list_models,
+        model_source,
+        parameter_count,
+    )
+    from trajbench.protocols.metric_registry import get_metric, list_metrics
+
     rows = []
     for name in list_models():
         src = model_source(name)

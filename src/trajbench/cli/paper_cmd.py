@@ -18,12 +18,14 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from trajbench.atomic import atomic_write_text
 from trajbench.cli.args import positive_int
-from trajbench.datasets.scenes import resolve_data_root
-from trajbench.paper import findings, paper, paper_figures, paper_jobs, plan, staging
-from trajbench.train.runlock import run_lock
+
+# the paper's modules (torch among them) are imported where they are used, so that
+# `trajbench paper --help` stays cheap (issue 23)
+if TYPE_CHECKING:
+    from trajbench.paper import paper_jobs
 
 STEPS = ("results", "latent", "timing", "tables", "figures", "readme", "site")
 RENDER = ("tables", "figures", "readme", "site")
@@ -55,7 +57,9 @@ def register(sub) -> None:
         default=[],
         help="only jobs matching this glob (repeatable; commas separate several globs)",
     )
-    p.add_argument("--protocols", default=",".join(paper_jobs.PROTOCOLS))
+    p.add_argument(
+        "--protocols", default=None, help="comma-separated: eth_ucy, robot (default: both)"
+    )
     p.add_argument("--metrics", default=None, help="'core', 'all' or names, for every job")
     p.add_argument(
         "--unfinished",
@@ -90,6 +94,8 @@ def parse_steps(only: str | None, recompute: bool, reports: Path, force: bool) -
 
 
 def dry_run(plan: paper_jobs.Plan, reports: Path, data_root: Path) -> None:
+    from trajbench.paper import paper_jobs
+
     for job in plan.jobs:
         try:
             digests = paper_jobs.checkpoint_digests(job, data_root)
@@ -126,6 +132,10 @@ def load_paper_spec(path: str | None, reports: Path):
 
 
 def run(args) -> int:
+    from trajbench.datasets.scenes import resolve_data_root
+    from trajbench.paper import paper, paper_jobs, plan, staging
+    from trajbench.train.runlock import run_lock
+
     if args.threads:
         import torch
 
@@ -138,11 +148,12 @@ def run(args) -> int:
     data = data_root if data_root.is_dir() else None
     spec = load_paper_spec(args.spec, reports)
     status = 0
+    protocols = args.protocols or ",".join(paper_jobs.PROTOCOLS)
     if {"results", "latent"} & set(steps) or args.dry_run:
         jobs = plan.plan_jobs(
             reports,
             data_root,
-            protocols=[p.strip() for p in args.protocols.split(",") if p.strip()],
+            protocols=[p.strip() for p in protocols.split(",") if p.strip()],
             metrics=args.metrics,
             rows=[g for value in args.rows for g in value.split(",") if g],
             latent="latent" in steps or args.dry_run,
@@ -190,6 +201,9 @@ def run(args) -> int:
 
 def _render(inp, built, steps, reports: Path, out: Path, stage: Path, data) -> None:
     """Tables, figures and the README of ``steps`` into ``stage`` (named as in ``out``)."""
+    from trajbench.atomic import atomic_write_text
+    from trajbench.paper import findings, paper, paper_figures
+
     if "tables" in steps:
         paths = paper.write_tables(built, stage) + paper.write_timing(inp, stage)
         print(f"tables: {len(paths)} files in {out / 'tables'}")
@@ -225,6 +239,7 @@ def _render(inp, built, steps, reports: Path, out: Path, stage: Path, data) -> N
 def _write_site(inp, built, steps, reports: Path, out: Path, stage: Path) -> None:
     """The page from this render's tables and rows; figures and timing reports from this
     render where it made them, else from those already published."""
+    from trajbench.paper import paper
     from trajbench.reports import site
 
     # the findings report this render wrote (from findings.toml), else the published one

@@ -254,8 +254,8 @@ def render(path: Path, records: Mapping[str, Sequence[Mapping[str, Any]]]) -> Re
         start = len(res.cited)
         paper = fill(c["paper"], res, ctx, allow_numbers=True)
         measured = fill(c["measured"], res, ctx)
-        verdict = fill(c["verdict"] + (" " + c["verdict_text"] if c.get("verdict_text") else ""),
-                       res, ctx)  # fmt: skip
+        text = c["verdict"] + (": " + c["verdict_text"] if c.get("verdict_text") else "")
+        verdict = fill(text, res, ctx)
         tables = sorted({cell.table for cell in res.cited[start:]})
         cites = ", ".join(f"[{t}](tables/{t}.md)" for t in tables)
         cells = f" Cells: {cites}." if cites else ""

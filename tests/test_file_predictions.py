@@ -121,3 +121,29 @@ def test_cli_exports_and_scores(setup, capsys):
     assert "50 samples per window are needed but the files hold 20" in capsys.readouterr().err
     assert cli_main([*args, "--scenes", "hotel"]) == 2
     assert "no predictions for scene 'hotel'" in capsys.readouterr().err
+
+
+def twin_windows(windows):
+    """Two windows with the same observation and different futures (as HOTEL's standing
+    crowds give): a file's answers must be matched by window id, not by what was seen."""
+    from dataclasses import replace
+
+    w = windows[0]
+    pos = w.positions.clone()
+    pos[w.obs_len :] += 3.0
+    twin = replace(w, positions=pos, start_frame=w.start_frame + 10_000, displacements=None)
+    return [w, twin]
+
+
+def test_windows_with_equal_observations_get_their_own_answers(setup):
+    _, windows, preds = setup
+    pair = twin_windows(windows)
+    arrays = {f"samples/{window_id(w)}": w.fut.double().numpy()[None] for w in pair}
+    write(preds, arrays)
+    model = FilePredictions(preds, {"eth": pair})
+    ev = evaluate_windows(model, pair, metrics=["ade"], k=1)
+    assert ev.values["ade"] == pytest.approx(0.0, abs=1e-6)
+    arrays[f"samples/{window_id(pair[1])}"] += 50.0
+    write(preds, arrays)
+    ev = evaluate_windows(FilePredictions(preds, {"eth": pair}), pair, metrics=["ade"], k=1)
+    assert ev.values["ade"] == pytest.approx(50 * 2**0.5 / 2, rel=1e-5)

@@ -40,6 +40,7 @@ from trajbench.bench.weights import OFFICIAL, official_dir, resolve_weights
 from trajbench.datasets import PIPELINE_VERSION
 from trajbench.datasets.cache import file_sha256
 from trajbench.datasets.scenes import SCENES, data_checksums, load_split, split_files
+from trajbench.paths import under
 from trajbench.protocols.evaluate import EVAL_PROTOCOL_VERSION
 from trajbench.protocols.latent import diagnostic_fields
 from trajbench.protocols.metric_registry import list_metrics, resolve_metrics
@@ -207,7 +208,7 @@ class Job:
         return self.folder or self.protocol
 
     def path(self, reports: Path) -> Path:
-        return reports / "results" / self.where / f"{self.name}.json"
+        return under(reports, "results", self.where, f"{self.name}.json", what="result")
 
     def temperature(self) -> dict[str, Any] | None:
         """What decides a spread-matched result beyond its spec (not the chosen values)."""
@@ -232,7 +233,7 @@ class LatentJob:
         return f"{self.run.name}.{self.scene}"
 
     def path(self, reports: Path) -> Path:
-        return reports / "results" / "latent" / f"{self.name}.json"
+        return under(reports, "results", "latent", f"{self.name}.json", what="result")
 
     def config(self) -> dict[str, Any]:
         path = self.run.checkpoints[self.scene]
@@ -269,7 +270,7 @@ class PairedJob:
         return f"{self.a.model}_vs_{self.b.model}.seed{self.a.seed}"
 
     def path(self, reports: Path) -> Path:
-        return reports / "results" / "paired" / f"{self.name}.json"
+        return under(reports, "results", "paired", f"{self.name}.json", what="result")
 
     def config(self) -> dict[str, Any]:
         def digests(run: Run) -> dict[str, str]:
@@ -918,7 +919,7 @@ def latent_is_current(job: LatentJob, reports: Path, data_root: Path | None = No
 
 def failure_path(reports: Path, protocol: str, name: str) -> Path:
     """Where the last failed evaluation of a job is recorded (see ``recompute``)."""
-    return reports / "results" / "failed" / f"{protocol}.{name}.json"
+    return under(reports, "results", "failed", f"{protocol}.{name}.json", what="record")
 
 
 def recompute(

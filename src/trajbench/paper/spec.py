@@ -39,6 +39,7 @@ from pathlib import Path
 from typing import Any
 
 from trajbench.datasets.scenes import SCENES
+from trajbench.paths import name_problem
 from trajbench.train.config import ConfigError, TrainConfig
 
 if sys.version_info >= (3, 11):
@@ -259,6 +260,10 @@ def _row(raw: Any, where: str) -> SpecRow:
     for key in ("name", "model"):
         if not isinstance(raw.get(key), str) or not raw[key]:
             raise SpecError(f"{where}: {key} (a string) is required")
+    problem = name_problem(raw["name"])
+    if problem:
+        # a row's name becomes results/<table>/<name>.json and runs/<name>/: never a path
+        raise SpecError(f"{where}: name {raw['name']!r} cannot name a result file: {problem}")
     tables = raw.get("tables")
     if not isinstance(tables, list) or not tables:
         raise SpecError(

@@ -21,6 +21,7 @@ from pathlib import Path
 from trajbench.bench.device import resolve_device
 from trajbench.datasets import PIPELINE_VERSION
 from trajbench.datasets.scenes import SCENES
+from trajbench.paths import under
 from trajbench.train.runlock import is_locked
 
 FULL = ("social_stgcnn", "cvae_stgcnn.z20", "spp_cvae")
@@ -38,7 +39,8 @@ class Run:
     sets: tuple[str, ...] = ()
 
     def dir(self, reports: Path) -> Path:
-        return reports / "runs" / (self.folder or self.model) / self.scene / f"seed{self.seed}"
+        folder = self.folder or self.model
+        return under(reports, "runs", folder, self.scene, f"seed{self.seed}", what="run folder")
 
 
 def paper_grid(seeds: int = 3) -> list[Run]:

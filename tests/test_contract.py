@@ -187,3 +187,32 @@ def test_builtin_predict_still_takes_the_old_generator_keyword():
     assert torch.equal(a.samples, b.samples)
     with pytest.raises(TypeError, match="noise="):
         model.predict(obs, num_samples=3)
+
+
+class BadGaussian(_Plugin):
+    """A Gaussian of the right shape whose values no density has (issue 27)."""
+
+    def __init__(self, name, field, value):
+        super().__init__(name)
+        self.meta = ModelMeta(name=name, description="test", has_gaussian=True)
+        self.field, self.value = field, value
+
+    def predict(self, batch, *, num_samples, noise):
+        pred = super().predict(batch, num_samples=num_samples, noise=noise)
+        b, v = batch.mask.shape
+        shape = (1, b, batch.pred_len, v)
+        g = {"mu": torch.zeros(*shape, 2), "sigma": torch.ones(*shape, 2)}
+        g["rho"] = torch.zeros(shape)
+        g[self.field][0, 0, 3, 0] = self.value
+        return Prediction(pred.samples, BivariateGaussian(g["mu"], g["sigma"], g["rho"]))
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [("sigma", -0.5), ("sigma", 0.0), ("sigma", float("inf")), ("sigma", float("nan")),
+     ("rho", 1.0), ("rho", -1.5), ("rho", float("nan")), ("mu", float("nan")),
+     ("mu", float("inf"))],
+)  # fmt: skip
+def test_a_gaussian_is_checked_for_its_values_too(field, value):
+    with pytest.raises(PredictionContractError, match=rf"bad\.predict returned gaussian\.{field}"):
+        _eval(BadGaussian("bad", field, value), metrics=("nll",))

@@ -3,7 +3,8 @@
 ``predict`` gets an ``ObsBatch`` of B windows padded to V agents and ``num_samples`` = S,
 and must return a ``Prediction`` whose ``samples`` are (S, B, T_pred, V, 2) in the
 batch's dtype, finite on every real agent, and whose optional ``gaussian`` has mu and
-sigma (M, B, T_pred, V, 2) and rho (M, B, T_pred, V), M >= 1 components, in that dtype.
+sigma (M, B, T_pred, V, 2) and rho (M, B, T_pred, V), M >= 1 components, in that dtype,
+with mu finite, sigma finite and > 0 and |rho| < 1 on every real agent.
 A violation raises ``PredictionContractError`` (a ``ValueError``: the CLI prints it as one
 line) naming the model, the field, and the expected and actual shapes.
 """
@@ -90,7 +91,29 @@ def check_prediction(
                     f"{name}.predict returned gaussian.{field} of dtype {x.dtype}, expected "
                     f"the batch's {dtype}"
                 )
+        check_gaussian_values(g, batch.mask, model)
     check_finite(s, batch.mask, windows, model)
+
+
+def check_gaussian_values(g: BivariateGaussian, mask: torch.Tensor, model) -> None:
+    """mu finite, sigma finite and > 0, |rho| < 1 on every real agent (mask (B, V)): any
+    other value gives a finite-looking NLL or NaN, never an error (issue 27)."""
+    real = mask.bool()[None, :, None]  # (1, B, 1, V) against (M, B, T, V)
+    sigma_ok = torch.isfinite(g.sigma) & (g.sigma > 0)
+    tests = (
+        ("mu", torch.isfinite(g.mu).all(-1), "finite"),
+        ("sigma", sigma_ok.all(-1), "finite and > 0"),
+        ("rho", g.rho.abs() < 1, "strictly between -1 and 1"),
+    )
+    for field, ok, want in tests:
+        bad = ~ok & real
+        if bad.any():
+            m, b, t, v = (int(i) for i in bad.nonzero()[0])
+            raise PredictionContractError(
+                f"{model_name(model)}.predict returned gaussian.{field} that is not {want} "
+                f"for {int(bad.sum())} real agent step(s), first at component {m}, window "
+                f"{b} of the batch, step {t}, agent {v}"
+            )
 
 
 def check_finite(samples: torch.Tensor, mask: torch.Tensor, windows, model) -> None:

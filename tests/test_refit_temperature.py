@@ -228,3 +228,35 @@ def test_refit_as_run_is_a_row_of_its_own(tmp_path: Path):
     assert model.meta.name == "cvae_stgcnn.z10.refit_prior"
     with pytest.raises(ValueError, match="as-run"):
         as_run_dir(tmp_path / "somewhere")
+
+
+# -- refit-prior under fault (issue 27) ------------------------------------------------
+
+
+@pytest.mark.parametrize("flag, value", [("--batch-size", "-3"), ("--batch-size", "0"),
+                                          ("--threads", "0"), ("--epochs", "0")])  # fmt: skip
+def test_refit_flags_out_of_range_are_refused_up_front(tmp_path, capsys, flag, value):
+    with pytest.raises(SystemExit) as e:
+        main(["refit-prior", str(tmp_path / "nowhere"), flag, value])
+    assert e.value.code == 2
+    assert f"{flag}: {value} is not allowed" in capsys.readouterr().err
+
+
+def test_refit_arguments_out_of_range_are_refused_by_the_api(tmp_path: Path):
+    for bad in ({"batch_size": -3}, {"batch_size": 0}, {"batch_size": True}):
+        with pytest.raises(ValueError, match="batch_size"):
+            RefitConfig(**bad)
+    with pytest.raises(ValueError, match="num_threads"):
+        refit_prior(tmp_path, num_threads=0)
+
+
+def test_refit_takes_the_run_lock(tmp_path: Path, capsys):
+    from trajbench.train.runlock import run_lock
+
+    run, data = _trained_run(tmp_path)
+    with run_lock(run):  # a live trainer holds the run
+        with pytest.raises(RuntimeError, match="in use by another running process"):
+            refit_prior(run, refit=RefitConfig(epochs=1), data=data)
+        assert main(["refit-prior", str(run), "--epochs", "1"]) == 2
+    assert "in use by another running process" in capsys.readouterr().err
+    assert not (run / "refit_prior" / "best").exists()

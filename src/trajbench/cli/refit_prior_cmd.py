@@ -13,7 +13,9 @@ import argparse
 import json
 import sys
 
+from trajbench.cli.args import positive_int
 from trajbench.train.refit_prior import RefitConfig, as_run_dir, refit_prior
+from trajbench.train.runlock import RunLocked
 
 
 def register(sub) -> None:
@@ -31,12 +33,14 @@ def register(sub) -> None:
         help="write <runs>/<model>.refit_prior/<scene>/seedK, a run folder trajbench paper "
         "evaluates as its own row (model <model>.refit_prior)",
     )
-    p.add_argument("--epochs", type=int, default=RefitConfig.epochs)
+    p.add_argument("--epochs", type=positive_int, default=RefitConfig.epochs)
     p.add_argument("--lr", type=float, default=RefitConfig.lr)
-    p.add_argument("--batch-size", type=int, default=None, help="default: the run's")
+    p.add_argument("--batch-size", type=positive_int, default=None, help="default: the run's")
     p.add_argument("--seed", type=int, default=None, help="shuffle seed (default: the run's)")
     p.add_argument("--data-root", default=None, help="folder holding eth_ucy/")
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    p.add_argument(
+        "--threads", type=positive_int, default=1, help="torch CPU threads (default 1)"
+    )
     p.set_defaults(func=run)
 
 
@@ -50,7 +54,7 @@ def run(args) -> int:
             args.run, out_dir=out_dir, refit=refit, data_root=args.data_root,
             num_threads=args.threads,
         )  # fmt: skip
-    except FileExistsError as e:
+    except (FileExistsError, RunLocked) as e:
         print(f"trajbench refit-prior: error: {e}", file=sys.stderr)
         return 2
 

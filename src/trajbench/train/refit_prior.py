@@ -33,6 +33,7 @@ source checkpoint's path and sha256).
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import time
@@ -47,6 +48,7 @@ from trajbench.atomic import atomic_write_json, atomic_write_text
 from trajbench.bench.provenance import provenance
 from trajbench.models.checkpoint import WEIGHTS_FILE, load_meta, load_state_dict, save_checkpoint
 from trajbench.train.config import TrainConfig
+from trajbench.train.runlock import run_lock
 from trajbench.train.train import (
     TrainData,
     WindowStore,
@@ -74,6 +76,10 @@ class RefitConfig:
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.lr <= 0:
             raise ValueError(f"refit needs epochs >= 1 and lr > 0, got {self.epochs}, {self.lr}")
+        b = self.batch_size
+        if b is not None and (isinstance(b, bool) or not isinstance(b, int) or b < 1):
+            # a batch size < 1 steps over no window and still "selects" the source (issue 27)
+            raise ValueError(f"refit needs batch_size None or a whole number >= 1, got {b!r}")
         if self.optimizer != "adam":
             raise ValueError(f"the refit's optimizer is adam, got {self.optimizer!r}")
 
@@ -130,6 +136,8 @@ def refit_prior(
     """Refit the prior of ``run_dir/best`` and write ``out_dir`` (default
     ``run_dir/refit_prior``); returns ``out_dir``. ``data`` replaces loading the run's
     scene (train and val splits only)."""
+    if num_threads is not None and (isinstance(num_threads, bool) or num_threads < 1):
+        raise ValueError(f"refit needs num_threads None or >= 1, got {num_threads!r}")
     run_dir = Path(run_dir)
     source = run_dir / "best"
     if not (source / WEIGHTS_FILE).is_file():
@@ -147,7 +155,11 @@ def refit_prior(
     seed = config.seed if refit.seed is None else refit.seed
     threads = torch.get_num_threads()
     try:
-        with torch.random.fork_rng(devices=[]):
+        with contextlib.ExitStack() as locks, torch.random.fork_rng(devices=[]):
+            # a trainer still writing the run, or a second refit, must not run beside this
+            locks.enter_context(run_lock(run_dir))
+            if out.resolve() != run_dir.resolve():
+                locks.enter_context(run_lock(out))
             if num_threads is not None:
                 torch.set_num_threads(num_threads)
             data = data if data is not None else load_data(config)

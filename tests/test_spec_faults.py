@@ -58,3 +58,37 @@ def test_load_spec_names_the_file(tmp_path):
     bad.write_text('[[row]]\nname = "../x"\nmodel = "constant_velocity"\ntables = ["robot"]\n')
     with pytest.raises(SpecError, match=r"s\.toml, row 1 .*name '\.\./x'"):
         load_spec(bad)
+
+
+@pytest.mark.parametrize(
+    "doc, message",
+    [
+        ({"row": [row(seeds=[0, 0])]}, r"row 1 .*seeds names 0 twice"),
+        ({"row": [row(seeds=[-1])]}, r"seeds must be .*whole numbers >= 0, got \[-1\]"),
+        ({"row": [row(seeds=[True])]}, r"seeds must be .*whole numbers >= 0, got \[True\]"),
+        ({"row": [row(train={"seeds": [1, 1]})]}, r"train\.seeds names 1 twice"),
+        ({"row": [row(train={"scenes": ["eth", "eth"]})]}, r"train\.scenes names 'eth' twice"),
+        ({"row": [row(train={"scenes": []})]}, r"train\.scenes must be a non-empty list"),
+        ({"row": [row(train={"scenes": "eth"})]}, r"train\.scenes must be a non-empty list"),
+        ({"row": [row(scenes=["eth", "eth"])]}, r"scenes names 'eth' twice"),
+        ({"row": [row(tables=[1])]}, r"row 1 .*unknown table 1; expected table1_compare"),
+        ({"row": [row(tables=["robot", "robot"])]}, r"tables names 'robot' twice"),
+        ({"row": [1, 2]}, r"spec, row 1: a row is a table"),
+        ({"row": {"name": "x"}}, r"expected at least one \[\[row\]\] table"),
+        ({"row": [row(weights=5)]}, r"row 1 .*weights must be .*\(a string\), got 5"),
+        ({"row": [row(options={"heading_std_deg": "wide"})]}, r"row 'mine'.*heading_std_deg"),
+        ({"row": [row(model="constant_velocity_sampled", options={"heading_std_deg": "wide"})]},
+         r"row 'mine': model 'constant_velocity_sampled' with options .*'wide'.*: must be real"),
+        ({"reference": 5, "row": [row()]}, r'reference must be "paper" or a TOML file'),
+    ],
+)  # fmt: skip
+def test_spec_values_of_the_wrong_kind_are_named(doc, message):
+    with pytest.raises(SpecError, match=message):
+        parse_spec(doc, check_models=True)
+
+
+def test_a_spec_that_is_not_utf8_names_the_file(tmp_path):
+    bad = tmp_path / "s.toml"
+    bad.write_bytes(b'[[row]]\nname = "caf\xe9"\n')
+    with pytest.raises(SpecError, match=r"s\.toml: not UTF-8"):
+        load_spec(bad)

@@ -171,6 +171,8 @@ def load_spec(path: str | Path, *, check_models: bool = False) -> BenchmarkSpec:
         raise SpecError(f"cannot read spec {path}: {e}") from e
     except tomllib.TOMLDecodeError as e:
         raise SpecError(f"{path}: not valid TOML: {e}") from e
+    except UnicodeDecodeError as e:
+        raise SpecError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start})") from e
     return parse_spec(doc, path=path, check_models=check_models)
 
 
@@ -185,7 +187,8 @@ def parse_spec(
         raise SpecError(f"{where}: expected at least one [[row]] table")
     rows, names = [], set()
     for i, raw in enumerate(raw_rows):
-        row_where = f"{where}, row {i + 1}" + (f" ({raw['name']!r})" if "name" in raw else "")
+        named = isinstance(raw, dict) and "name" in raw
+        row_where = f"{where}, row {i + 1}" + (f" ({raw['name']!r})" if named else "")
         row = _row(raw, row_where)
         if row.name in names:
             raise SpecError(f"{row_where}: the name {row.name!r} is used by an earlier row")
@@ -204,8 +207,10 @@ def parse_spec(
         for r in (r for r in rows if r.predictions is None):
             try:
                 create_model(r.model, **dict(r.options))
-            except (KeyError, ValueError) as e:
-                raise SpecError(f"{where}, row {r.name!r}: {e}") from e
+            except (KeyError, ValueError, TypeError, RuntimeError) as e:
+                # TypeError: an option value of the wrong kind, met by the factory
+                opts = f" with options {dict(r.options)}" if r.options else ""
+                raise SpecError(f"{where}, row {r.name!r}: model {r.model!r}{opts}: {e}") from e
     return spec
 
 
@@ -231,17 +236,42 @@ def _unknown(doc: Mapping[str, Any], allowed: Sequence[str], where: str) -> None
             )
 
 
-def _check_table(table: str, where: str) -> None:
+def _check_table(table: Any, where: str) -> None:
     if table not in TABLES:
-        close = difflib.get_close_matches(table, TABLES, n=1)
+        close = difflib.get_close_matches(table, TABLES, n=1) if isinstance(table, str) else []
         hint = f" (did you mean {close[0]!r}?)" if close else ""
         raise SpecError(f"{where}: unknown table {table!r}{hint}; expected {', '.join(TABLES)}")
 
 
 def _int_list(value: Any, key: str, where: str) -> tuple[int, ...]:
-    if not (isinstance(value, list) and value and all(isinstance(v, int) for v in value)):
-        raise SpecError(f"{where}: {key} must be a non-empty list of integers, got {value!r}")
-    return tuple(value)
+    """Seeds: whole numbers >= 0, each once (a repeated seed is no second sample of the
+    spread; TOML's ``true`` is no seed although Python counts it an int)."""
+    ok = isinstance(value, list) and value
+    if not ok or not all(type(v) is int and v >= 0 for v in value):
+        raise SpecError(
+            f"{where}: {key} must be a non-empty list of whole numbers >= 0, got {value!r}"
+        )
+    return tuple(_unique(value, key, where))
+
+
+def _unique(values: list, key: str, where: str) -> list:
+    seen: list = []
+    for v in values:
+        if v in seen:
+            raise SpecError(f"{where}: {key} names {v!r} twice; expected each at most once")
+        seen.append(v)
+    return seen
+
+
+def _scene_list(value: Any, key: str, where: str) -> tuple[str, ...]:
+    if not (isinstance(value, list) and value and all(isinstance(s, str) for s in value)):
+        raise SpecError(
+            f"{where}: {key} must be a non-empty list of {', '.join(SCENES)}, got {value!r}"
+        )
+    for s in value:
+        if s not in SCENES:
+            raise SpecError(f"{where}: {key}: unknown scene {s!r}; expected {', '.join(SCENES)}")
+    return tuple(_unique(value, key, where))
 
 
 def _row(raw: Any, where: str) -> SpecRow:
@@ -271,6 +301,12 @@ def _row(raw: Any, where: str) -> SpecRow:
         )
     for t in tables:
         _check_table(t, where)
+    _unique(tables, "tables", where)
+    if "weights" in raw and not isinstance(raw["weights"], str):
+        raise SpecError(
+            f"{where}: weights must be a checkpoint, a folder or \"official\" (a string), "
+            f"got {raw['weights']!r}"
+        )
     if "weights" in raw and "train" in raw:
         raise SpecError(f"{where}: give weights (evaluate them) or [row.train] (train), not both")
     options = raw.get("options", {})
@@ -285,12 +321,7 @@ def _row(raw: Any, where: str) -> SpecRow:
         if not isinstance(t, dict):
             raise SpecError(f"{where}: train must be a table")
         _unknown(t, TRAIN_KEYS, f"{where} train")
-        scenes = tuple(t.get("scenes", SCENES))
-        for s in scenes:
-            if s not in SCENES:
-                raise SpecError(
-                    f"{where}: train.scenes: unknown scene {s!r}; expected {', '.join(SCENES)}"
-                )
+        scenes = _scene_list(t.get("scenes", list(SCENES)), "train.scenes", where)
         config = t.get("config", {})
         if not isinstance(config, dict):
             raise SpecError(f"{where}: train.config must be a table of TrainConfig keys")
@@ -303,12 +334,7 @@ def _row(raw: Any, where: str) -> SpecRow:
         train = TrainPlan(scenes, _int_list(t.get("seeds", [0]), "train.seeds", where), config)
     scenes = None
     if "scenes" in raw:
-        scenes = raw["scenes"]
-        if not (isinstance(scenes, list) and scenes and all(s in SCENES for s in scenes)):
-            raise SpecError(
-                f"{where}: scenes must be a non-empty list of {', '.join(SCENES)}, got {scenes!r}"
-            )
-        scenes = tuple(scenes)
+        scenes = _scene_list(raw["scenes"], "scenes", where)
     return SpecRow(
         name=raw["name"],
         model=raw["model"],

@@ -81,6 +81,7 @@ def evaluate(
                 f"predict(batch, *, num_samples, ...)); {type(model).__name__} lacks "
                 f"{', '.join(missing) or 'a callable predict'}"
             )
+        check_predictor(model)
         name, predictor = str(model.meta.name), model
     spec = EvalSpec(
         model=name,
@@ -110,6 +111,23 @@ def evaluate(
     return result
 
 
+def check_predictor(model: Any) -> None:
+    """What evaluation reads of a predictor object, checked before any data is read."""
+    kind = type(model).__name__
+    if not callable(model.predict):
+        raise TypeError(
+            f"{kind}.predict is a {type(model.predict).__name__}, not callable; expected "
+            "a method predict(batch, *, num_samples, noise)"
+        )
+    meta = model.meta
+    name = getattr(meta, "name", None)
+    if not isinstance(name, str) or not name:
+        raise TypeError(
+            f"{kind}.meta is a {type(meta).__name__}; expected an object with a name (a "
+            "non-empty string), e.g. trajbench.models.base.ModelMeta"
+        )
+
+
 def load_results(reports_dir: str | os.PathLike = "reports") -> pd.DataFrame:
     """Every stored result under ``reports_dir`` (searched recursively) as one tidy frame.
 
@@ -117,7 +135,8 @@ def load_results(reports_dir: str | os.PathLike = "reports") -> pd.DataFrame:
     ``reports_dir``) and provenance: ``commit``, ``dirty``, ``trajbench_version``,
     ``torch_version``, ``created``, ``model_distribution``, ``model_version``. JSON
     files that are not results (gates, summaries) are passed over; a result written
-    with another schema version is skipped with a warning naming it.
+    with another schema version, or holding a value no metric takes (a negative
+    distance, an infinite or non-numeric value), is skipped with a warning naming it.
     """
     import pandas as pd
 
@@ -138,10 +157,11 @@ def load_results(reports_dir: str | os.PathLike = "reports") -> pd.DataFrame:
             continue
         try:
             result = EvalResult.from_dict(doc)
-        except (ValueError, TypeError) as e:
+            frame = result.to_frame()
+        except (ValueError, TypeError, AttributeError) as e:
+            # one bad file is that file's problem: named and passed over, the rest load
             warnings.warn(f"{path}: {e}; skipped", stacklevel=2)
             continue
-        frame = result.to_frame()
         frame.insert(0, "file", path.relative_to(root).as_posix())
         for col, value in provenance_columns(result.provenance).items():
             frame[col] = value

@@ -11,7 +11,7 @@ from typing import Any
 from trajbench.bench.device import resolve_device
 from trajbench.bench.provenance import provenance
 from trajbench.bench.weights import load_model, resolve_weights
-from trajbench.cli.args import unique
+from trajbench.cli.args import check_metric_options, check_sample_memory, unique
 from trajbench.datasets.scenes import SCENES, data_checksums, load_split, split_files
 from trajbench.datasets.window import Window
 from trajbench.models.registry import create_model
@@ -63,8 +63,12 @@ class EvalSpec:
             self.metrics = list(self.metrics)
             for m in self.metrics:
                 resolve_metrics(m)
+        if not self.metrics:
+            raise ValueError("metrics names no metric; expected 'core', 'all' or metric names")
+        check_metric_options(self.options, "metric option")
         check_choice("split", self.split, SPLIT_CHOICES)
         check_at_least("k", self.k, 1)
+        check_sample_memory(self.k, 1, "k")  # one window's samples must fit, before any work
         check_at_least("batch_size", self.batch_size, 1)
         self.seeds = [int(s) for s in self.seeds]
         if not self.seeds:

@@ -62,16 +62,18 @@ def open_unit(text: str) -> float:
     return value
 
 
-def check_metric_options(options: Mapping[str, Any]) -> None:
+def check_metric_options(options: Mapping[str, Any], flag: str = "--metric-option") -> None:
     """An option no metric reads would be silently ignored: refuse it, naming the known."""
     import difflib
 
+    if not isinstance(options, Mapping):
+        raise ValueError(f"{flag}s must map option names to values, got {options!r}")
     for name in options:
         if name not in METRIC_OPTIONS:
             close = difflib.get_close_matches(name, METRIC_OPTIONS, n=1)
             hint = f"did you mean {close[0]!r}? " if close else ""
             raise ValueError(
-                f"unknown --metric-option {name!r}; {hint}expected one of "
+                f"unknown {flag} {name!r}; {hint}expected one of "
                 + ", ".join(sorted(METRIC_OPTIONS))
             )
 
@@ -89,10 +91,12 @@ def check_sample_memory(k: int, batch_size: int, flag: str = "--k") -> None:
     have = _memory_bytes()
     if have is not None and need > have:
         gib = 2**30
+        batch = f" with --batch-size {batch_size}" if batch_size > 1 else ""
         raise ValueError(
-            f"{flag} {k} with --batch-size {batch_size} needs at least {need / gib:.1f} GiB for "
-            f"the samples of one batch (K x windows x {PRED_LEN} steps x 2 x 4 bytes, one agent "
-            f"per window); this machine has {have / gib:.1f} GiB: lower {flag} or --batch-size"
+            f"{flag} {k}{batch} needs at least {need / gib:.1f} GiB for the samples of one "
+            f"batch (K x windows x {PRED_LEN} steps x 2 x 4 bytes, one agent per window); "
+            f"this machine has {have / gib:.1f} GiB: lower {flag}"
+            + (" or --batch-size" if batch else "")
         )
 
 

@@ -48,6 +48,46 @@ class SceneResult:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
+# metrics whose values may be negative (log densities); every other one is a distance,
+# a fraction, a count or an error and is >= 0
+SIGNED_UNITS = ("nats",)
+
+
+def check_scene(s: Any) -> None:
+    """A stored scene's values: numbers a metric can take, or a ValueError saying which is
+    not (a result written by hand or by another tool is read here too)."""
+    import math
+
+    if not isinstance(s, dict):
+        raise ValueError(f"a scene is a {type(s).__name__}; expected an object")
+    where = f"scene {s.get('scene')!r}"
+    for key in ("metrics", "metrics_std"):
+        values = s.get(key, {})
+        if not isinstance(values, dict):
+            raise ValueError(f"{where}: {key} is a {type(values).__name__}; expected an object")
+        for m, v in values.items():
+            if v is None:
+                continue
+            ok = not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+            signed = key == "metrics" and _unit(m) in SIGNED_UNITS
+            if not ok or (v < 0 and not signed):
+                floor = "" if signed else " >= 0"
+                raise ValueError(f"{where}: {m} is {v!r}; expected a finite number{floor} or null")
+    for key in ("num_windows", "num_agents"):
+        v = s.get(key)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise ValueError(f"{where}: {key} is {v!r}; expected a whole number >= 0")
+
+
+def _unit(metric: str) -> str | None:
+    from trajbench.protocols.metric_registry import get_metric
+
+    try:
+        return get_metric(metric).unit
+    except KeyError:  # a metric of a plugin not installed here: its sign is unknown
+        return "nats"
+
+
 @dataclass
 class EvalResult:
     model: str
@@ -82,6 +122,8 @@ class EvalResult:
         try:
             if not isinstance(d["scenes"], list):
                 raise TypeError("scenes is not a list")
+            for s in d["scenes"]:
+                check_scene(s)
             d = _renamed_metrics(d)
             scenes = [SceneResult(**s) for s in d["scenes"]]
             return EvalResult(**{**d, "scenes": scenes})

@@ -74,5 +74,3 @@ def test_load_results_refuses_impossible_values_naming_the_file(root, tmp_path):
     assert "negative.json: scene 'eth': ade is -5.0; expected a finite number >= 0" in said
     assert "infinite.json: scene 'eth': ade is inf" in said
     assert "junk.json: scene 'eth': metrics is a str" in said
-    with pytest.raises(ValueError, match="negative.json: unreadable result: .*ade is -5.0"):
-        trajbench.protocols.results.EvalResult.load(out / "negative.json")

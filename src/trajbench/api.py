@@ -140,7 +140,7 @@ def load_results(reports_dir: str | os.PathLike = "reports") -> pd.DataFrame:
     """
     import pandas as pd
 
-    from trajbench.protocols.results import EvalResult, tidy_columns
+    from trajbench.protocols.results import EvalResult, check_scene, tidy_columns
 
     root = Path(reports_dir)
     if not root.is_dir():
@@ -156,6 +156,8 @@ def load_results(reports_dir: str | os.PathLike = "reports") -> pd.DataFrame:
         if not (isinstance(doc, dict) and {"model", "scenes", "provenance"} <= set(doc)):
             continue
         try:
+            for scene in doc["scenes"] if isinstance(doc["scenes"], list) else [None]:
+                check_scene(scene)
             result = EvalResult.from_dict(doc)
             frame = result.to_frame()
         except (ValueError, TypeError, AttributeError) as e:

@@ -55,7 +55,8 @@ SIGNED_UNITS = ("nats",)
 
 def check_scene(s: Any) -> None:
     """A stored scene's values: numbers a metric can take, or a ValueError saying which is
-    not (a result written by hand or by another tool is read here too)."""
+    not (``load_results`` reads results written by hand or by other tools; ``paper``
+    checks its planned results against its own ranges)."""
     import math
 
     if not isinstance(s, dict):
@@ -69,10 +70,12 @@ def check_scene(s: Any) -> None:
             if v is None:
                 continue
             ok = not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
-            signed = key == "metrics" and _unit(m) in SIGNED_UNITS
-            if not ok or (v < 0 and not signed):
-                floor = "" if signed else " >= 0"
-                raise ValueError(f"{where}: {m} is {v!r}; expected a finite number{floor} or null")
+            unit = _unit(m) if key == "metrics" else "std"
+            lo = -math.inf if unit in SIGNED_UNITS else 0.0
+            hi = 1.0 if unit == "fraction" else math.inf
+            if not ok or not lo <= v <= hi:
+                want = "" if unit in SIGNED_UNITS else " >= 0" if hi > 1 else " in [0, 1]"
+                raise ValueError(f"{where}: {m} is {v!r}; expected a finite number{want} or null")
     for key in ("num_windows", "num_agents"):
         v = s.get(key)
         if isinstance(v, bool) or not isinstance(v, int) or v < 0:
@@ -122,8 +125,6 @@ class EvalResult:
         try:
             if not isinstance(d["scenes"], list):
                 raise TypeError("scenes is not a list")
-            for s in d["scenes"]:
-                check_scene(s)
             d = _renamed_metrics(d)
             scenes = [SceneResult(**s) for s in d["scenes"]]
             return EvalResult(**{**d, "scenes": scenes})

@@ -97,46 +97,164 @@ def evaluate_case(case: MetricCase, data_root: Path, model=None) -> dict[str, fl
 _CASE_FIELDS = {f.name for f in dataclasses.fields(MetricCase)}
 
 
-def load_cases(path: Path) -> tuple[list[MetricCase], float | dict[str, float]]:
-    """The cases of a gate file and its default tolerance (a number or metric -> number)."""
+def _read_json(path: Path) -> Any:
     try:
-        with open(path) as f:
-            spec = json.load(f)
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        with open(path, encoding="utf-8") as f:
+            return json.load(f)
+    except (ValueError, UnicodeDecodeError) as e:  # JSONDecodeError is a ValueError
         raise GateError(f"{path}: not a gate file ({type(e).__name__}: {e})") from None
+
+
+def load_cases(path: Path) -> tuple[list[MetricCase], float | dict[str, float]]:
+    """The cases of a gate file and its default tolerance (a number or metric -> number);
+    every value is checked here, before anything is evaluated."""
+    spec = _read_json(path)
     if not isinstance(spec, dict) or not isinstance(spec.get("cases"), list):
         raise GateError(f"{path}: expected an object with 'cases' (and 'tolerance')")
-    cases = []
-    for i, c in enumerate(spec["cases"]):
-        unknown = sorted(set(c) - _CASE_FIELDS)
-        missing = sorted({"model", "scene"} - set(c))
-        if unknown or missing:
-            what = f"unknown key(s) {', '.join(unknown)}" if unknown else ""
-            what += ("; " if unknown and missing else "") + (
-                f"missing {', '.join(missing)}" if missing else ""
-            )
-            raise GateError(
-                f"{path}: case {i}: {what}; a case takes {', '.join(sorted(_CASE_FIELDS))}"
-            )
-        case = MetricCase(**{"weights": None, **c})
-        if case.expected is not None and not isinstance(case.expected, dict):
-            raise GateError(
-                f"{path}: case {i} ({case.model}:{case.scene}): expected is not an object"
-            )
-        for m, v in (case.expected or {}).items():
-            _check_number(path, f"case {i} ({case.model}:{case.scene}) expected {m}", v)
-        cases.append(case)
+    unknown = sorted(set(spec) - {"cases", "tolerance"})
+    if unknown:
+        raise GateError(f"{path}: unknown key(s) {', '.join(unknown)}; expected cases, tolerance")
+    cases = [_case(path, i, c) for i, c in enumerate(spec["cases"])]
     tolerance = spec.get("tolerance", DEFAULT_TOLERANCE)
-    for m, v in tolerance.items() if isinstance(tolerance, dict) else [("", tolerance)]:
-        _check_number(path, f"tolerance {m}".rstrip(), v)
+    _check_tolerance(path, "tolerance", tolerance)
     return cases, tolerance
 
 
-def _check_number(path: Path, what: str, value) -> None:
+def _case(path: Path, i: int, c: Any) -> MetricCase:
+    if not isinstance(c, dict):
+        raise GateError(f"{path}: case {i} is a {type(c).__name__}; expected an object")
+    unknown = sorted(set(c) - _CASE_FIELDS)
+    missing = sorted({"model", "scene"} - set(c))
+    if unknown or missing:
+        what = f"unknown key(s) {', '.join(unknown)}" if unknown else ""
+        what += ("; " if unknown and missing else "") + (
+            f"missing {', '.join(missing)}" if missing else ""
+        )
+        raise GateError(
+            f"{path}: case {i}: {what}; a case takes {', '.join(sorted(_CASE_FIELDS))}"
+        )
+    where = f"{path}: case {i} ({c.get('model')}:{c.get('scene')})"
+    _check_case_values(where, c)
+    return MetricCase(**{"weights": None, **c})
+
+
+def _check_case_values(where: str, c: dict[str, Any]) -> None:
+    from trajbench.cli.args import check_metric_options, check_sample_memory
+    from trajbench.datasets.scenes import SCENES
+    from trajbench.protocols.metric_registry import get_metric
+
+    def fail(key: str, want: str) -> None:
+        raise GateError(f"{where}: {key} is {_shown(c[key])}; expected {want}")
+
+    if not isinstance(c["model"], str) or not c["model"]:
+        fail("model", "a model name (a string)")
+    if c["scene"] not in SCENES:
+        fail("scene", f"one of {', '.join(SCENES)}")
+    if c.get("weights") is not None and not isinstance(c["weights"], str):
+        fail("weights", "a string or null")
+    for key, lo in (("k", 1), ("seed", 0)):
+        v = c.get(key, lo)
+        if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+            fail(key, f"a whole number >= {lo}")
+    if c.get("split", "test") not in ("test", "val"):
+        fail("split", "test or val")
+    for key in ("expected", "options", "metric_options"):
+        if key in c and not isinstance(c[key], dict):
+            want = "an object of metric -> value" if key == "expected" else "an object"
+            if key == "metric_options":
+                want = "an object (metric_options must map option names to values)"
+            fail(key, want)
+    for m, v in c.get("expected", {}).items():
+        if v is not None:  # null: the metric is undefined for this model
+            _check_number(Path(where), f"expected {m}", v)
+    metrics = c.get("metrics")
+    if metrics is not None and not (
+        isinstance(metrics, list) and metrics and all(isinstance(m, str) for m in metrics)
+    ):
+        fail("metrics", "a list of metric names")
+    try:
+        for m in [*(metrics or []), *c.get("expected", {})]:
+            get_metric(m)
+        check_metric_options(c.get("metric_options", {}), "metric option")
+        check_sample_memory(c.get("k", 20), 1, "k")
+    except (KeyError, ValueError) as e:
+        raise GateError(f"{where}: {str(e).strip(chr(34) + chr(39))}") from None
+    if "tolerance" in c and c["tolerance"] is not None:
+        _check_tolerance(Path(where), "tolerance", c["tolerance"])
+
+
+def _shown(value: Any) -> str:
+    if value is None:
+        return "null"
+    if isinstance(value, (dict, list)):
+        return f"a {type(value).__name__}"
+    return repr(value)
+
+
+def _check_tolerance(path: Path, what: str, tolerance: Any) -> None:
+    items = tolerance.items() if isinstance(tolerance, dict) else [("", tolerance)]
+    for m, v in items:
+        _check_number(path, f"{what} {m}".rstrip(), v, lo=0.0)
+
+
+def _check_number(path: Path, what: str, value, lo: float = -float("inf")) -> None:
     import math
 
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ValueError(f"{path}: {what} is {value!r}; expected a finite number")
+    ok = not isinstance(value, bool) and isinstance(value, (int, float))
+    if not ok or not math.isfinite(value) or value < lo:
+        floor = f" >= {lo:g}" if lo > -math.inf else ""
+        raise GateError(f"{path}: {what} is {value!r}; expected a finite number{floor}")
+
+
+BOUND_KEYS = ("min", "max")
+
+
+def load_bounds(path: Path) -> dict[str, dict[str, Any]]:
+    """A timing file: gate name -> bounds (``min``/``max``), a latency gate adding its
+    ``model``, ``reference`` and settings; checked before anything is measured."""
+    doc = _read_json(path)
+    if not isinstance(doc, dict):
+        raise GateError(f"{path}: expected an object of gate name -> bounds, got a "
+                        f"{type(doc).__name__}")  # fmt: skip
+    for name, entry in doc.items():
+        if not isinstance(entry, dict):
+            raise GateError(f"{path}: {name} is {_shown(entry)}; expected an object with "
+                            "min and/or max")  # fmt: skip
+        latency = name not in BUILTIN_RATIOS
+        allowed = _LATENCY_KEYS if latency else set(BOUND_KEYS)
+        unknown = sorted(set(entry) - allowed)
+        if unknown:
+            raise GateError(f"{path}: {name}: unknown key(s) {', '.join(unknown)}; it takes "
+                            f"{', '.join(sorted(allowed))}")  # fmt: skip
+        if latency and ("model" not in entry or "reference" not in entry):
+            raise GateError(
+                f"{path}: timing gate {name!r} is neither a built-in ratio "
+                f"({', '.join(BUILTIN_RATIOS)}) nor a latency gate with 'model' and 'reference'"
+            )
+        for key in BOUND_KEYS:
+            if key in entry:
+                _check_number(path, f"{name} {key}", entry[key])
+        if "min" in entry and "max" in entry and entry["min"] > entry["max"]:
+            raise GateError(f"{path}: {name}: min {entry['min']} is above max {entry['max']}")
+        if latency:
+            _check_latency(path, name, entry)
+    return doc
+
+
+def _check_latency(path: Path, name: str, entry: dict[str, Any]) -> None:
+    for key in ("model", "reference"):
+        if not isinstance(entry[key], str):
+            raise GateError(f"{path}: {name} {key} is {_shown(entry[key])}; expected a name")
+    for key in ("weights", "reference_weights", "scene"):
+        if entry.get(key) is not None and not isinstance(entry[key], str):
+            raise GateError(f"{path}: {name} {key} is {_shown(entry[key])}; expected a string")
+    for key in ("options", "reference_options"):
+        if key in entry and not isinstance(entry[key], dict):
+            raise GateError(f"{path}: {name} {key} is {_shown(entry[key])}; expected an object")
+    for key in ("windows", "repeats"):
+        v = entry.get(key, 1)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise GateError(f"{path}: {name} {key} is {v!r}; expected a whole number >= 1")
 
 
 DEFAULT_TOLERANCE = 0.002

@@ -8,7 +8,6 @@ is in ``reports/gates/README.md`` and docs/plugins.md.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from tabulate import tabulate
@@ -16,6 +15,7 @@ from tabulate import tabulate
 from trajbench.atomic import atomic_write_json
 from trajbench.bench.gates import (
     evaluate_case,
+    load_bounds,
     load_cases,
     measure_ratios,
     metric_gate,
@@ -55,8 +55,7 @@ def run(args) -> int:
             print(f"updated {metric_file}")
         results += metric_gate(cases, tol, data_root, gate_file=metric_file)
     if not args.skip_timing and timing_file.is_file():
-        with open(timing_file) as f:
-            bounds = json.load(f)
+        bounds = load_bounds(timing_file)
         ratios = measure_ratios(bounds, data_root)
         atomic_write_json(gates / "last_timing_ratios.json", ratios)
         results += timing_gate(ratios, bounds)

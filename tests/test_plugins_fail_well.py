@@ -143,3 +143,58 @@ def test_a_model_object_is_no_name():
 
     with pytest.raises(TypeError, match="pass it to trajbench.evaluate"):
         create_model(Obj())
+
+
+# -- plugins that would take everything down (issue 27) -------------------------------
+
+
+def _dist(root, name, version, entry_points):
+    info = root / f"{name}-{version}.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {name}\nVersion: {version}\n")
+    (info / "entry_points.txt").write_text("[trajbench.models]\n" + entry_points)
+
+
+@pytest.fixture
+def hostile(tmp_path, monkeypatch):
+    """A factory returning None, a module running argparse at import, and one name that
+    two distributions both install (each in its own folder on the path)."""
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.mkdir(), b.mkdir()
+    (a / "hostile_none.py").write_text("def make(**kw):\n    return None\n")
+    (a / "hostile_exit.py").write_text("import argparse\nargparse.ArgumentParser().parse_args(['--x'])\n")  # noqa: E501
+    (a / "twin_a.py").write_text(PLUGIN.replace("fw_lin", "twin"))
+    (b / "twin_b.py").write_text(PLUGIN.replace("fw_lin", "twin"))
+    _dist(a, "hostile", "1.0", "h_none = hostile_none:make\nh_exit = hostile_exit:make\n"
+                                "twin = twin_a:make_lin\n")  # fmt: skip
+    _dist(b, "twinb", "2.0", "twin = twin_b:make_lin\n")
+    monkeypatch.syspath_prepend(str(b))
+    monkeypatch.syspath_prepend(str(a))
+    reset_registry_cache()
+    yield tmp_path
+    for mod in ("hostile_none", "hostile_exit", "twin_a", "twin_b"):
+        sys.modules.pop(mod, None)
+    monkeypatch.undo()
+    reset_registry_cache()
+
+
+def test_hostile_plugins_are_warnings_and_every_other_model_works(hostile, tmp_path, capsys):
+    from synthetic_root import synthetic_root
+
+    with pytest.warns(PluginWarning) as record:
+        names = list_models()
+    said = " | ".join(str(w.message) for w in record)
+    assert "h_exit = hostile_exit:make" in said and "SystemExit" in said
+    assert "'twin' is installed by two distributions" in said and "twinb 2.0" in said
+    assert "twin" not in names and "h_exit" not in names and "constant_velocity" in names
+    with pytest.raises(ValueError, match=r"model 'h_none': its factory returned None"):
+        create_model("h_none")
+    with pytest.raises(KeyError, match="installed by two distributions"):
+        create_model("twin")
+    assert cli_main(["list"]) == 0
+    out = capsys.readouterr().out
+    assert "constant_velocity" in out and "h_none" in out and "returned None" in out
+    root = synthetic_root(tmp_path / "data", scenes=("eth",))
+    args = ["eval", "--model", "constant_velocity", "--scenes", "eth", "--data-root", str(root),
+            "--no-progress"]  # fmt: skip
+    assert cli_main(args) == 0

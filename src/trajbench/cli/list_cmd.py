@@ -29,7 +29,8 @@ def run(args) -> int:
         except Exception as e:  # one plugin's bug must not hide the other models
             rows.append([name, "-", origin, f"cannot be built: {type(e).__name__}: {e}"])
             continue
-        rows.append([name, f"{parameter_count(model):,}", origin, model.meta.description])
+        about = getattr(model.meta, "description", "")
+        rows.append([name, f"{parameter_count(model):,}", origin, about])
     for name, why in broken_plugins().items():
         rows.append([name, "-", "-", f"not loaded: {why}"])
     headers = ["model", "params", "from", "description"]

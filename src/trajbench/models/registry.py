@@ -38,6 +38,7 @@ Factory = Callable[..., Predictor]
 _REGISTRY: dict[str, Factory] = {}
 _SOURCES: dict[str, dict[str, Any]] = {}  # plugin name -> distribution, version, entry point
 _BROKEN: dict[str, str] = {}  # plugin name -> why it could not be loaded
+_CLASHED: dict[str, list[str]] = {}  # plugin name -> the entry points that provide it
 _loaded = False
 
 
@@ -84,8 +85,10 @@ def _describe(ep) -> str:
 
 
 def _load_entry_point(ep) -> None:
-    if ep.name in _REGISTRY:
-        if ep.name not in _SOURCES:
+    if ep.name in _REGISTRY or ep.name in _BROKEN:
+        if ep.name in _SOURCES or ep.name in _CLASHED:
+            _clash(ep)
+        elif ep.name not in _BROKEN:
             warnings.warn(
                 f"{_describe(ep)} is named like the built-in model {ep.name!r} and is "
                 "ignored; rename the entry point",
@@ -95,7 +98,9 @@ def _load_entry_point(ep) -> None:
         return
     try:
         factory = ep.load()
-    except Exception as e:  # a plugin's bug must not take the other models down
+    # a plugin's bug must not take the other models down, not even an exit at import
+    # (argparse run at import time raises SystemExit)
+    except (Exception, SystemExit) as e:
         _BROKEN[ep.name] = f"{_describe(ep)} failed to load: {type(e).__name__}: {e}"
         warnings.warn(f"{_BROKEN[ep.name]}; it is skipped", PluginWarning, stacklevel=3)
         return
@@ -104,12 +109,26 @@ def _load_entry_point(ep) -> None:
         warnings.warn(f"{_BROKEN[ep.name]}; it is skipped", PluginWarning, stacklevel=3)
         return
     _REGISTRY[ep.name] = factory
+    _CLASHED[ep.name] = [_describe(ep)]
     dist = getattr(ep, "dist", None)
     _SOURCES[ep.name] = {
         "distribution": dist.name if dist is not None else None,
         "version": dist.version if dist is not None else None,
         "entry_point": f"{ep.name} = {ep.value}",
     }
+
+
+def _clash(ep) -> None:
+    """One name from two distributions: which one runs would depend on the order of the
+    path, so neither does (issue 27); the warning names both."""
+    _CLASHED[ep.name].append(_describe(ep))
+    _REGISTRY.pop(ep.name, None)
+    _SOURCES.pop(ep.name, None)
+    _BROKEN[ep.name] = (
+        f"model {ep.name!r} is installed by two distributions ({'; '.join(_CLASHED[ep.name])}); "
+        "uninstall one of them"
+    )
+    warnings.warn(f"{_BROKEN[ep.name]}; it is skipped", PluginWarning, stacklevel=4)
 
 
 def reset_registry_cache() -> None:
@@ -119,6 +138,7 @@ def reset_registry_cache() -> None:
         _REGISTRY.pop(name, None)
     _SOURCES.clear()
     _BROKEN.clear()
+    _CLASHED.clear()
     _loaded = False
 
 
@@ -202,13 +222,30 @@ def create_model(name: str, weights: str | None = None, **overrides) -> Predicto
         if "unexpected keyword argument" in str(e):
             raise ValueError(f"model {name!r}: {e}") from e
         raise
+    except SystemExit as e:  # a plugin's factory must not end the whole command
+        raise ValueError(f"model {name!r}: its factory called exit ({e.code!r})") from None
     except RuntimeError as e:
         if weights is not None and "loading state_dict" in str(e):
             raise _mismatch(name, weights, overrides, e) from e
         raise
+    _check_built(name, model)
     if weights is not None and not takes_weights:
         _load_into(name, model, weights, overrides)
     return model
+
+
+def _check_built(name: str, model: object) -> None:
+    """A factory's result must be a predictor; anything else fails here, naming the
+    model, instead of in whatever reads ``model.meta`` first."""
+    if model is None or not callable(getattr(model, "predict", None)):
+        what = "None" if model is None else f"a {type(model).__name__} without a predict method"
+        raise ValueError(f"model {name!r}: its factory returned {what}; expected a predictor")
+    meta_name = getattr(getattr(model, "meta", None), "name", None)
+    if not isinstance(meta_name, str) or not meta_name:
+        raise ValueError(
+            f"model {name!r}: its factory returned a {type(model).__name__} whose meta has "
+            "no name; expected a ModelMeta"
+        )
 
 
 def _load_into(name: str, model: object, weights: str, overrides: dict) -> None:

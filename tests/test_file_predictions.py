@@ -147,3 +147,67 @@ def test_windows_with_equal_observations_get_their_own_answers(setup):
     write(preds, arrays)
     ev = evaluate_windows(FilePredictions(preds, {"eth": pair}), pair, metrics=["ade"], k=1)
     assert ev.values["ade"] == pytest.approx(50 * 2**0.5 / 2, rel=1e-5)
+
+
+def _bomb(path, wid, shape):
+    """An .npz whose one member declares ``shape`` (float64) but holds no data: its
+    header alone says how much a reader would allocate."""
+    import zipfile
+
+    header = np.lib.format.header_data_from_array_1_0(np.zeros((1,)))
+    header["shape"] = shape
+    with zipfile.ZipFile(path, "w") as z, z.open(f"samples/{wid}.npy", "w") as f:
+        np.lib.format.write_array_header_1_0(f, header)
+
+
+@pytest.mark.parametrize(
+    "damage, message",
+    [
+        ("empty_npz", r"eth\.npz: not a readable prediction file"),
+        ("truncated_npz", r"eth\.npz: not a readable prediction file"),
+        ("object_array", r"has dtype object; expected numbers"),
+        ("nan_mu", r"mu holds NaN or infinite values"),
+        ("inf_sigma", r"sigma must be > 0 and finite"),
+        ("nan_samples", r"samples hold NaN or infinite positions"),
+        ("bomb", r"samples declares 50000000 along its first axis; expected at most 10000"),
+        ("both", r"both eth\.npz and eth\.jsonl hold predictions"),
+        ("huge_int", r"eth\.jsonl:1: expected a JSON object .*holding numbers"),
+        ("jsonl_list", r"eth\.jsonl:1: expected a JSON object"),
+        ("jsonl_not_utf8", r"eth\.jsonl: not UTF-8"),
+        ("meta_list", r"meta\.json: holds a list; expected a JSON object"),
+        ("meta_cut", r"meta\.json: not readable JSON"),
+        ("meta_number", r"meta\.json: name must be text"),
+    ],
+)
+def test_damaged_prediction_files_are_one_line_errors(setup, damage, message):
+    _, windows, preds = setup
+    arrays = cv_arrays(windows, gaussian=True)
+    first = window_id(windows[0])
+    path = preds / "eth.npz"
+    preds.mkdir()
+    if damage in ("nan_mu", "inf_sigma", "nan_samples"):
+        field = {"nan_mu": "mu", "inf_sigma": "sigma", "nan_samples": "samples"}[damage]
+        arrays[f"{field}/{first}"][0, 3, 0, 0] = np.nan if "nan" in damage else np.inf
+    if damage == "object_array":
+        with pytest.raises(PredictionFileError, match=message):
+            np.savez(path, **{**arrays, f"samples/{first}": np.array([None, 1], dtype=object)})
+            FilePredictions(preds, {"eth": windows})
+        return
+    write(preds, arrays)
+    if damage == "empty_npz":
+        path.write_bytes(b"")
+    elif damage == "truncated_npz":
+        path.write_bytes(path.read_bytes()[:300])
+    elif damage == "bomb":
+        _bomb(path, first, (50_000_000, 12, windows[0].num_agents, 2))
+    elif damage in ("both", "huge_int", "jsonl_list", "jsonl_not_utf8"):
+        if damage != "both":
+            path.unlink()
+        line = {"huge_int": '{"id": "x", "samples": [1' + "0" * 400 + "]}",
+                "jsonl_list": "[1, 2]", "both": "{}", "jsonl_not_utf8": ""}[damage]  # fmt: skip
+        (preds / "eth.jsonl").write_bytes(line.encode() + (b"\xff" if "utf8" in damage else b""))
+    elif damage.startswith("meta"):
+        text = {"meta_list": "[1]", "meta_cut": '{"name": "x', "meta_number": '{"name": 5}'}
+        (preds / "meta.json").write_text(text[damage])
+    with pytest.raises(PredictionFileError, match=message):
+        FilePredictions(preds, {"eth": windows})

@@ -140,6 +140,21 @@ CASES = {
         ],  # fmt: skip
         "foo",
     ),
+    # issue 27: arguments checked before any work
+    "campaign epochs 0": (
+        ["campaign", "run", "--epochs", "0", "--reports", "{root}/c0"], "--epochs: 0 is not allowed"
+    ),
+    "campaign retries -1": (
+        ["campaign", "run", "--retries", "-1", "--reports", "{root}/c1"], "--retries: -1"
+    ),
+    "unknown model before the data": (
+        ["eval", "--model", "socal_stgcnn", "--data-root", "{root}/nowhere", "--no-progress"],
+        "unknown model 'socal_stgcnn'. Did you mean 'social_stgcnn'",
+    ),
+    "unknown robot model before the data": (
+        ["eval", "--model", "socal_stgcnn", "--protocol", "robot", "--data-root", "{root}/no"],
+        "unknown model 'socal_stgcnn'",
+    ),
     # item 9: --output checked first
     "output is a directory": ([*EVAL, "--output", "{root}"], "is a directory"),
     "compare output is a directory": ([*CMP, "--output", "{root}"], "is a directory"),

@@ -72,6 +72,9 @@ def evaluate(
     if protocol == "robot" and split != "test":
         raise ValueError("split applies to ETH/UCY; the robot protocol scores every window")
     if isinstance(model, str):
+        from trajbench.models.registry import require_model
+
+        require_model(model)
         name, predictor = model, None
     else:
         missing = [a for a in ("meta", "predict") if not hasattr(model, a)]

@@ -49,6 +49,17 @@ def positive_int(text: str) -> int:
     return value
 
 
+def nonnegative_int(text: str) -> int:
+    """argparse type: a whole number >= 0."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{value} is not allowed; expected a whole number >= 0")
+    return value
+
+
 def open_unit(text: str) -> float:
     """argparse type: a number strictly between 0 and 1 (a confidence level)."""
     try:

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from tabulate import tabulate
 
-from trajbench.cli.args import positive_int
+from trajbench.cli.args import nonnegative_int, positive_int
 from trajbench.datasets.scenes import SCENES
 from trajbench.train.campaign import (
     ETH_ONLY,
@@ -32,7 +32,9 @@ def register(sub) -> None:
     p.add_argument("action", choices=("run", "status", "compare"))
     p.add_argument("--reports", default="reports", help="reports folder holding runs/")
     p.add_argument("--seeds", type=positive_int, default=3, help="training seeds 0..N-1")
-    p.add_argument("--seed", type=int, default=None, help="only this training seed")
+    p.add_argument(
+        "--seed", type=nonnegative_int, default=None, help="only this training seed"
+    )
     p.add_argument("--jobs", type=positive_int, default=2, help="runs at a time (one thread each)")
     p.add_argument("--models", default=None, help="comma-separated subset of models")
     p.add_argument(
@@ -42,8 +44,12 @@ def register(sub) -> None:
     )
     p.add_argument("--scenes", default=None, help="comma-separated subset of scenes")
     p.add_argument("--data-root", default=None)
-    p.add_argument("--epochs", type=int, default=None, help="epochs per run (default: paper's)")
-    p.add_argument("--retries", type=int, default=2, help="restarts of a failed run (not diverged)")
+    p.add_argument(
+        "--epochs", type=positive_int, default=None, help="epochs per run (default: paper's)"
+    )
+    p.add_argument(
+        "--retries", type=nonnegative_int, default=2, help="restarts of a failed run (not diverged)"
+    )
     p.add_argument(
         "--executor",
         choices=("local", "ray"),

@@ -129,6 +129,10 @@ def result_table(result: EvalResult, average: bool = True) -> str:
 
 def run(args) -> int:
     check_output(args.output)  # before the work, not after it
+    if args.model:
+        from trajbench.models.registry import require_model
+
+        require_model(args.model)  # before any data is read (issue 27)
     if args.protocol == "robot":
         if args.split != "test":
             raise SystemExit("--split applies to ETH/UCY; the robot protocol scores every window")

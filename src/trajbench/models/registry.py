@@ -190,8 +190,9 @@ def _distribution_of(module: str) -> str | None:
     return dists[0] if dists else None
 
 
-def create_model(name: str, weights: str | None = None, **overrides) -> Predictor:
-    """Build a registered predictor; ``weights`` is a path or a name the model resolves."""
+def require_model(name: str) -> None:
+    """Raise ``UnknownModelError`` (with the close names) unless ``name`` is registered;
+    cheap, for checking a command's arguments before any data is read."""
     if not isinstance(name, str):
         raise TypeError(
             f"a model name must be a string, got {type(name).__name__}; to evaluate a "
@@ -206,6 +207,11 @@ def create_model(name: str, weights: str | None = None, **overrides) -> Predicto
         raise UnknownModelError(
             f"unknown model {name!r}.{hint} Registered: {', '.join(sorted(_REGISTRY))}"
         )
+
+
+def create_model(name: str, weights: str | None = None, **overrides) -> Predictor:
+    """Build a registered predictor; ``weights`` is a path or a name the model resolves."""
+    require_model(name)
     factory = _REGISTRY[name]
     if weights is not None:
         from trajbench.models.checkpoint import stored_model_kwargs

@@ -46,7 +46,11 @@ def register(sub) -> None:
         "the paper's own rows; see docs/plugins.md)",
     )
     p.add_argument("--recompute", action="store_true", help="re-run stale evaluations first")
-    p.add_argument("--force", action="store_true", help="with --recompute: re-run every job")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="with --recompute: re-run every job; with --spec: render over --reports",
+    )
     p.add_argument("--only", default=None, help=f"comma-separated steps: {', '.join(STEPS)}")
     p.add_argument(
         "--rows",
@@ -124,6 +128,20 @@ def load_paper_spec(path: str | None, reports: Path):
         raise SystemExit(f"trajbench paper: {e}") from None
 
 
+def check_spec_out(args, reports: Path, steps: list[str]) -> None:
+    """A spec other than the reports folder's own, rendered over that folder, would
+    replace the paper's tables with the spec's rows (issue 27): it needs --out or --force."""
+    if not args.spec or args.out or args.force or not set(RENDER) & set(steps):
+        return
+    own = reports / "paper.toml"
+    if own.is_file() and Path(args.spec).resolve() == own.resolve():
+        return
+    raise ValueError(
+        f"--spec {args.spec} is not {own}, and the render would replace {reports}'s tables "
+        "and README with its rows; render it elsewhere with --out DIR, or pass --force"
+    )
+
+
 def run(args) -> int:
     if args.threads:
         import torch
@@ -132,6 +150,7 @@ def run(args) -> int:
     reports = Path(args.reports)
     out = Path(args.out) if args.out else reports
     steps = parse_steps(args.only, args.recompute, reports, args.force)
+    check_spec_out(args, reports, steps)
     needs_data = {"results", "latent", "timing"} & set(steps) or args.dry_run
     data_root = resolve_data_root(args.data_root, must_exist=bool(needs_data))
     data = data_root if data_root.is_dir() else None
@@ -193,7 +212,7 @@ def _render(inp, built, steps, reports: Path, out: Path, stage: Path, data) -> N
         paths = paper.write_tables(built, stage) + paper.write_timing(inp, stage)
         print(f"tables: {len(paths)} files in {out / 'tables'}")
     if "figures" in steps:
-        entries = paper_figures.draw_figures(inp, data, stage)
+        entries = paper_figures.draw_figures(inp, data, stage, published=out)
         drawn = [e.stem for e in entries if e.written]
         print(f"figures: {len(drawn)} drawn in {out / 'figures'}")
         for e in entries:

@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import re
 import statistics
+import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict
 from pathlib import Path
@@ -402,8 +403,12 @@ def _ci(row: Mapping[str, Any]) -> tuple[float, float, float]:
     return float(row["diff"]), float(row["lo"]), float(row["hi"])
 
 
-def draw_figures(inp: Inputs, data_root: Path | None, out: Path) -> list[FigureEntry]:
-    """Every figure, and ``figures/index.json`` listing them (with why one is missing)."""
+def draw_figures(
+    inp: Inputs, data_root: Path | None, out: Path, published: Path | None = None
+) -> list[FigureEntry]:
+    """Every figure, and ``figures/index.json`` listing them (with why one is missing);
+    ``published``: the folder the render replaces, whose data figures are kept where this
+    render cannot draw them (see ``keep_published``)."""
     entries = [
         qualitative(inp, data_root, out),
         robot_windows(data_root, out),
@@ -411,8 +416,42 @@ def draw_figures(inp: Inputs, data_root: Path | None, out: Path) -> list[FigureE
         latent_kl(inp, out),
         paired_forest(inp, out),
     ]
+    if published is not None:
+        entries, kept = keep_published(entries, published)
+        for stem in kept:
+            print(f"  kept: {stem}: not redrawn without the data; the published figure stays",
+                  file=sys.stderr)  # fmt: skip
     atomic_write_json(out / "figures" / "index.json", [asdict(e) for e in entries])
     return entries
+
+
+# figures drawn from the data (not from stored results): a render without the data root
+# keeps the published ones rather than dropping them from the README (issue 27)
+DATA_FIGURES = ("qualitative", "robot_windows")
+
+
+def keep_published(
+    entries: Sequence[FigureEntry], published: Path
+) -> tuple[list[FigureEntry], list[str]]:
+    """``entries`` with each data figure this render could not draw replaced by the
+    published entry, where that entry was drawn and its files are still there; and the
+    stems kept so."""
+    old = {e.stem: e for e in figure_entries(published)}
+    out, kept = [], []
+    for e in entries:
+        prev = old.get(e.stem)
+        if (
+            not e.written
+            and e.stem in DATA_FIGURES
+            and prev is not None
+            and prev.written
+            and any(p.name != "index.json" for p in (published / "figures").glob(f"{e.stem}.*"))
+        ):
+            out.append(prev)
+            kept.append(e.stem)
+        else:
+            out.append(e)
+    return out, kept
 
 
 def figure_entries(out: Path) -> list[FigureEntry]:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import tempfile
 import zipfile
 from dataclasses import replace
 from pathlib import Path
@@ -276,7 +277,7 @@ def write_predictions(folder: Path, arrays, as_jsonl: bool) -> Path:
 @SETTINGS
 @given(arrays=mutated_arrays(), as_jsonl=st.booleans(), data=st.data())
 def test_any_prediction_file_scores_or_is_one_line_naming_it(tmp_path, arrays, as_jsonl, data):
-    folder = tmp_path / "preds"
+    folder = Path(tempfile.mkdtemp(dir=tmp_path)) / "preds"  # no file of an earlier example
     path = write_predictions(folder, arrays, as_jsonl)
     path.write_bytes(data.draw(spoiled(path.read_bytes())))
     if data.draw(st.booleans()):

@@ -147,6 +147,9 @@ CASES = {
     "campaign retries -1": (
         ["campaign", "run", "--retries", "-1", "--reports", "{root}/c1"], "--retries: -1"
     ),
+    "campaign seed -1": (
+        ["campaign", "status", "--seed", "-1", "--reports", "{root}"], "--seed: -1 is not allowed"
+    ),
     "unknown model before the data": (
         ["eval", "--model", "socal_stgcnn", "--data-root", "{root}/nowhere", "--no-progress"],
         "unknown model 'socal_stgcnn'. Did you mean 'social_stgcnn'",

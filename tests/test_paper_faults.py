@@ -16,6 +16,7 @@ SPEC = '[[row]]\nname = "mine"\nmodel = "constant_velocity"\ntables = ["table1_c
 def test_a_foreign_spec_does_not_rerender_the_default_reports(tmp_path, capsys):
     reports = tmp_path / "reports"
     reports.mkdir()
+    (reports / "paper.toml").write_text(SPEC.replace("mine", "the_papers"))  # the folder's own
     (tmp_path / "mine.toml").write_text(SPEC)
     args = ["paper", "--spec", str(tmp_path / "mine.toml"), "--reports", str(reports),
             "--only", "tables,readme", "--data-root", str(tmp_path / "no-data")]  # fmt: skip

@@ -139,9 +139,9 @@ def _case(path: Path, i: int, c: Any) -> MetricCase:
 
 
 def _check_case_values(where: str, c: dict[str, Any]) -> None:
-    from trajbench.cli.args import check_metric_options, check_sample_memory
     from trajbench.datasets.scenes import SCENES
     from trajbench.protocols.metric_registry import get_metric
+    from trajbench.protocols.options import check_metric_options, check_sample_memory
 
     def fail(key: str, want: str) -> None:
         raise GateError(f"{where}: {key} is {_shown(c[key])}; expected {want}")

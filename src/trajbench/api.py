@@ -86,6 +86,7 @@ def evaluate(
             )
         check_predictor(model)
         name, predictor = str(model.meta.name), model
+    resolve_data_root(data_root, must_exist=False)  # scene names are this root's (registry)
     spec = EvalSpec(
         model=name,
         weights=weights,

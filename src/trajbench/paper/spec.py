@@ -43,6 +43,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from trajbench.datasets import registry
 from trajbench.datasets.scenes import SCENES
 from trajbench.paths import name_problem
 from trajbench.train.config import ConfigError, TrainConfig
@@ -364,13 +365,14 @@ def _unique(values: list, key: str, where: str) -> list:
 
 
 def _scene_list(value: Any, key: str, where: str) -> tuple[str, ...]:
+    known = registry.scene_names()  # ETH/UCY's five, SDD, described datasets
     if not (isinstance(value, list) and value and all(isinstance(s, str) for s in value)):
         raise SpecError(
-            f"{where}: {key} must be a non-empty list of {', '.join(SCENES)}, got {value!r}"
+            f"{where}: {key} must be a non-empty list of {', '.join(known)}, got {value!r}"
         )
     for s in value:
-        if s not in SCENES:
-            raise SpecError(f"{where}: {key}: unknown scene {s!r}; expected {', '.join(SCENES)}")
+        if s not in known:
+            raise SpecError(f"{where}: {key}: unknown scene {s!r}; expected {', '.join(known)}")
     return tuple(_unique(value, key, where))
 
 

@@ -130,17 +130,14 @@ def load_paper_spec(path: str | None, reports: Path):
 
 
 def check_spec_out(args, reports: Path, steps: list[str]) -> None:
-    """A spec other than the reports folder's own (``<reports>/paper.toml``; the default
-    ``reports`` folder is the paper's even without one), rendered over that folder, would
-    replace the paper's tables with the spec's rows (issue 27): it needs --out or --force."""
+    """A spec other than the reports folder's own (``<reports>/paper.toml``), rendered over
+    that folder, would replace its tables with the spec's rows (issue 27): it needs --out
+    or --force. A folder without a spec of its own is the given spec's to render."""
     if not args.spec or args.out or args.force or not set(RENDER) & set(steps):
         return
     own = reports / "paper.toml"
-    if own.is_file():
-        if Path(args.spec).resolve() == own.resolve():
-            return
-    elif reports.resolve() != Path("reports").resolve():
-        return  # a folder of the spec's own (no paper.toml): nothing of the paper's to lose
+    if not own.is_file() or Path(args.spec).resolve() == own.resolve():
+        return
     raise ValueError(
         f"--spec {args.spec} is not {own}, and the render would replace {reports}'s tables "
         "and README with its rows; render it elsewhere with --out DIR, or pass --force"

@@ -219,7 +219,8 @@ WINDOWS = [
     replace(random_window(n, seed), source="eth_ucy/eth/test/a.txt", start_frame=10.0 * seed)
     for seed, n in enumerate((2, 3, 2))
 ]
-ARRAY_VALUES = st.sampled_from([0.0, 1.0, -1.0, 0.5, float("nan"), float("inf"), 1e308, 2.0])
+ARRAY_VALUES = st.sampled_from([0.0, 1.0, -1.0, 0.5, float("nan"), float("inf"), 1e308, 3e38,
+                                1e-300, 2.0, 1e7])
 
 
 def good_arrays() -> dict[str, np.ndarray]:

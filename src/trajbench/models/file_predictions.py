@@ -38,6 +38,7 @@ MAX_LISTED = 5
 # header, before anything is allocated.
 MAX_PER_WINDOW = 10_000
 NUMERIC_KINDS = "biuf"
+LIMIT_M = 1e6  # positions, displacements and spreads in metres (datasets.parse's bound)
 
 
 class PredictionFileError(ValueError):
@@ -197,10 +198,10 @@ def _check_window(path: Path, wid: str, w: Window, arrays: dict[str, np.ndarray]
         raise PredictionFileError(
             f"{path}: window {wid!r}: {s.shape[0]} samples; expected at most {MAX_PER_WINDOW}"
         )
-    if not np.isfinite(s).all():
+    if not _finite32(s).all():
         raise PredictionFileError(
-            f"{path}: window {wid!r}: samples hold NaN or infinite positions; expected "
-            "finite metres for every agent"
+            f"{path}: window {wid!r}: samples hold NaN or infinite positions (as float32) "
+            "or beyond ±1e6 m; expected finite metres for every agent"
         )
     given = [k for k in GAUSSIAN_KEYS if k in arrays]
     if not given:
@@ -219,18 +220,27 @@ def _check_window(path: Path, wid: str, w: Window, arrays: dict[str, np.ndarray]
                 f"{path}: window {wid!r}: {k} has shape {arrays[k].shape}, expected "
                 f"(M, {', '.join(str(d) for d in want[k][1:])}) with M mixture components"
             )
-    real = np.asarray(w.scored.tolist(), dtype=bool)
-    mu_r, sigma_r, rho_r = mu[:, :, real], sigma[:, :, real], rho[:, :, real]
-    if not np.isfinite(mu_r).all():
+    # evaluation reads the arrays as float32 and checks every agent of the window
+    # (protocols.contract): so must the file, or a 1e300 passes here and fails there
+    sigma32, rho32 = sigma.astype(np.float32), rho.astype(np.float32)
+    if not _finite32(mu).all():
         raise PredictionFileError(
-            f"{path}: window {wid!r}: mu holds NaN or infinite values; expected finite "
-            "displacements for every scored agent"
+            f"{path}: window {wid!r}: mu holds NaN or infinite values (as float32) or "
+            "beyond ±1e6 m; expected finite displacements for every agent"
         )
-    if not (np.isfinite(sigma_r) & (sigma_r > 0)).all() or not (np.abs(rho_r) < 1).all():
+    if not (_finite32(sigma) & (sigma32 > 0)).all() or not (np.abs(rho32) < 1).all():
         raise PredictionFileError(
-            f"{path}: window {wid!r}: sigma must be > 0 and finite, and |rho| < 1, for "
-            "every scored agent"
+            f"{path}: window {wid!r}: sigma must be > 0 and finite (<= 1e6 m), and "
+            "|rho| < 1 (as float32), for every agent"
         )
+
+
+def _finite32(a: np.ndarray) -> np.ndarray:
+    """Finite once cast to float32 (what evaluation computes in) and within ±1e6 m, as
+    the data's positions are: beyond that a float32 squared distance overflows."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        a32 = a.astype(np.float32)
+        return np.isfinite(a32) & (np.abs(a32) <= LIMIT_M)
 
 
 class FilePredictions:

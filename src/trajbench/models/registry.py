@@ -243,9 +243,14 @@ def create_model(name: str, weights: str | None = None, **overrides) -> Predicto
 def _check_built(name: str, model: object) -> None:
     """A factory's result must be a predictor; anything else fails here, naming the
     model, instead of in whatever reads ``model.meta`` first."""
-    if model is None or not callable(getattr(model, "predict", None)):
-        what = "None" if model is None else f"a {type(model).__name__} without a predict method"
-        raise ValueError(f"model {name!r}: its factory returned {what}; expected a predictor")
+    if model is None:
+        raise ValueError(f"model {name!r}: its factory returned None; expected a predictor")
+    predict = getattr(model, "predict", None)
+    if predict is not None and not callable(predict):  # a training-only model has none
+        raise ValueError(
+            f"model {name!r}: its factory returned a {type(model).__name__} whose predict is "
+            f"a {type(predict).__name__}, not a method"
+        )
     meta_name = getattr(getattr(model, "meta", None), "name", None)
     if not isinstance(meta_name, str) or not meta_name:
         raise ValueError(

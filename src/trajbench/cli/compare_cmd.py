@@ -11,17 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from tabulate import tabulate
-from tqdm import tqdm
-
-from trajbench.atomic import atomic_write_json
-from trajbench.bench.compare import Side, compare_models
-from trajbench.bench.device import device_info, resolve_device
-from trajbench.bench.provenance import git_commit, machine
-from trajbench.bench.run_eval import parse_scenes
 from trajbench.cli.args import check_output, check_sample_memory, open_unit, positive_int
-from trajbench.datasets.scenes import load_split, resolve_data_root
-from trajbench.protocols.metric_registry import resolve_metrics
 
 
 def register(sub) -> None:
@@ -50,6 +40,17 @@ def _fmt(x: float | None) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from tabulate import tabulate
+    from tqdm import tqdm
+
+    from trajbench.atomic import atomic_write_json
+    from trajbench.bench.compare import Side, compare_models
+    from trajbench.bench.device import device_info, resolve_device
+    from trajbench.bench.provenance import git_commit, machine
+    from trajbench.bench.run_eval import parse_scenes
+    from trajbench.datasets.scenes import load_split, resolve_data_root
+    from trajbench.protocols.metric_registry import resolve_metrics
+
     check_sample_memory(args.k, args.batch_size)
     check_output(args.output)  # before the work, not after it
     resolve_device(args.device)

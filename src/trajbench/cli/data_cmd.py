@@ -11,11 +11,7 @@ import argparse
 import sys
 from collections import Counter
 
-from tabulate import tabulate
-
-from trajbench.datasets import registry
-from trajbench.datasets.fetch import GROUPS, FetchError, fetch, verify
-from trajbench.datasets.scenes import resolve_data_root
+from trajbench.datasets.fetch import GROUPS  # a light module: no numpy or torch
 
 _ROOT_HELP = "data folder (default: $TRAJBENCH_DATA, else ./data)"
 
@@ -41,6 +37,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _fetch(args: argparse.Namespace) -> int:
+    from trajbench.datasets.fetch import FetchError, fetch
+    from trajbench.datasets.scenes import resolve_data_root
+
     root = resolve_data_root(args.data_root, must_exist=False)
     print(f"fetching into {root}", file=sys.stderr)
 
@@ -58,7 +57,12 @@ def _fetch(args: argparse.Namespace) -> int:
 
 
 def _verify(args: argparse.Namespace) -> int:
+    from tabulate import tabulate
+
+    from trajbench.datasets import registry
     from trajbench.datasets.check import check_dataset
+    from trajbench.datasets.fetch import GROUPS, verify
+    from trajbench.datasets.scenes import resolve_data_root
 
     root = resolve_data_root(args.data_root)
     # a dataset whose folder is a manifest group is checked by sha256; the others by reading

@@ -11,16 +11,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from tabulate import tabulate
-
-from trajbench.atomic import atomic_write_json
-from trajbench.bench.latent import NoLatentError, measure
-from trajbench.bench.provenance import provenance
-from trajbench.bench.run_eval import parse_scenes
-from trajbench.bench.weights import resolve_weights
 from trajbench.cli.args import check_output, positive_int
-from trajbench.datasets.scenes import data_checksums, resolve_data_root, split_files
-from trajbench.train.config import parse_assignment
 
 # what the printed table shows: (key in LatentDiagnostics, header, digits)
 SHOWN = (
@@ -61,6 +52,15 @@ def _fmt(value: Any, digits: int) -> str:
 
 def run(args: argparse.Namespace) -> int:
     import torch
+    from tabulate import tabulate
+
+    from trajbench.atomic import atomic_write_json
+    from trajbench.bench.latent import NoLatentError, measure
+    from trajbench.bench.provenance import provenance
+    from trajbench.bench.run_eval import parse_scenes
+    from trajbench.bench.weights import resolve_weights
+    from trajbench.datasets.scenes import data_checksums, resolve_data_root, split_files
+    from trajbench.train.config import parse_assignment
 
     check_output(args.output)  # before the work, not after it
     torch.set_num_threads(args.threads)

@@ -14,8 +14,6 @@ import json
 import sys
 
 from trajbench.cli.args import positive_int
-from trajbench.train.refit_prior import RefitConfig, as_run_dir, refit_prior
-from trajbench.train.runlock import RunLocked
 
 
 def register(sub) -> None:
@@ -33,8 +31,12 @@ def register(sub) -> None:
         help="write <runs>/<model>.refit_prior/<scene>/seedK, a run folder trajbench paper "
         "evaluates as its own row (model <model>.refit_prior)",
     )
-    p.add_argument("--epochs", type=positive_int, default=RefitConfig.epochs)
-    p.add_argument("--lr", type=float, default=RefitConfig.lr)
+    # None: RefitConfig's fixed budget (in the description above), which is not imported
+    # here so that `--help` stays cheap (issue 23)
+    p.add_argument(
+        "--epochs", type=positive_int, default=None, help="default: the fixed budget's"
+    )
+    p.add_argument("--lr", type=float, default=None, help="default: the fixed budget's")
     p.add_argument("--batch-size", type=positive_int, default=None, help="default: the run's")
     p.add_argument("--seed", type=int, default=None, help="shuffle seed (default: the run's)")
     p.add_argument("--data-root", default=None, help="folder holding eth_ucy/")
@@ -45,7 +47,15 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    refit = RefitConfig(epochs=args.epochs, lr=args.lr, batch_size=args.batch_size, seed=args.seed)
+    from trajbench.train.refit_prior import RefitConfig, as_run_dir, refit_prior
+    from trajbench.train.runlock import RunLocked
+
+    given = {"epochs": args.epochs, "lr": args.lr}
+    refit = RefitConfig(
+        **{k: v for k, v in given.items() if v is not None},
+        batch_size=args.batch_size,
+        seed=args.seed,
+    )
     if args.as_run and args.out:
         raise ValueError("--as-run and --out both name the output; give one")
     out_dir = as_run_dir(args.run) if args.as_run else args.out

@@ -9,6 +9,7 @@ still has one seed of every cell.
 
 from __future__ import annotations
 
+import functools
 import json
 import shutil
 import statistics
@@ -17,6 +18,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from trajbench.bench.device import resolve_device
 from trajbench.datasets import PIPELINE_VERSION
@@ -58,6 +60,10 @@ def paper_grid(seeds: int = 3) -> list[Run]:
 
 
 TO_TRAIN = ("new", "partial", "stale")
+# ``campaign run --stack``'s default: runs per stacked process. In bench_train.py --stack
+# (docs/training.md) R = 3..15 were alike for the CVAE and R = 15 best for Social-STGCNN;
+# 5 keeps both cores busy to the end of a grid of 15-run cells
+DEFAULT_STACK = 5
 
 
 def retire(run: Run, reports: Path) -> Path:
@@ -158,17 +164,50 @@ def epoch_seconds(run: Run, reports: Path) -> list[float]:
     return out
 
 
+def trainer_of(run: Run, reports: Path) -> tuple[str, int] | None:
+    """(packing, data pipeline) that the run's logged epochs were trained with, from its
+    ``last/`` (else ``best/``) meta: a meta without ``packing`` predates the packed
+    trainer (issue 15), one without a pipeline predates pipeline 2. None: no meta."""
+    for kind in ("last", "best"):
+        try:
+            with open(run.dir(reports) / kind / "meta.json") as f:
+                meta = json.load(f)
+            config, prov = meta.get("config") or {}, meta.get("provenance") or {}
+            return str(config.get("packing", "bucket")), int(prov.get("data_pipeline", 1))
+        except (OSError, ValueError, AttributeError, TypeError):
+            continue
+    return None
+
+
+def current_trainer(run: Run) -> tuple[str, int]:
+    """(packing, data pipeline) a run of this campaign starting now trains with."""
+    from trajbench.train.config import TrainConfig
+
+    packing = TrainConfig.packing
+    for s in run.sets:  # a spec row's --set packing=...
+        key, _, value = s.partition("=")
+        if key.strip() == "packing":
+            packing = value.strip().strip("\"'")
+    return packing, PIPELINE_VERSION
+
+
 def time_left(runs: list[Run], reports: Path, planned: int = 250) -> dict[Run, float | None]:
     """Estimated seconds of training left per run; None where nothing to estimate from.
 
-    A run that has epochs uses the median of its own last 20. A new run uses the median
-    epoch of the finished runs of the same model and scene (any seed), else of the same
-    model. The times are those of the machine and load the runs had, so this is a guide,
-    not a measurement."""
+    A run that has epochs uses the median of its own last 20 (it resumes with its own
+    settings). A new or stale run (0 epochs done: it trains again from scratch) uses the
+    median epoch of the runs of the same model and scene (any seed), else of the same
+    model, counting only runs trained with the trainer it would get now
+    (``current_trainer``): epochs of an older trainer or data pipeline say little about
+    today's. The times are those of the machine and load the runs had, so this is a
+    guide, not a measurement."""
     logged = {r: epoch_seconds(r, reports) for r in runs}
-    pooled: dict[tuple[str, ...], list[float]] = {}
+    pooled: dict[tuple[Any, ...], list[float]] = {}
     for r, times in logged.items():
-        for key in ((r.model, r.scene), (r.model,)):
+        made = trainer_of(r, reports)
+        if made is None:
+            continue
+        for key in ((made, r.model, r.scene), (made, r.model)):
             pooled.setdefault(key, []).extend(times)
     out: dict[Run, float | None] = {}
     for r in runs:
@@ -179,7 +218,8 @@ def time_left(runs: list[Run], reports: Path, planned: int = 250) -> dict[Run, f
         fresh = state in ("new", "stale")
         done, total = (0, planned) if fresh else (epochs(r, reports) or (0, planned))
         own = [] if fresh else logged[r][-20:]
-        times = own or pooled.get((r.model, r.scene)) or pooled.get((r.model,))
+        now = current_trainer(r)
+        times = own or pooled.get((now, r.model, r.scene)) or pooled.get((now, r.model))
         out[r] = (total - done) * statistics.median(times) if times else None
     return out
 
@@ -211,6 +251,66 @@ def command(
     return cmd + list(extra) + (["--resume"] if resume else [])
 
 
+def stack_command(
+    group: list[Run], reports: Path, data_root: str | None, extra: tuple[str, ...] = ()
+) -> list[str]:
+    """The ``trajbench train-stack`` command line training ``group`` (one model, one
+    row's ``--set`` flags) as one stack; runs with a state resume, the others start."""
+    first = group[0]
+    cmd = [sys.executable, "-m", "trajbench.cli.cli", "train-stack", "--model", first.model]
+    cmd += ["--threads", "1", "--no-progress"]
+    if data_root:
+        cmd += ["--data-root", data_root]
+    cmd += [f for s in first.sets for f in ("--set", s)]
+    cmd += [f"{r.scene}:{r.seed}:{r.dir(reports)}" for r in group]
+    return cmd + list(extra) + ["--resume"]
+
+
+def stackable(run: Run, reports: Path) -> bool:
+    """Whether ``run`` may train in a stack: its model has a stacked form, and a run
+    begun before was begun in a stack (a solo run resumes solo, so that it stays bit
+    for bit what an uninterrupted solo run gives)."""
+    meta = run.dir(reports) / "last" / "meta.json"
+    if meta.is_file():
+        try:
+            trainer = (json.loads(meta.read_text()).get("provenance") or {}).get("trainer")
+        except ValueError:
+            return False
+        if not (isinstance(trainer, dict) and trainer.get("stack")):
+            return False
+    return _stackable_model(run.model, run.sets)
+
+
+@functools.lru_cache(maxsize=64)
+def _stackable_model(model: str, sets: tuple[str, ...]) -> bool:
+    from trajbench.models import packed_stack
+    from trajbench.models.registry import create_model
+    from trajbench.train.config import TrainConfig, parse_assignment
+
+    cfg = TrainConfig(model=model).with_overrides(dict(parse_assignment(s) for s in sets))
+    return cfg.packing == "packed" and packed_stack.supports(
+        create_model(cfg.model, **cfg.model_kwargs)
+    )
+
+
+def stacks(runs: list[Run], size: int, reports: Path) -> list[list[Run]]:
+    """``runs`` in groups of up to ``size`` that can share a stack (one model and one
+    row's flags), in the order of each group's first run; unstackable runs alone."""
+    open_groups: dict[tuple, list[Run]] = {}
+    out: list[list[Run]] = []
+    for r in runs:
+        if size <= 1 or not stackable(r, reports):
+            out.append([r])
+            continue
+        key = (r.model, r.folder, r.sets)
+        group = open_groups.get(key)
+        if group is None or len(group) >= size:
+            group = open_groups[key] = []
+            out.append(group)
+        group.append(r)
+    return out
+
+
 def train_flags(epochs: int | None = None, device: str | None = None) -> tuple[str, ...]:
     """Flags every run of a campaign passes to ``trajbench train`` besides its cell's."""
     flags = ("--epochs", str(epochs)) if epochs is not None else ()
@@ -232,57 +332,85 @@ def run_campaign(
     epochs: int | None = None,
     retries: int = 0,
     device: str | None = None,
+    stack: int = 1,
 ) -> list[tuple[Run, int]]:
     """Train ``runs`` as local subprocesses, ``jobs`` at a time; a run that fails (other
     than by diverging) is started again, resuming, up to ``retries`` more times. Each run
-    trains on ``device`` (cpu when None; checked before the first run starts)."""
+    trains on ``device`` (cpu when None; checked before the first run starts). With
+    ``stack`` > 1, up to that many runs of one model train as one process
+    (``trajbench train-stack``, CPU only), which counts as one job."""
     if device is not None:
         resolve_device(device)
+        if resolve_device(device).type != "cpu":
+            stack = 1
     tries: dict[Run, int] = {}
     states = {r: status(r, reports) for r in runs}
-    todo = [r for r in runs if states[r] in TO_TRAIN]
+    todo = stacks([r for r in runs if states[r] in TO_TRAIN], stack, reports)
     elsewhere = [r for r in runs if states[r] == "running"]
     done = sum(s == "done" for s in states.values())
     print(
-        f"{done} of {len(runs)} runs done, {len(elsewhere)} running elsewhere; {len(todo)} to go",
+        f"{done} of {len(runs)} runs done, {len(elsewhere)} running elsewhere; "
+        f"{sum(map(len, todo))} to go",
         flush=True,
     )
-    active: list[tuple[Run, subprocess.Popen]] = []
+    active: list[tuple[list[Run], subprocess.Popen]] = []
     finished: list[tuple[Run, int]] = []
     while todo or active:
         elsewhere = [r for r in elsewhere if running(r, reports)]
         while todo and len(active) + len(elsewhere) < jobs:
-            run = todo.pop(0)
-            now = status(run, reports)
-            if now == "running":  # another campaign took it since this one started
-                elsewhere.append(run)
-                continue
-            if now not in TO_TRAIN:
-                continue
-            if now == "stale":
-                print(f"retire {retire(run, reports)} (trained on an older data pipeline)")
-            out = run.dir(reports)
-            out.mkdir(parents=True, exist_ok=True)
-            resume = now == "partial"
-            log = open(out / "stdout.log", "a")
-            cmd = command(run, reports, data_root, resume, train_flags(epochs, device))
-            proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
-            tries[run] = tries.get(run, 0) + 1
-            (out / "campaign.pid").write_text(str(proc.pid))
-            active.append((run, proc))
-            print(f"start {run.model} {run.scene} seed{run.seed}", flush=True)
-        time.sleep(5)
-        for run, proc in list(active):
-            if proc.poll() is not None:
-                active.remove((run, proc))
-                rc = proc.returncode
-                print(f"end {run.model} {run.scene} seed{run.seed}: rc={rc}", flush=True)
-                if rc != 0 and tries[run] <= retries and retryable(run, reports, rc):
-                    todo.insert(0, run)
-                    print(f"retry {run.model} {run.scene} seed{run.seed}", flush=True)
+            group = []
+            for run in todo.pop(0):
+                now = status(run, reports)
+                if now == "running":  # another campaign took it since this one started
+                    elsewhere.append(run)
                     continue
-                finished.append((run, rc))
+                if now not in TO_TRAIN:
+                    continue
+                if now == "stale":
+                    print(f"retire {retire(run, reports)} (trained on an older data pipeline)")
+                run.dir(reports).mkdir(parents=True, exist_ok=True)
+                group.append((run, now == "partial"))
+            if not group:
+                continue
+            runs_now = [r for r, _ in group]
+            log = open(runs_now[0].dir(reports) / "stdout.log", "a")
+            flags = train_flags(epochs, device)
+            if len(group) == 1:
+                cmd = command(runs_now[0], reports, data_root, group[0][1], flags)
+            else:
+                cmd = stack_command(runs_now, reports, data_root, flags)
+            proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+            for run in runs_now:
+                tries[run] = tries.get(run, 0) + 1
+                (run.dir(reports) / "campaign.pid").write_text(str(proc.pid))
+            active.append((runs_now, proc))
+            names = ", ".join(f"{r.scene} seed{r.seed}" for r in runs_now)
+            print(f"start {runs_now[0].model} {names}", flush=True)
+        time.sleep(5)
+        for group, proc in list(active):
+            if proc.poll() is None:
+                continue
+            active.remove((group, proc))
+            rc = proc.returncode
+            names = ", ".join(f"{r.scene} seed{r.seed}" for r in group)
+            print(f"end {group[0].model} {names}: rc={rc}", flush=True)
+            again = []
+            for run in group:
+                # a stack's exit 3 says some run diverged: each run's own status tells
+                run_rc = rc if len(group) == 1 or rc not in (0, 3) else _stacked_rc(run, reports)
+                if run_rc != 0 and tries[run] <= retries and retryable(run, reports, run_rc):
+                    again.append(run)
+                    continue
+                finished.append((run, run_rc))
+            if again:
+                todo.insert(0, again)
+                names = ", ".join(f"{r.scene} seed{r.seed}" for r in again)
+                print(f"retry {group[0].model} {names}", flush=True)
     return finished
+
+
+def _stacked_rc(run: Run, reports: Path) -> int:
+    return {"done": 0, "diverged": 3}.get(status(run, reports), 1)
 
 
 WEIGHT_FILES = ("last/state.pt", "best/weights.pt")

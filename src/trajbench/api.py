@@ -72,6 +72,9 @@ def evaluate(
     if protocol == "robot" and split != "test":
         raise ValueError("split applies to ETH/UCY; the robot protocol scores every window")
     if isinstance(model, str):
+        from trajbench.models.registry import require_model
+
+        require_model(model)
         name, predictor = model, None
     else:
         missing = [a for a in ("meta", "predict") if not hasattr(model, a)]
@@ -81,6 +84,7 @@ def evaluate(
                 f"predict(batch, *, num_samples, ...)); {type(model).__name__} lacks "
                 f"{', '.join(missing) or 'a callable predict'}"
             )
+        check_predictor(model)
         name, predictor = str(model.meta.name), model
     resolve_data_root(data_root, must_exist=False)  # scene names are this root's (registry)
     spec = EvalSpec(
@@ -111,6 +115,23 @@ def evaluate(
     return result
 
 
+def check_predictor(model: Any) -> None:
+    """What evaluation reads of a predictor object, checked before any data is read."""
+    kind = type(model).__name__
+    if not callable(model.predict):
+        raise TypeError(
+            f"{kind}.predict is a {type(model.predict).__name__}, not callable; expected "
+            "a method predict(batch, *, num_samples, noise)"
+        )
+    meta = model.meta
+    name = getattr(meta, "name", None)
+    if not isinstance(name, str) or not name:
+        raise TypeError(
+            f"{kind}.meta is a {type(meta).__name__}; expected an object with a name (a "
+            "non-empty string), e.g. trajbench.models.base.ModelMeta"
+        )
+
+
 def load_results(reports_dir: str | os.PathLike = "reports") -> pd.DataFrame:
     """Every stored result under ``reports_dir`` (searched recursively) as one tidy frame.
 
@@ -118,11 +139,12 @@ def load_results(reports_dir: str | os.PathLike = "reports") -> pd.DataFrame:
     ``reports_dir``) and provenance: ``commit``, ``dirty``, ``trajbench_version``,
     ``torch_version``, ``created``, ``model_distribution``, ``model_version``. JSON
     files that are not results (gates, summaries) are passed over; a result written
-    with another schema version is skipped with a warning naming it.
+    with another schema version, or holding a value no metric takes (a negative
+    distance, an infinite or non-numeric value), is skipped with a warning naming it.
     """
     import pandas as pd
 
-    from trajbench.protocols.results import EvalResult, tidy_columns
+    from trajbench.protocols.results import EvalResult, check_scene, tidy_columns
 
     root = Path(reports_dir)
     if not root.is_dir():
@@ -138,11 +160,14 @@ def load_results(reports_dir: str | os.PathLike = "reports") -> pd.DataFrame:
         if not (isinstance(doc, dict) and {"model", "scenes", "provenance"} <= set(doc)):
             continue
         try:
+            for scene in doc["scenes"] if isinstance(doc["scenes"], list) else [None]:
+                check_scene(scene)
             result = EvalResult.from_dict(doc)
-        except (ValueError, TypeError) as e:
+            frame = result.to_frame()
+        except (ValueError, TypeError, AttributeError) as e:
+            # one bad file is that file's problem: named and passed over, the rest load
             warnings.warn(f"{path}: {e}; skipped", stacklevel=2)
             continue
-        frame = result.to_frame()
         frame.insert(0, "file", path.relative_to(root).as_posix())
         for col, value in provenance_columns(result.provenance).items():
             frame[col] = value

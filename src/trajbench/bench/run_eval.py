@@ -22,6 +22,7 @@ from trajbench.protocols.evaluate import (
     evaluate_windows,
 )
 from trajbench.protocols.metric_registry import resolve_metrics
+from trajbench.protocols.options import check_metric_options, check_sample_memory
 from trajbench.protocols.results import EvalResult, SceneResult
 from trajbench.protocols.stats import mean_and_std
 
@@ -64,8 +65,12 @@ class EvalSpec:
             self.metrics = list(self.metrics)
             for m in self.metrics:
                 resolve_metrics(m)
+        if not self.metrics:
+            raise ValueError("metrics names no metric; expected 'core', 'all' or metric names")
+        check_metric_options(self.options, "metric option")
         check_choice("split", self.split, SPLIT_CHOICES)
         check_at_least("k", self.k, 1)
+        check_sample_memory(self.k, 1, "k")  # one window's samples must fit, before any work
         check_at_least("batch_size", self.batch_size, 1)
         self.seeds = [int(s) for s in self.seeds]
         if not self.seeds:

@@ -9,33 +9,14 @@ from __future__ import annotations
 
 import argparse
 import os
-from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
 
-# Every option a metric reads through ``protocols.draws.option`` (tests/test_cli_errors
-# checks this list against the protocols' source, so a new option cannot be forgotten).
-METRIC_OPTIONS = frozenset(
-    {
-        "amd_backend",
-        "amd_max_components",
-        "amd_samples",
-        "amd_workers",
-        "collision_parts",
-        "coverage_eval_samples",
-        "coverage_kde_samples",
-        "coverage_tie_nats",
-        "draw_budget",
-        "draw_source",
-        "hdr_samples",
-        "kde_min_var",
-        "kde_samples",
-        "miss_threshold",
-        "nll_components",
-        "person_radius",
-    }
+from trajbench.protocols.options import (  # noqa: F401  (re-exported)
+    METRIC_OPTIONS,
+    PRED_LEN,
+    check_metric_options,
+    check_sample_memory,
 )
-PRED_LEN = 12
 
 
 def positive_int(text: str) -> int:
@@ -46,6 +27,17 @@ def positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"{value} is not allowed; expected a whole number >= 1")
+    return value
+
+
+def nonnegative_int(text: str) -> int:
+    """argparse type: a whole number >= 0."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{value} is not allowed; expected a whole number >= 0")
     return value
 
 
@@ -60,40 +52,6 @@ def open_unit(text: str) -> float:
             f"{value:g} is not allowed; expected a level strictly between 0 and 1 (e.g. 0.95)"
         )
     return value
-
-
-def check_metric_options(options: Mapping[str, Any]) -> None:
-    """An option no metric reads would be silently ignored: refuse it, naming the known."""
-    import difflib
-
-    for name in options:
-        if name not in METRIC_OPTIONS:
-            close = difflib.get_close_matches(name, METRIC_OPTIONS, n=1)
-            hint = f"did you mean {close[0]!r}? " if close else ""
-            raise ValueError(
-                f"unknown --metric-option {name!r}; {hint}expected one of "
-                + ", ".join(sorted(METRIC_OPTIONS))
-            )
-
-
-def _memory_bytes() -> int | None:
-    try:
-        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    except (ValueError, OSError, AttributeError):
-        return None
-
-
-def check_sample_memory(k: int, batch_size: int, flag: str = "--k") -> None:
-    """Refuse a K whose samples alone (one agent per window, float32) cannot fit in memory."""
-    need = k * batch_size * PRED_LEN * 2 * 4
-    have = _memory_bytes()
-    if have is not None and need > have:
-        gib = 2**30
-        raise ValueError(
-            f"{flag} {k} with --batch-size {batch_size} needs at least {need / gib:.1f} GiB for "
-            f"the samples of one batch (K x windows x {PRED_LEN} steps x 2 x 4 bytes, one agent "
-            f"per window); this machine has {have / gib:.1f} GiB: lower {flag} or --batch-size"
-        )
 
 
 def check_output(path: str | os.PathLike | None, flag: str = "--output") -> None:

@@ -49,7 +49,11 @@ def register(sub) -> None:
         "the paper's own rows; see docs/plugins.md)",
     )
     p.add_argument("--recompute", action="store_true", help="re-run stale evaluations first")
-    p.add_argument("--force", action="store_true", help="with --recompute: re-run every job")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="with --recompute: re-run every job; with --spec: render over --reports",
+    )
     p.add_argument("--only", default=None, help=f"comma-separated steps: {', '.join(STEPS)}")
     p.add_argument(
         "--rows",
@@ -131,6 +135,21 @@ def load_paper_spec(path: str | None, reports: Path):
         raise SystemExit(f"trajbench paper: {e}") from None
 
 
+def check_spec_out(args, reports: Path, steps: list[str]) -> None:
+    """A spec other than the reports folder's own (``<reports>/paper.toml``), rendered over
+    that folder, would replace its tables with the spec's rows (issue 27): it needs --out
+    or --force. A folder without a spec of its own is the given spec's to render."""
+    if not args.spec or args.out or args.force or not set(RENDER) & set(steps):
+        return
+    own = reports / "paper.toml"
+    if not own.is_file() or Path(args.spec).resolve() == own.resolve():
+        return
+    raise ValueError(
+        f"--spec {args.spec} is not {own}, and the render would replace {reports}'s tables "
+        "and README with its rows; render it elsewhere with --out DIR, or pass --force"
+    )
+
+
 def run(args) -> int:
     from trajbench.datasets.scenes import resolve_data_root
     from trajbench.paper import paper, paper_jobs, plan, staging
@@ -143,6 +162,7 @@ def run(args) -> int:
     reports = Path(args.reports)
     out = Path(args.out) if args.out else reports
     steps = parse_steps(args.only, args.recompute, reports, args.force)
+    check_spec_out(args, reports, steps)
     needs_data = {"results", "latent", "timing"} & set(steps) or args.dry_run
     data_root = resolve_data_root(args.data_root, must_exist=bool(needs_data))
     data = data_root if data_root.is_dir() else None
@@ -208,7 +228,7 @@ def _render(inp, built, steps, reports: Path, out: Path, stage: Path, data) -> N
         paths = paper.write_tables(built, stage) + paper.write_timing(inp, stage)
         print(f"tables: {len(paths)} files in {out / 'tables'}")
     if "figures" in steps:
-        entries = paper_figures.draw_figures(inp, data, stage)
+        entries = paper_figures.draw_figures(inp, data, stage, published=out)
         drawn = [e.stem for e in entries if e.written]
         print(f"figures: {len(drawn)} drawn in {out / 'figures'}")
         for e in entries:

@@ -13,6 +13,8 @@ import argparse
 import json
 import sys
 
+from trajbench.cli.args import positive_int
+
 
 def register(sub) -> None:
     p = sub.add_parser(
@@ -31,17 +33,22 @@ def register(sub) -> None:
     )
     # None: RefitConfig's fixed budget (in the description above), which is not imported
     # here so that `--help` stays cheap (issue 23)
-    p.add_argument("--epochs", type=int, default=None, help="default: the fixed budget's")
+    p.add_argument(
+        "--epochs", type=positive_int, default=None, help="default: the fixed budget's"
+    )
     p.add_argument("--lr", type=float, default=None, help="default: the fixed budget's")
-    p.add_argument("--batch-size", type=int, default=None, help="default: the run's")
+    p.add_argument("--batch-size", type=positive_int, default=None, help="default: the run's")
     p.add_argument("--seed", type=int, default=None, help="shuffle seed (default: the run's)")
     p.add_argument("--data-root", default=None, help="folder holding eth_ucy/")
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    p.add_argument(
+        "--threads", type=positive_int, default=1, help="torch CPU threads (default 1)"
+    )
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     from trajbench.train.refit_prior import RefitConfig, as_run_dir, refit_prior
+    from trajbench.train.runlock import RunLocked
 
     given = {"epochs": args.epochs, "lr": args.lr}
     refit = RefitConfig(
@@ -57,7 +64,7 @@ def run(args) -> int:
             args.run, out_dir=out_dir, refit=refit, data_root=args.data_root,
             num_threads=args.threads,
         )  # fmt: skip
-    except FileExistsError as e:
+    except (FileExistsError, RunLocked) as e:
         print(f"trajbench refit-prior: error: {e}", file=sys.stderr)
         return 2
 

@@ -45,6 +45,7 @@ from typing import Any
 
 from trajbench.datasets import registry
 from trajbench.datasets.scenes import SCENES
+from trajbench.paths import name_problem
 from trajbench.train.config import ConfigError, TrainConfig
 
 if sys.version_info >= (3, 11):
@@ -267,6 +268,8 @@ def load_spec(path: str | Path, *, check_models: bool = False) -> BenchmarkSpec:
         raise SpecError(f"cannot read spec {path}: {e}") from e
     except tomllib.TOMLDecodeError as e:
         raise SpecError(f"{path}: not valid TOML: {e}") from e
+    except UnicodeDecodeError as e:
+        raise SpecError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start})") from e
     return parse_spec(doc, path=path, check_models=check_models)
 
 
@@ -281,7 +284,8 @@ def parse_spec(
         raise SpecError(f"{where}: expected at least one [[row]] table")
     rows, names = [], set()
     for i, raw in enumerate(raw_rows):
-        row_where = f"{where}, row {i + 1}" + (f" ({raw['name']!r})" if "name" in raw else "")
+        named = isinstance(raw, dict) and "name" in raw
+        row_where = f"{where}, row {i + 1}" + (f" ({raw['name']!r})" if named else "")
         row = _row(raw, row_where)
         if row.name in names:
             raise SpecError(f"{row_where}: the name {row.name!r} is used by an earlier row")
@@ -304,8 +308,10 @@ def parse_spec(
         for r in (r for r in rows if r.predictions is None):
             try:
                 create_model(r.model, **dict(r.options))
-            except (KeyError, ValueError) as e:
-                raise SpecError(f"{where}, row {r.name!r}: {e}") from e
+            except (KeyError, ValueError, TypeError, RuntimeError) as e:
+                # TypeError: an option value of the wrong kind, met by the factory
+                opts = f" with options {dict(r.options)}" if r.options else ""
+                raise SpecError(f"{where}, row {r.name!r}: model {r.model!r}{opts}: {e}") from e
     return spec
 
 
@@ -331,17 +337,43 @@ def _unknown(doc: Mapping[str, Any], allowed: Sequence[str], where: str) -> None
             )
 
 
-def _check_table(table: str, where: str) -> None:
+def _check_table(table: Any, where: str) -> None:
     if table not in TABLES:
-        close = difflib.get_close_matches(table, TABLES, n=1)
+        close = difflib.get_close_matches(table, TABLES, n=1) if isinstance(table, str) else []
         hint = f" (did you mean {close[0]!r}?)" if close else ""
         raise SpecError(f"{where}: unknown table {table!r}{hint}; expected {', '.join(TABLES)}")
 
 
 def _int_list(value: Any, key: str, where: str) -> tuple[int, ...]:
-    if not (isinstance(value, list) and value and all(isinstance(v, int) for v in value)):
-        raise SpecError(f"{where}: {key} must be a non-empty list of integers, got {value!r}")
-    return tuple(value)
+    """Seeds: whole numbers >= 0, each once (a repeated seed is no second sample of the
+    spread; TOML's ``true`` is no seed although Python counts it an int)."""
+    ok = isinstance(value, list) and value
+    if not ok or not all(type(v) is int and v >= 0 for v in value):
+        raise SpecError(
+            f"{where}: {key} must be a non-empty list of whole numbers >= 0, got {value!r}"
+        )
+    return tuple(_unique(value, key, where))
+
+
+def _unique(values: list, key: str, where: str) -> list:
+    seen: list = []
+    for v in values:
+        if v in seen:
+            raise SpecError(f"{where}: {key} names {v!r} twice; expected each at most once")
+        seen.append(v)
+    return seen
+
+
+def _scene_list(value: Any, key: str, where: str) -> tuple[str, ...]:
+    known = registry.scene_names()  # ETH/UCY's five, SDD, described datasets
+    if not (isinstance(value, list) and value and all(isinstance(s, str) for s in value)):
+        raise SpecError(
+            f"{where}: {key} must be a non-empty list of {', '.join(known)}, got {value!r}"
+        )
+    for s in value:
+        if s not in known:
+            raise SpecError(f"{where}: {key}: unknown scene {s!r}; expected {', '.join(known)}")
+    return tuple(_unique(value, key, where))
 
 
 def _row(raw: Any, where: str) -> SpecRow:
@@ -360,6 +392,10 @@ def _row(raw: Any, where: str) -> SpecRow:
     for key in ("name", "model"):
         if not isinstance(raw.get(key), str) or not raw[key]:
             raise SpecError(f"{where}: {key} (a string) is required")
+    problem = name_problem(raw["name"])
+    if problem:
+        # a row's name becomes results/<table>/<name>.json and runs/<name>/: never a path
+        raise SpecError(f"{where}: name {raw['name']!r} cannot name a result file: {problem}")
     tables = raw.get("tables")
     if not isinstance(tables, list) or not tables:
         raise SpecError(
@@ -367,6 +403,12 @@ def _row(raw: Any, where: str) -> SpecRow:
         )
     for t in tables:
         _check_table(t, where)
+    _unique(tables, "tables", where)
+    if "weights" in raw and not isinstance(raw["weights"], str):
+        raise SpecError(
+            f"{where}: weights must be a checkpoint, a folder or \"official\" (a string), "
+            f"got {raw['weights']!r}"
+        )
     if "weights" in raw and "train" in raw:
         raise SpecError(f"{where}: give weights (evaluate them) or [row.train] (train), not both")
     options = raw.get("options", {})
@@ -381,13 +423,7 @@ def _row(raw: Any, where: str) -> SpecRow:
         if not isinstance(t, dict):
             raise SpecError(f"{where}: train must be a table")
         _unknown(t, TRAIN_KEYS, f"{where} train")
-        scenes = tuple(t.get("scenes", SCENES))
-        known = registry.scene_names()  # ETH/UCY's five, SDD, described datasets
-        for s in scenes:
-            if s not in known:
-                raise SpecError(
-                    f"{where}: train.scenes: unknown scene {s!r}; expected {', '.join(known)}"
-                )
+        scenes = _scene_list(t.get("scenes", list(SCENES)), "train.scenes", where)
         config = t.get("config", {})
         if not isinstance(config, dict):
             raise SpecError(f"{where}: train.config must be a table of TrainConfig keys")
@@ -400,13 +436,7 @@ def _row(raw: Any, where: str) -> SpecRow:
         train = TrainPlan(scenes, _int_list(t.get("seeds", [0]), "train.seeds", where), config)
     scenes = None
     if "scenes" in raw:
-        scenes = raw["scenes"]
-        known = registry.scene_names()
-        if not (isinstance(scenes, list) and scenes and all(s in known for s in scenes)):
-            raise SpecError(
-                f"{where}: scenes must be a non-empty list of {', '.join(known)}, got {scenes!r}"
-            )
-        scenes = tuple(scenes)
+        scenes = _scene_list(raw["scenes"], "scenes", where)
     return SpecRow(
         name=raw["name"],
         model=raw["model"],

@@ -13,9 +13,7 @@ from trajbench.train.campaign import Run, epochs, paper_grid, status
 from trajbench.train.runlock import run_lock
 
 
-def _state(
-    reports: Path, run: Run, done: int, planned: int = 250, packing: str = "packed"
-) -> None:
+def _state(reports: Path, run: Run, done: int, planned: int = 250, packing: str = "packed") -> None:
     """A run folder's last/meta.json, as today's trainer writes it (packed, pipeline now)."""
     from trajbench.datasets import PIPELINE_VERSION
 
@@ -31,12 +29,11 @@ def _state(
 
 def test_grid_is_the_papers_and_seed_major() -> None:
     grid = paper_grid(3)
-    assert len(grid) == 3 * (3 * 5 + 2) == 51 and len(set(grid)) == 51
-    assert grid[:3] == [Run(m, "eth", 0) for m in campaign.FULL]  # the ETH comparison first
-    assert {r.seed for r in grid[:17]} == {0}
+    assert len(grid) == 3 * (4 * 5 + 4) == 72 and len(set(grid)) == 72
+    assert grid[:4] == [Run(m, "eth", 0) for m in campaign.FULL]  # the ETH comparison first
+    assert {r.seed for r in grid[:24]} == {0}
     assert {(r.model, r.scene) for r in grid if r.model.endswith(("z10", "z30"))} == {
-        ("cvae_stgcnn.z10", "eth"),
-        ("cvae_stgcnn.z30", "eth"),
+        (f"cvae_stgcnn{v}.z{z}", "eth") for v in ("", "_klbal") for z in (10, 30)
     }
 
 

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from helpers import paper_spec
 from test_pamela import write_traj
 from test_paper import _synthetic_data
 
@@ -25,6 +26,7 @@ def test_a_changed_test_file_makes_its_results_stale(tmp_path: Path, monkeypatch
     monkeypatch.setenv("TRAJBENCH_REFERENCE", str(tmp_path / "no-reference"))
     data, reports = tmp_path / "data", tmp_path / "reports"
     _synthetic_data(data)
+    paper_spec(reports)
     base = ["paper", "--reports", str(reports), "--data-root", str(data), "--protocols",
             "eth_ucy", "--rows", "constant_velocity", "--metrics", "ade,fde",
             "--no-progress"]  # fmt: skip

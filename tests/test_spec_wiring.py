@@ -36,12 +36,16 @@ def test_the_default_spec_plans_the_papers_jobs(tmp_path: Path):
     assert "constant_velocity_sampled.prob" not in expected["robot"]
     for folder in ("spread_matched", "qmc"):
         assert {"social_stgcnn.official", "constant_velocity_sampled"} <= set(expected[folder])
-        assert not any(n.startswith(("spp_cvae", "cvae_stgcnn.z10")) for n in expected[folder])
+        assert not any(n.startswith("cvae_stgcnn.z10") for n in expected[folder])
+    assert not any(n.startswith(("spp_cvae", "cvae_stgcnn_klbal")) for n in expected["qmc"])
+    compared = ("cvae_stgcnn.z20", "spp_cvae", "cvae_stgcnn_klbal.z20",
+                "cvae_stgcnn.z20.refit_prior", "spp_cvae.refit_prior")  # fmt: skip
     for name, exp in expected["paired"].items():
         assert name.endswith(f"_vs_social_stgcnn.seed{exp.train_seed}")
-        assert exp.row in ("cvae_stgcnn.z20", "spp_cvae") and exp.row_b == "social_stgcnn"
+        assert exp.row in compared and exp.row_b == "social_stgcnn"
     assert {e.row for e in expected["latent"].values()} <= {
-        "cvae_stgcnn.z20", "spp_cvae", "cvae_stgcnn.z10", "cvae_stgcnn.z30"
+        *compared, "cvae_stgcnn.z10", "cvae_stgcnn.z30", "cvae_stgcnn_klbal.z10",
+        "cvae_stgcnn_klbal.z30",
     }  # fmt: skip
     official = spec.row("social_stgcnn.official")
     assert official.kind == "official" and official.robot_seeds == (0,)

@@ -26,8 +26,9 @@ from trajbench.datasets.scenes import SCENES
 from trajbench.paths import under
 from trajbench.train.runlock import is_locked
 
-FULL = ("social_stgcnn", "cvae_stgcnn.z20", "spp_cvae")
-ETH_ONLY = ("cvae_stgcnn.z10", "cvae_stgcnn.z30")
+FULL = ("social_stgcnn", "cvae_stgcnn.z20", "spp_cvae", "cvae_stgcnn_klbal.z20")
+ETH_ONLY = ("cvae_stgcnn.z10", "cvae_stgcnn.z30", "cvae_stgcnn_klbal.z10", "cvae_stgcnn_klbal.z30")
+# FULL[:2] train every scene first (Table I), FULL[2:] after the latent-length study
 
 
 @dataclass(frozen=True)
@@ -46,16 +47,17 @@ class Run:
 
 
 def paper_grid(seeds: int = 3) -> list[Run]:
-    """Every run of the grid, most needed first: seed by seed, the ETH comparison
-    (Social-STGCNN, CVAE z20, SPP), then Table I's other scenes, then the latent-length
-    study, then the SPP ablation on the remaining scenes."""
+    """Every run of the grid (``reports/paper.toml``'s trained rows), most needed first:
+    seed by seed, the ETH comparison (Social-STGCNN, CVAE z20, SPP, KL-balanced z20), then
+    Table I's other scenes, then the latent-length study, then the SPP ablation and the
+    KL-balanced CVAE on the remaining scenes."""
     others = [s for s in SCENES if s != "eth"]
     runs = []
     for seed in range(seeds):
         runs += [Run(m, "eth", seed) for m in FULL]
         runs += [Run(m, s, seed) for s in others for m in FULL[:2]]
         runs += [Run(m, "eth", seed) for m in ETH_ONLY]
-        runs += [Run(FULL[2], s, seed) for s in others]
+        runs += [Run(m, s, seed) for m in FULL[2:] for s in others]
     return runs
 
 

@@ -44,14 +44,16 @@ def test_a_symlinked_output_is_written_through(tmp_path: Path) -> None:
 
 
 def test_a_bad_output_is_refused_before_the_evaluation(tmp_path: Path, monkeypatch, capsys):
-    from trajbench.cli import eval_cmd
+    import trajbench.bench.run_eval as run_eval_mod
+    import trajbench.datasets.scenes as scenes_mod
     from trajbench.cli.cli import main
 
     def no_work(*a, **kw):
         raise AssertionError("evaluated before checking --output")
 
-    monkeypatch.setattr(eval_cmd, "run_eval", no_work)
-    monkeypatch.setattr(eval_cmd, "load_split", no_work)
+    # eval imports its work lazily (issue 23): stub it where it is looked up
+    monkeypatch.setattr(run_eval_mod, "run_eval", no_work)
+    monkeypatch.setattr(scenes_mod, "load_split", no_work)
     (tmp_path / "a_file").write_text("")
     for bad in (tmp_path, tmp_path / "a_file" / "out.json"):
         argv = ["eval", "--model", "constant_velocity", "--output", str(bad), "--no-progress"]

@@ -2,7 +2,8 @@
 
 Every sample a model returns (the K of the evaluation and every fresh draw a metric asks
 for) is multiplied by 1 + 1e-6 * (+-1), signs fixed per element; every metric of every
-built-in model must then stay within 1e-4 relative of its unperturbed value. Threshold
+built-in model must then stay within 1e-4 relative of its unperturbed value (AMD and AMV,
+piecewise by definition: 1e-3 at 1e-7, see ROUNDING_ONLY). Threshold
 tests (which KDE to floor, which random k-means start a GMM fit gets, a hard count of
 denser samples) would flip under such a change and move a metric by far more.
 
@@ -30,22 +31,18 @@ REL = 1e-6  # the perturbation
 TOL = 1e-4  # allowed relative change of a metric
 ROUNDING = 1e-7  # about one float32 rounding of a position
 
-# AMD is checked at ROUNDING instead of REL. Its fits are deterministic (no seed) and its
-# BIC search is blended (no hard stop), so nothing in trajbench flips; what remains is
-# EM's own nature: a few groups sit where EM (or the k-means before it) has two local
-# optima of nearly equal pull, and a 1e-6 change of 20 samples can tip one into the
-# other (about 4 of 13,000 groups on UNIV, moving AMD by up to 3e-4). The sampled-heading
-# baseline adds ill-conditioning: its samples lie on circular arcs, so components are
-# needles 1 mm (reg_covar) wide and the truth's Mahalanobis distance turns with their
-# axes (up to 2e-3 at 1e-6). Both shrink faster than the perturbation: at ROUNDING
-# (about one float32 rounding, what another CPU changes) AMD stays within TOL.
-ROUNDING_ONLY = {"amd"}
+# AMD and AMV follow Social-Implicit's definition: the BIC search stops at the first
+# component count that does not lower the BIC, a hard, discrete choice, so they are
+# piecewise continuous. A group whose two BICs nearly tie (or whose EM has two local optima
+# of nearly equal pull) can flip under any change; averaged over a scene's thousands of
+# (agent, step) groups such flips stay small. They are held to PIECEWISE_TOL (relative)
+# under a ROUNDING perturbation (about one float32 rounding, what another CPU changes).
+ROUNDING_ONLY = {"amd", "amv"}
+PIECEWISE_TOL = 1e-3
 
 # Ill-posed: the sampled-heading baseline puts each step's samples exactly on an arc, and
 # a GMM of collinear samples has needle components as wide as reg_covar (1 mm), so its
-# AMD swings with the needles' axes even at ROUNDING. The same degeneracy that the KDE's
-# floor removes; flooring AMD's component covariances the same way would change AMD's
-# definition for every model (a decision for the benchmark, not this test).
+# AMD swings with the needles' axes even at ROUNDING (amd_degenerate counts such sets).
 LOOSE = {("constant_velocity_sampled", "amd"): 1e-2}
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(os.environ.get("TRAJBENCH_DATA", ROOT.parent / "shared" / "data"))
@@ -96,7 +93,7 @@ def _compare(model, a, b, metrics, rel, windows, where) -> list[str]:
         if x is None:
             assert y is None, f"{where} {name}"
             continue
-        tol = LOOSE.get((model, name), TOL)
+        tol = LOOSE.get((model, name), PIECEWISE_TOL if name in ROUNDING_ONLY else TOL)
         if abs(x - y) > tol * abs(x) and abs(x - y) > size:
             moved = abs(x - y) / abs(x) if x else float("inf")
             bad.append(f"{where} {name} {x:.8g} -> {y:.8g} (relative {moved:.1e} at {rel:g})")

@@ -22,6 +22,7 @@ from trajbench.cli.cli import main
 from trajbench.models.checkpoint import save_checkpoint
 from trajbench.models.registry import create_model
 from trajbench.paper import paper, paper_figures, paper_jobs
+from trajbench.protocols.evaluate import EVAL_PROTOCOL_VERSION
 from trajbench.protocols.results import EvalResult, SceneResult
 from trajbench.reports.paper_numbers import SCENES
 
@@ -105,7 +106,7 @@ def _prov() -> dict:
         "dirty": False,
         "trajbench_version": "0.1.0",
         "data_pipeline": 2,
-        "eval_protocol": 2,
+        "eval_protocol": EVAL_PROTOCOL_VERSION,
         "torch_version": "2.13.0+cpu",
         "machine": {"cpu": "Test CPU", "cpu_count": 2, "torch_threads": 2},
         "seeds": [0],

@@ -35,6 +35,7 @@ PROBABILISTIC = {
     "ece",
     "amd",
     "amv",
+    "amd_degenerate",
     "apd",
     "fpd",
     "collision_all_pairs",
@@ -363,11 +364,11 @@ def test_amd_of_one_gaussian_is_the_mahalanobis_distance():
     cov = torch.tensor([[0.5, 0.2], [0.2, 0.3]])
     fut = center.expand(12, 1, 2) + torch.tensor([0.6, -0.4])  # the truth, off the centre
     samples = center + torch.randn(400, 1, 12, 1, 2, generator=g) @ torch.linalg.cholesky(cov).T
-    stats = get_metric("amd").compute(context(samples, [still_window(fut)]))
+    stats = get_metric("amd").compute(context(samples, [still_window(fut)], amd_samples=0))
     d = torch.tensor([0.6, -0.4]).double()
     expected = float(torch.sqrt(d @ torch.linalg.inv(cov.double()) @ d))
     assert float(stats.rows[0, 0]) == pytest.approx(expected, rel=0.05)
-    amv = get_metric("amv").compute(context(samples, [still_window(fut)]))
+    amv = get_metric("amv").compute(context(samples, [still_window(fut)], amd_samples=0))
     assert float(amv.rows[0, 0]) == pytest.approx(float(torch.linalg.eigvalsh(cov)[-1]), rel=0.1)
 
 
@@ -410,25 +411,73 @@ def test_amd_backends_agree_through_the_metric():
     values = {}
     for backend in ("torch", "sklearn"):
         opts = {"amd_backend": backend, "amd_workers": 1, "amd_max_components": 2}
+        opts["amd_samples"] = 0
         ctx = context(samples, [still_window(fut)], **opts)
         values[backend] = [float(get_metric(m).compute(ctx).rows[0, 0]) for m in ("amd", "amv")]
     assert values["torch"] == pytest.approx(values["sklearn"], rel=1e-6)
 
 
-def test_bic_search_is_the_hard_one_away_from_ties_and_mixes_at_a_tie():
+def test_bic_search_stops_at_the_first_bic_that_does_not_drop():
     bics = torch.tensor(
         [
-            [10.0, -30.0, 40.0, 50.0],  # clear: 2 components
-            [10.0, 10.0, 60.0, 70.0],  # a tie between 1 and 2
-            [0.0, -50.0, -100.0, -150.0],  # every step clearly better: 4
+            [10.0, -30.0, 40.0, -50.0],  # 2: the search never sees the lower BIC of 4
+            [10.0, 10.0, 60.0, 70.0],  # a tie is no improvement: 1
+            [0.0, -50.0, -100.0, -150.0],  # every step better: 4
             [0.0, 40.0, math.nan, math.nan],  # stopped at 1, later fits not run
         ],
         dtype=torch.float64,
     )
     p = amd_mod.selection_probabilities(bics)
-    torch.testing.assert_close(p.sum(1), torch.ones(4, dtype=torch.float64))
-    assert p[0, 1] > 1 - 1e-6 and p[2, 3] > 1 - 1e-6 and p[3, 0] > 1 - 1e-6
-    assert p[1, 0] == pytest.approx(0.5, abs=1e-6) and p[1, 1] == pytest.approx(0.5, abs=1e-6)
+    expected = torch.zeros(4, 4, dtype=torch.float64)
+    expected[0, 1] = expected[1, 0] = expected[2, 3] = expected[3, 0] = 1
+    torch.testing.assert_close(p, expected)
+
+
+def _upstream_best_gmm(x: np.ndarray, seed: int):
+    """Social-Implicit's ``get_best_gmm2``: k = 1..4, keep the last fit that lowered
+    the BIC, stop at the first that does not (sklearn defaults, seeded)."""
+    from sklearn.mixture import GaussianMixture
+
+    best, lowest = None, math.inf
+    for k in range(1, 5):
+        gm = GaussianMixture(k, covariance_type="full", random_state=seed).fit(x)
+        bic = gm.bic(x)
+        if not bic < lowest:
+            break
+        best, lowest = gm, bic
+    return best
+
+
+def test_component_count_is_the_reference_search_with_sklearn_defaults():
+    """sklearn's own k-means start (any seed) and trajbench's deterministic one pick the
+    same count on clear clusters, 1000 samples (the published protocol's)."""
+    g = torch.Generator().manual_seed(4)
+    corners = torch.tensor([[0.0, 0.0], [5.0, 0.0], [0.0, 5.0], [5.0, 5.0]], dtype=torch.float64)
+
+    def clusters(k: int) -> torch.Tensor:  # k clear clusters 5 m apart, 0.4 m wide
+        return corners[torch.arange(1000) % k] + 0.4 * torch.randn(1000, 2, generator=g).double()
+
+    x = torch.stack([clusters(k) for k in (1, 2, 3, 4)], -1)  # (N, 2, G)
+    ours = amd_mod.fit_best_gmm(x).n_components
+    for seed in (0, 1):
+        ref = [_upstream_best_gmm(x[:, :, i].numpy(), seed).n_components for i in range(4)]
+        assert ours.tolist() == ref == [1, 2, 3, 4]
+
+
+def test_identical_samples_have_a_defined_amd_and_count_as_degenerate():
+    """A deterministic model: the fit is one point mass widened by reg_covar (1e-6 m^2),
+    so AMD is the error over 1 mm, AMV is reg_covar, and amd_degenerate is 1."""
+    fut = torch.zeros(12, 1, 2)
+    off = torch.tensor([0.3, -0.4])  # 0.5 m off the truth
+    samples = (fut + off).expand(20, 1, 12, 1, 2).clone()
+    ctx = context(samples, [still_window(fut)], amd_samples=0)
+    assert float(get_metric("amd").compute(ctx).rows[0, 0]) == pytest.approx(500.0, rel=1e-6)
+    assert float(get_metric("amv").compute(ctx).rows[0, 0]) == pytest.approx(1e-6, rel=1e-6)
+    assert float(get_metric("amd_degenerate").compute(ctx).rows[0, 0]) == 1.0
+    g = torch.Generator().manual_seed(1)
+    spread = samples + 0.5 * torch.randn(samples.shape, generator=g)
+    ctx = context(spread, [still_window(fut)], amd_samples=0)
+    assert float(get_metric("amd_degenerate").compute(ctx).rows[0, 0]) == 0.0
 
 
 def test_soft_rank_level_and_coverage_ramp():

@@ -1,49 +1,58 @@
-"""AMD / AMV (Social-Implicit, Mohamed et al., ECCV 2022), batched.
+"""AMD / AMV (Social-Implicit, Mohamed et al., ECCV 2022), batched, on the anchor's
+definition (the paper's ``amd_amv_kde_metrics.py`` as ``test_amd_amv_kde.py`` runs it).
 
-Definition, as in the paper's reference code (``amd_amv_kde_metrics.py``): for every
-agent and step, fit full-covariance GMMs with 1, 2, ... components to the samples and keep
-the last one that lowered the BIC (early stop at the first non-improvement, at most 4
-components). Here the stop is soft (``selection_probabilities``): the step from k to
-k + 1 is taken with the BIC posterior probability of the larger model,
-sigmoid((BIC_k - BIC_k+1) / 2), and the mixture is the average of the search's fits
-weighted by where it stops (``blend``); away from near-ties (|BIC difference| > 20) that
-is the reference's choice, at a tie it mixes the two instead of flipping between them.
-With the mixture's mean c (weighted component means) and covariance (law of total
-covariance: sum_k w_k Sigma_k + sum_k w_k (mu_k - c)(mu_k - c)^T):
+For every agent and step, full-covariance GMMs with 1, 2, ... components are fitted to
+that agent's and step's samples; the search stops at the first count whose BIC does not
+improve (strictly lower) on the previous one, at most 4, and keeps the last fit that
+lowered it (``selection_probabilities``). The fits are sklearn's ``GaussianMixture``
+with its defaults: ``reg_covar`` 1e-6, tol 1e-3 on the mean log-likelihood, at most 100
+EM iterations, k-means initial responsibilities; BIC with 6k - 1 parameters. With the
+mixture's mean c (weighted component means) and covariance (law of total covariance:
+sum_k w_k Sigma_k + sum_k w_k (mu_k - c)(mu_k - c)^T):
 
 - AMD: the Mahalanobis distance for GMMs of the truth y to c, d = sqrt(v^T G v) with
   v = c - y and G = sum_k a_k Sigma_k^-1, where a_k is proportional to w_k times the
   integral of component k's kernel exp(-q_k/2) along the segment from y to c (closed form
   with erf). With one component G = Sigma^-1 and d is the ordinary Mahalanobis distance.
+  Averaged over the window's (agent, step), then over windows.
 - AMV: the largest eigenvalue of the mixture covariance averaged over the window's
-  (agent, step) points.
+  (agent, step); then averaged over windows.
 
-Both are per window (mean over the window's scored agents and steps) and averaged over
-windows, as the reference does with one window per batch. Differences from the reference,
-all deliberate: the soft stop above; the k-means that starts each fit is seeded
-deterministically (``initial_params``) instead of at random, so the fit depends on the
-samples alone and rounding-level changes cannot pick another start; the fits run in
-float64 (so AMD is a continuous function of the samples except where EM itself has two
-nearly equal local optima, which a change of ~1e-6 can tip; ~1e-7 does not); the GMM
-Mahalanobis weights are computed in log space, where the reference's exp/erf underflow
-turns a far-off truth into a NaN that it silently reports as distance 0; only scored
-agents count.
+Samples: 1000 fresh ones per window (``amd_samples``; the ``SALT_DRAW`` stream that
+KDE-NLL's 1000 also use), upstream's K for this protocol; ``amd_samples = 0`` uses the
+evaluation's K (20), where the BIC sometimes (about 1 group in 10 for a Gaussian cloud,
+with sklearn too) accepts an extra component on one or two samples.
 
-The fits dominate the cost of every metric here. sklearn's ``GaussianMixture`` takes
-milliseconds per fit, i.e. hours per scene, so the default backend is a batched torch EM
-over all (agent, step) groups at once that follows sklearn's algorithm (k-means labels
-for the initial responsibilities, then EM with tol 1e-3 on the mean log-likelihood,
-reg_covar 1e-6, at most 100 iterations, BIC with 6k - 1 parameters). ``amd_backend =
-"sklearn"`` runs sklearn itself, given the same start (``weights_init``, ``means_init``,
-``precisions_init``), across ``amd_workers`` processes (default 2), for reference; the
-two agree to 1e-6. A deterministic model's identical samples give a covariance of
-reg_covar (1e-6 m^2), so its AMD is its error in millimetres, as the definition implies.
+The stop is a hard, discrete choice, so AMD and AMV are piecewise continuous: a group
+whose two BICs tie can flip under any change of its samples. ``tests/test_metric_
+continuity.py`` holds them to 1e-3 relative per scene under a 1e-7 relative change of
+every sample (about one float32 rounding).
 
-Samples: the evaluation's K (20) by default; Social-Implicit used 1000 (``amd_samples``,
-drawn afresh like KDE-NLL's, about 10x the cost). With 20 samples the BIC sometimes
-(about 1 group in 10 for a Gaussian cloud, with sklearn too) accepts an extra component
-sitting on one or two samples, whose tiny covariance inflates that group's AMD; with
-1000 samples the penalty rules such components out.
+Identical samples (a deterministic model) give a k = 1 fit of covariance reg_covar
+(1e-6 m^2), so their AMD is the error over 1 mm (0.585 m off: 585) and their AMV
+1e-6 m^2, as the anchor computes them; ``amd_degenerate`` says how much of a result
+comes from such sets (per (agent, step), clip(1 - lambda_min / 1e-4 m^2, 0, 1) of the
+samples' covariance: 1 for identical or collinear samples, 0 for a spread over 1 cm).
+
+Deliberate differences from the anchor (measured effects: docs/metrics.md):
+
+- The k-means that starts each fit is deterministic (``initial_params``: the sample
+  nearest the mean, then greedy potential reduction over every ceil(N / 64)-th sample,
+  then Lloyd), where sklearn draws its k-means++ seeds at random (upstream does not seed
+  them); so a fit depends on the samples alone.
+- The GMM Mahalanobis weights a_k are computed in log space: the anchor's exp/erf
+  underflow for a truth far from a component and it then reports the distance as 0.
+- Only scored agents count (a robot node is seen by the model, never scored); on
+  ETH/UCY every agent is scored.
+- The fits run on samples centred per group (EM is translation invariant; centring keeps
+  digits).
+
+The fits dominate the cost of every metric here; sklearn takes milliseconds per fit,
+i.e. hours per scene, so the default backend is a batched torch EM over all (agent,
+step) groups at once that follows sklearn's algorithm from the same start;
+``amd_backend = "sklearn"`` runs sklearn itself from that start (``weights_init``,
+``means_init``, ``precisions_init``), across ``amd_workers`` processes (default 2), for
+reference; the two agree to 1e-6.
 """
 
 from __future__ import annotations
@@ -80,6 +89,8 @@ TOL = 1e-3
 MAX_ITER = 100
 _EPS = 10 * torch.finfo(torch.float64).eps
 _ELEMENTS_PER_PASS = 2_000_000
+DEFAULT_AMD_SAMPLES = 1000  # Social-Implicit's test_amd_amv_kde.py
+DEGENERATE_VAR = 1e-4  # m^2: amd_degenerate's scale, a 1 cm spread (as kde_min_var)
 
 
 @dataclass
@@ -272,24 +283,18 @@ def _fit(x0: torch.Tensor, x1: torch.Tensor, k: int, reg: float):
 
 
 def selection_probabilities(bics: torch.Tensor) -> torch.Tensor:
-    """P(the early-stopped BIC search ends at k) (G, K) from BIC_1..BIC_K (G, K).
-
-    Social-Implicit moves from k to k + 1 components while the BIC drops. A hard test
-    flips where two BICs tie, and rounding then picks another mixture; here the step is
-    taken with the BIC posterior probability of the larger model,
-    sigmoid((BIC_k - BIC_k+1) / 2) (the BIC approximates -2 log evidence), so a clear
-    drop or rise (|difference| > 20: probability < 5e-5) is the hard test and a near-tie
-    mixes both. NaN BICs (fits not run) count as a certain stop.
-    """
-    step = torch.sigmoid((bics[:, :-1] - bics[:, 1:]) / 2).nan_to_num(0.0)
-    ones = torch.ones_like(bics[:, :1])
-    reach = torch.cat([ones, step], 1).cumprod(1)  # P(the search reaches k)
-    return reach - torch.cat([reach[:, 1:], torch.zeros_like(ones)], 1)
+    """Where Social-Implicit's early-stopped BIC search ends (G, K), one-hot, from
+    BIC_1..BIC_K (G, K): it moves from k to k + 1 components while the BIC strictly drops
+    and keeps the last fit that lowered it. A NaN BIC (fit not run) is a stop."""
+    better = bics[:, 1:] < bics[:, :-1]  # False for NaN
+    ones = torch.ones_like(bics[:, :1], dtype=torch.bool)
+    reach = torch.cat([ones, better], 1).to(bics.dtype).cumprod(1)  # the search reaches k
+    return reach - torch.cat([reach[:, 1:], torch.zeros_like(reach[:, :1])], 1)
 
 
 def blend(fits: list[GMM], select: torch.Tensor) -> GMM:
-    """One mixture from the k-component fits (k = 1..K), component weights scaled by
-    P(k): the BIC-weighted average of the search's mixtures, with 1 + ... + K components."""
+    """One mixture from the k-component fits (k = 1..K) and the one-hot choice ``select``
+    (G, K): the chosen fit's components, the others' with weight 0."""
     weights = torch.cat([f.weights * select[:, i : i + 1] for i, f in enumerate(fits)], 1)
     means = torch.cat([f.means for f in fits], 1)
     covs = torch.cat([f.covs for f in fits], 1)
@@ -298,9 +303,9 @@ def blend(fits: list[GMM], select: torch.Tensor) -> GMM:
 
 def fit_best_gmm(x: torch.Tensor, max_components: int = 4) -> GMM:
     """Social-Implicit's early-stopped BIC search, batched over the groups of x (N, 2, G):
-    k = 1, 2, ... while the BIC drops, at most ``max_components``, with the stop made
-    continuous (:func:`selection_probabilities`, :func:`blend`). float64. The k + 1 fit
-    runs for a group only while P(reaching k) > 1e-12."""
+    k = 1, 2, ... while the BIC drops, at most ``max_components``
+    (:func:`selection_probabilities`). float64. The k + 1 fit runs only for the groups
+    whose search reached k."""
     x = x.double()
     center = x.mean(0)  # (2, G): the fit is translation invariant; centred for precision
     x0, x1 = x[:, 0] - center[0], x[:, 1] - center[1]
@@ -319,7 +324,7 @@ def fit_best_gmm(x: torch.Tensor, max_components: int = 4) -> GMM:
         full.put(active, fit)
         fits.append(full.to_gmm())
         reach = selection_probabilities(bics).flip(1).cumsum(1).flip(1)[:, k - 1]
-        active = torch.nonzero(reach > 1e-12).flatten()
+        active = torch.nonzero(reach > 0.5).flatten()
         if active.numel() == 0:
             break
     for k in range(len(fits) + 1, max_components + 1):  # searches that all stopped early
@@ -408,13 +413,26 @@ def gmm_mahalanobis(gmm: GMM, y: torch.Tensor) -> torch.Tensor:
 # -- the metrics ----------------------------------------------------------------------
 
 
-def _amd_pass(ctx: MetricContext) -> tuple[MetricStats, MetricStats]:
-    """Per window with a scored agent: [mean AMD] and [AMV]."""
-    n = option(ctx, "amd_samples", 0) or ctx.prediction.samples.shape[0]
+def degenerate_share(x: torch.Tensor, scale: float = DEGENERATE_VAR) -> torch.Tensor:
+    """clip(1 - lambda_min / scale, 0, 1) per group of points x (N, 2, G) (float64), with
+    lambda_min the smaller eigenvalue of the group's (biased) sample covariance: 1 for
+    identical or collinear samples, 0 for samples spread wider than ``scale`` (m^2) in
+    every direction, continuous in between (as ``kde_degenerate``)."""
+    d = x - x.mean(0)
+    sxx, sxy, syy = (d[:, 0] * d[:, 0]).mean(0), (d[:, 0] * d[:, 1]).mean(0), (d[:, 1] ** 2).mean(0)
+    root = torch.sqrt((0.5 * (sxx - syy)) ** 2 + sxy * sxy)
+    lam_min = (0.5 * (sxx + syy) - root).clamp_min(0)
+    return (1.0 - lam_min / scale).clamp(0.0, 1.0)
+
+
+def _amd_pass(ctx: MetricContext) -> tuple[MetricStats, MetricStats, MetricStats]:
+    """Per window with a scored agent: [mean AMD], [AMV] and [mean degenerate share]."""
+    n = option(ctx, "amd_samples", DEFAULT_AMD_SAMPLES) or ctx.prediction.samples.shape[0]
     max_k = option(ctx, "amd_max_components", 4)
     backend = option(ctx, "amd_backend", "torch")
     workers = option(ctx, "amd_workers", 2)
-    amd_rows, amv_rows, wins = [], [], []
+    scale = option(ctx, "amd_degenerate_var", DEGENERATE_VAR)
+    amd_rows, amv_rows, deg_rows, wins = [], [], [], []
     for sl, samples, sub in draw_chunks(ctx, n):
         b_idx, v_idx = scored_agents(sub)
         if b_idx.numel() == 0:
@@ -435,22 +453,25 @@ def _amd_pass(ctx: MetricContext) -> tuple[MetricStats, MetricStats]:
                 dist[e], cov[e] = gmm_mahalanobis(gmm, truth[e]).cpu(), gmm.moments()[1].cpu()
         else:
             raise ValueError(f"amd_backend must be 'torch' or 'sklearn', not {backend!r}")
+        deg = degenerate_share(x, scale).cpu()
         owner = b_idx.cpu().repeat_interleave(t)  # window (within the chunk) of each group
         nb = sub.batch_size
-        count = torch.zeros(nb, dtype=torch.float64).index_add_(
-            0, owner, torch.ones(a * t).double()
-        )
-        dsum = torch.zeros(nb, dtype=torch.float64).index_add_(0, owner, dist)
-        csum = torch.zeros(nb, 2, 2, dtype=torch.float64).index_add_(0, owner, cov)
+
+        def per_window(values: torch.Tensor, nb=nb, owner=owner) -> torch.Tensor:
+            total = torch.zeros((nb, *values.shape[1:]), dtype=torch.float64)
+            return total.index_add_(0, owner, values)
+
+        count = per_window(torch.ones(a * t, dtype=torch.float64))
         has = count > 0
-        amd_rows.append((dsum[has] / count[has]).unsqueeze(1))
-        amv_rows.append(max_eigenvalue_2x2(csum[has] / count[has, None, None]).unsqueeze(1))
+        amd_rows.append((per_window(dist)[has] / count[has]).unsqueeze(1))
+        mean_cov = per_window(cov)[has] / count[has, None, None]
+        amv_rows.append(max_eigenvalue_2x2(mean_cov).unsqueeze(1))
+        deg_rows.append((per_window(deg)[has] / count[has]).unsqueeze(1))
         wins.append(ctx.window_index[sl][has])
     win = torch.cat(wins) if wins else torch.zeros(0, dtype=torch.long)
     empty = torch.zeros(0, 1, dtype=torch.float64)
-    amd = torch.cat(amd_rows) if amd_rows else empty
-    amv = torch.cat(amv_rows) if amv_rows else empty
-    return MetricStats(amd, win), MetricStats(amv, win.clone())
+    rows = [torch.cat(r) if r else empty for r in (amd_rows, amv_rows, deg_rows)]
+    return tuple(MetricStats(r, win.clone()) for r in rows)
 
 
 def _amd_stats(ctx: MetricContext, which: int) -> MetricStats:
@@ -462,9 +483,10 @@ register_metric(
         name="amd",
         description=(
             "AMD (Social-Implicit): Mahalanobis distance for GMMs of the true position to a "
-            "GMM (1-4 components, early-stopped BIC search, soft at ties) fitted in float64 "
-            "from a deterministic start to the K samples of each agent and step (option "
-            "amd_samples for more); unitless"
+            "GMM (1-4 components, Social-Implicit's early-stopped BIC search) fitted in "
+            "float64 from a deterministic k-means start to 1000 fresh samples of each agent "
+            "and step (option amd_samples; 0: the evaluation's K); unitless; identical "
+            "samples give the error over sqrt(reg_covar), see amd_degenerate"
         ),
         higher_is_better=False,
         compute=lambda ctx: _amd_stats(ctx, 0),
@@ -481,7 +503,7 @@ register_metric(
         description=(
             "AMV (Social-Implicit): the largest eigenvalue of the averaged covariance: each "
             "(agent, step)'s GMM mixture covariance (law of total covariance; at an EM fixed "
-            "point this is the sample covariance of the K samples plus reg_covar, whatever "
+            "point this is the sample covariance of the samples plus reg_covar, whatever "
             "the fit) averaged over the window's scored (agent, step), then its top "
             "eigenvalue; a spread, lower is tighter; read together with amd"
         ),
@@ -491,5 +513,23 @@ register_metric(
         unit="m^2",
         group="probabilistic",
         aggregation="per window, then mean over windows",
+    )
+)
+
+register_metric(
+    Metric(
+        name="amd_degenerate",
+        description=(
+            "how degenerate the sample sets of amd are: mean over (agent, step) of "
+            "clip(1 - smaller eigenvalue of the samples' covariance / amd_degenerate_var, "
+            "0, 1) (1e-4 m^2); 1 for identical or collinear samples (whose AMD is set by "
+            "reg_covar), 0 for samples spread wider than 1 cm in every direction"
+        ),
+        higher_is_better=False,
+        compute=lambda ctx: _amd_stats(ctx, 2),
+        aggregate=mean_of_first,
+        unit="fraction",
+        group="probabilistic",
+        aggregation="mean over the window's (scored agent, step), then over windows",
     )
 )

@@ -40,7 +40,8 @@ from trajbench.protocols.metric_registry import MetricContext, MetricStats, get_
 # 1: one generator shared by padded batches, threshold-tested KDE floor, k-means++ AMD
 # 2: per-window noise on fixed prediction groups, metrics continuous in the samples
 #    (issue 14), randomised-rank ECE, col_i / collision_all_pairs (issue 18)
-EVAL_PROTOCOL_VERSION = 2
+# 3: AMD/AMV on Social-Implicit's definition: hard BIC stop, 1000 samples (issue 24)
+EVAL_PROTOCOL_VERSION = 3
 GROUP_AGENTS = 1024  # agents per prediction group: part of the protocol (see module doc)
 
 

@@ -3,7 +3,6 @@ of ``amd_backend = "sklearn"`` import only this, numpy and sklearn."""
 
 from __future__ import annotations
 
-import math
 import warnings
 
 import numpy as np
@@ -19,12 +18,11 @@ def fit_groups(
     (weights (g, k), means (g, k, 2), covariances (g, k, 2, 2)) (zero-weight identity
     components where a fit was not run), and the BICs (g, K) (NaN where not run).
 
-    As in ``amd.fit_best_gmm`` the k + 1 fit runs while the probability of the search
-    reaching it, the product of sigmoid((BIC_j - BIC_j+1) / 2), exceeds 1e-12; the caller
-    blends the fits (``amd.selection_probabilities``). ``starts[k - 2]`` = (weights,
-    means, precisions) is the deterministic start of the k-component fits
-    (``amd.initial_params``); k = 1 needs none. With a given start sklearn's k-means (and
-    its random_state) plays no part."""
+    As in ``amd.fit_best_gmm`` the k + 1 fit runs only while the BIC strictly dropped
+    from k - 1 to k; the caller picks the fit (``amd.selection_probabilities``).
+    ``starts[k - 2]`` = (weights, means, precisions) is the deterministic start of the
+    k-component fits (``amd.initial_params``); k = 1 needs none. With a given start
+    sklearn's k-means (and its random_state) plays no part."""
     from sklearn.exceptions import ConvergenceWarning
     from sklearn.mixture import GaussianMixture
     from threadpoolctl import threadpool_limits
@@ -39,7 +37,6 @@ def fit_groups(
     with warnings.catch_warnings(), threadpool_limits(1):
         warnings.simplefilter("ignore", ConvergenceWarning)
         for i in range(g):
-            reach = 1.0
             for k in range(1, max_components + 1):
                 init = {}
                 if k > 1:
@@ -50,8 +47,6 @@ def fit_groups(
                 bics[i, k - 1] = gm.bic(x[i])
                 fits[k - 1][0][i], fits[k - 1][1][i] = gm.weights_, gm.means_
                 fits[k - 1][2][i] = gm.covariances_
-                if k > 1:
-                    reach /= 1.0 + math.exp(min(700.0, (bics[i, k - 1] - bics[i, k - 2]) / 2))
-                if reach <= 1e-12:
+                if k > 1 and not bics[i, k - 1] < bics[i, k - 2]:
                     break
     return fits, bics

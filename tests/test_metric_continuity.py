@@ -120,6 +120,8 @@ def _weights(name: str, scene: str) -> str | None | bool:
         return None
     if name == "social_stgcnn":
         path = OFFICIAL / f"{scene}.pth"
+    elif name == "social_implicit":
+        path = DATA.resolve().parent / "reference" / "social-implicit-official" / f"{scene}.pth"
     else:
         path = RUNS / name / scene / "seed0" / "best"
     return str(path) if path.exists() else False

@@ -23,7 +23,7 @@ from trajbench.protocols.metric_registry import resolve_metrics
 
 K = 20
 BATCH_SIZES = (1, 3, 64, 512)
-OPTIONS = {"kde_samples": 200, "hdr_samples": 50}  # fewer extra draws: a fast test
+OPTIONS = {"kde_samples": 200, "hdr_samples": 50, "amd_samples": 200}  # fewer draws: fast
 
 
 def _builtin_models() -> list[str]:

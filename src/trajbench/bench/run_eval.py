@@ -10,7 +10,7 @@ from typing import Any
 
 from trajbench.bench.device import resolve_device
 from trajbench.bench.provenance import provenance
-from trajbench.bench.weights import load_model, resolve_weights
+from trajbench.bench.weights import OFFICIAL, load_model, official_options, resolve_weights
 from trajbench.cli.args import unique
 from trajbench.datasets.scenes import SCENES, data_checksums, load_split, split_files
 from trajbench.datasets.window import Window
@@ -129,8 +129,11 @@ def build_model(spec: EvalSpec, scene: str, data_root: Path):
             )
         return spec.predictor, None
     weights_spec = spec.weights if spec.weights is not None else default_weights(spec.model)
-    path = resolve_weights(weights_spec, scene, data_root)
-    model = load_model(spec.model, path, spec.overrides)  # one-line errors (issue 16)
+    path = resolve_weights(weights_spec, scene, data_root, model=spec.model)
+    overrides = dict(spec.overrides)
+    if weights_spec == OFFICIAL:  # e.g. Social-Implicit's ETH noise weights; explicit ones win
+        overrides = {**official_options(spec.model, scene), **overrides}
+    model = load_model(spec.model, path, overrides)  # one-line errors (issue 16)
     if getattr(model.meta, "trainable", False) and path is None:
         raise ValueError(f"{spec.model} is trainable but no --weights were given")
     if hasattr(model, "to"):

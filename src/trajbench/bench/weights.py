@@ -1,10 +1,15 @@
 """Resolve a ``--weights`` spec to the checkpoint of one scene.
 
-A spec is ``official`` (the authors' Social-STGCNN checkpoints, looked up in
-``$TRAJBENCH_REFERENCE`` or ``<data root>/../reference/social-stgcnn-official``), a
-file (used for every scene), or a directory holding one checkpoint per scene as
-``<scene>.pth``/``<scene>.pt`` files or ``<scene>/`` checkpoint directories. ``{scene}``
-in a spec is replaced by the scene name.
+A spec is ``official`` (the authors' checkpoints of the model, ``<scene>.pth`` in the
+model's folder of ``OFFICIAL_FOLDERS``, looked up in ``$TRAJBENCH_REFERENCE`` or
+``<data root>/../reference``), a file (used for every scene), or a directory holding one
+checkpoint per scene as ``<scene>.pth``/``<scene>.pt`` files or ``<scene>/`` checkpoint
+directories. ``{scene}`` in a spec is replaced by the scene name.
+
+``$TRAJBENCH_REFERENCE`` names the folder that holds the models' folders; for
+Social-STGCNN it may also be that model's folder itself (its meaning before there was a
+second official set). Some official checkpoints were tested with scene-dependent model
+options (Social-Implicit's ETH noise weights): ``official_options`` gives them.
 """
 
 from __future__ import annotations
@@ -13,22 +18,47 @@ import os
 from pathlib import Path
 
 OFFICIAL = "official"
+OFFICIAL_FOLDERS = {
+    "social_stgcnn": "social-stgcnn-official",
+    "social_implicit": "social-implicit-official",
+}
 
 
-def official_dir(data_root: Path) -> Path:
+def official_dir(data_root: Path, model: str = "social_stgcnn") -> Path:
+    """The folder of ``model``'s official checkpoints."""
+    if model not in OFFICIAL_FOLDERS:
+        known = ", ".join(sorted(OFFICIAL_FOLDERS))
+        raise ValueError(f"--weights official: no official checkpoints for {model!r} ({known})")
+    folder = OFFICIAL_FOLDERS[model]
     env = os.environ.get("TRAJBENCH_REFERENCE")
-    return Path(env) if env else data_root.resolve().parent / "reference" / "social-stgcnn-official"
+    if not env:
+        return data_root.resolve().parent / "reference" / folder
+    root = Path(env)
+    if model == "social_stgcnn" and not (root / folder).is_dir():
+        return root  # the older meaning: the Social-STGCNN folder itself
+    return root / folder
 
 
-def resolve_weights(spec: str | None, scene: str, data_root: Path) -> str | None:
+def official_options(model: str, scene: str) -> dict:
+    """Model options that ``model``'s official checkpoint of ``scene`` needs (``{}``)."""
+    if model == "social_implicit":
+        from trajbench.models.social_implicit import official_options as implicit
+
+        return implicit(scene)
+    return {}
+
+
+def resolve_weights(
+    spec: str | None, scene: str, data_root: Path, model: str = "social_stgcnn"
+) -> str | None:
     if spec is None or spec == "none":
         return None
     if spec == OFFICIAL:
-        path = official_dir(data_root) / f"{scene}.pth"
+        path = official_dir(data_root, model) / f"{scene}.pth"
         if not path.is_file():
             raise FileNotFoundError(
-                f"official checkpoint for {scene!r} not found at {path}; set TRAJBENCH_REFERENCE "
-                "to the folder holding <scene>.pth"
+                f"official {model} checkpoint for {scene!r} not found at {path}; set "
+                f"TRAJBENCH_REFERENCE to the folder holding {OFFICIAL_FOLDERS[model]}/"
             )
         return str(path)
     path = Path(spec.replace("{scene}", scene))

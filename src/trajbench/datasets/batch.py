@@ -165,12 +165,18 @@ class ObsBatch:
 
 
 def collate(
-    windows: Sequence[Window], kernel: Kernel = "displacement", graph_frames: int | None = None
+    windows: Sequence[Window],
+    kernel: Kernel = "displacement",
+    graph_frames: int | None = None,
+    dtype: torch.dtype = torch.float32,
 ) -> TrajBatch:
     """Pad windows to the largest agent count and build their graphs in one pass.
 
     ``graph_frames`` limits the graph to the first frames (evaluation needs only the
     observed ones); by default every frame gets one, as a CVAE's recognition net needs.
+    ``dtype`` float64 gives the windows' unrounded positions and their float64
+    displacements (``Window.positions_as``), for a model that reads float64
+    (``ModelMeta.input_dtype``); the graphs stay float32.
     """
     if not windows:
         raise ValueError("collate needs at least one window")
@@ -180,14 +186,14 @@ def collate(
         if w.positions.shape[0] != seq_len or w.obs_len != obs_len:
             raise ValueError(f"window from {w.source} has a different length than the first")
     b, v = len(windows), max(w.num_agents for w in windows)
-    positions = torch.zeros(b, seq_len, v, 2)
-    rel = torch.zeros(b, seq_len, v, 2)
+    positions = torch.zeros(b, seq_len, v, 2, dtype=dtype)
+    rel = torch.zeros(b, seq_len, v, 2, dtype=dtype)
     mask = torch.zeros(b, v, dtype=torch.bool)
     scored = torch.zeros(b, v, dtype=torch.bool)
     for i, w in enumerate(windows):
         n = w.num_agents
-        positions[i, :, :n] = w.positions
-        rel[i, :, :n] = w.rel  # upstream's float64-then-float32 values, not re-derived
+        positions[i, :, :n] = w.positions_as(dtype)
+        rel[i, :, :n] = w.rel_as(dtype)  # float32: upstream's float64-then-float32 values
         mask[i, :n] = True
         scored[i, :n] = w.scored
     t = seq_len if graph_frames is None else graph_frames

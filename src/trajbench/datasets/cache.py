@@ -24,8 +24,9 @@ from trajbench.datasets.windows import DEFAULT_PARAMS, WindowParams, WindowTable
 # Bump whenever parsing or windowing changes what a file produces.
 # 2: strict numbers, whole in-range frames/ids, bounded positions (issue 16).
 # 3: entries also carry the displacements subtracted in float64, as upstream (issue 14).
-CODE_VERSION = 3
-_TENSORS = ("positions", "agent_ids", "counts", "start_frames", "rel")
+# 4: entries also carry the unrounded float64 positions (Social-Implicit, issue 24).
+CODE_VERSION = 4
+_TENSORS = ("positions", "agent_ids", "counts", "start_frames", "rel", "positions64")
 
 
 def sha256_bytes(data: bytes) -> str:
@@ -76,7 +77,7 @@ def _load_entry(path: Path, key: dict[str, Any], params: WindowParams) -> Window
         entry = torch.load(path, map_location="cpu", weights_only=True)
         if entry["key"] != key:
             raise ValueError("key mismatch")
-        table = WindowTable(*(entry[name] for name in _TENSORS), obs_len=entry["obs_len"])
+        table = WindowTable(**{name: entry[name] for name in _TENSORS}, obs_len=entry["obs_len"])
         _check_table(table, params)
         return table
     except Exception as e:  # any unreadable or inconsistent entry is rebuilt
@@ -90,9 +91,12 @@ def _check_table(t: WindowTable, params: WindowParams) -> None:
         x = getattr(t, name)
         if x.dtype != torch.float32 or tuple(x.shape) != (params.seq_len, n, 2):
             raise ValueError(f"{name} have shape {tuple(x.shape)}")
+    p64 = t.positions64
+    if p64 is None or p64.dtype != torch.float64 or p64.shape != t.positions.shape:
+        raise ValueError("positions64 missing or of another shape")
     if int(t.counts.sum()) != n or t.counts.numel() != t.start_frames.numel():
         raise ValueError("window counts do not match the agents")
-    finite = np.isfinite(t.positions.numpy()).all() and np.isfinite(t.rel.numpy()).all()
+    finite = all(np.isfinite(x.numpy()).all() for x in (t.positions, t.rel, p64))
     if t.obs_len != params.obs_len or not finite:
         raise ValueError("inconsistent contents")
 

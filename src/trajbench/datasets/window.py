@@ -42,6 +42,11 @@ class Window:
     :func:`displacements_from`); the data loaders always pass them. Left out, ``rel``
     derives them from ``positions``. A ``dataclasses.replace`` that changes ``positions``
     must pass new ``displacements`` (or ``None``), or ``rel`` keeps the old ones.
+
+    ``positions64`` (SEQ_LEN, V, 2) float64 are the positions as the file has them, not
+    rounded to 4 decimals: what a model that reads float64 input sees (Social-Implicit,
+    ``ModelMeta.input_dtype``; ``batch.collate(dtype=torch.float64)``). The ETH/UCY
+    loaders pass them; left out, ``positions`` stand in for them.
     """
 
     positions: torch.Tensor
@@ -51,6 +56,7 @@ class Window:
     scored: torch.Tensor | None = field(default=None)
     obs_len: int = OBS_LEN
     displacements: torch.Tensor | None = field(default=None, repr=False)
+    positions64: torch.Tensor | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         if self.positions.ndim != 3 or self.positions.shape[-1] != 2:
@@ -60,6 +66,12 @@ class Window:
             raise ValueError(
                 f"displacements must be float32 {tuple(self.positions.shape)} like positions, "
                 f"got {d.dtype} {tuple(d.shape)}"
+            )
+        p64 = self.positions64
+        if p64 is not None and (p64.shape != self.positions.shape or p64.dtype != torch.float64):
+            raise ValueError(
+                f"positions64 must be float64 {tuple(self.positions.shape)} like positions, "
+                f"got {p64.dtype} {tuple(p64.shape)}"
             )
         if len(self.agent_ids) != self.positions.shape[1]:
             raise ValueError("agent_ids must name every agent of positions")
@@ -79,6 +91,22 @@ class Window:
     @property
     def fut(self) -> torch.Tensor:
         return self.positions[self.obs_len :]
+
+    def positions_as(self, dtype: torch.dtype) -> torch.Tensor:
+        """The positions for a model reading ``dtype``: float64 ones unrounded."""
+        if dtype == torch.float64:
+            return self.positions64 if self.positions64 is not None else self.positions.double()
+        return self.positions.to(dtype)
+
+    def rel_as(self, dtype: torch.dtype) -> torch.Tensor:
+        """Per-frame displacements for a model reading ``dtype``: in float64, those of
+        ``positions_as(float64)``, subtracted in float64 (Social-Implicit's loader)."""
+        if dtype == torch.float32:
+            return self.rel
+        p = self.positions_as(dtype)
+        rel = torch.zeros_like(p)
+        rel[1:] = p[1:] - p[:-1]
+        return rel
 
     @property
     def rel(self) -> torch.Tensor:

@@ -4,8 +4,10 @@ Upstream slides over the *unique frames* of a file (stride 1, spanning gaps in f
 numbers), keeps an agent only if it is present in all 20 frames, keeps a window only if
 more than ``min_ped=1`` agents remain, rounds coordinates to 4 decimals, subtracts them
 in float64 for the displacements before casting both to float32, and orders agents by
-ascending id. Here every (agent, start) pair comes from run lengths of consecutive
-frames per agent, so the whole file is a handful of numpy operations.
+ascending id. The unrounded float64 positions come along for models that read them
+(Social-Implicit's loader does not round). Here every (agent, start) pair comes from run
+lengths of consecutive frames per agent, so the whole file is a handful of numpy
+operations.
 """
 
 from __future__ import annotations
@@ -48,7 +50,8 @@ class WindowTable:
     positions (T, N, 2) float32 for the N (window, agent) pairs, window-major then by id;
     agent_ids (N,) int64; counts (W,) agents per window; start_frames (W,) float64;
     rel (T, N, 2) float32 per-frame displacements, subtracted in float64 before the cast
-    as upstream does (``window.displacements_from``).
+    as upstream does (``window.displacements_from``); positions64 (T, N, 2) float64 the
+    positions as the file has them, unrounded (``Window.positions64``).
     """
 
     positions: torch.Tensor
@@ -57,6 +60,7 @@ class WindowTable:
     start_frames: torch.Tensor
     rel: torch.Tensor
     obs_len: int
+    positions64: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return self.counts.numel()
@@ -68,6 +72,7 @@ class WindowTable:
         starts = self.start_frames.tolist()
         positions = self.positions.numpy()  # numpy slicing is far cheaper per window
         rel = self.rel.numpy()
+        exact = self.positions64.numpy() if self.positions64 is not None else None
         scored = torch.ones(len(ids), dtype=torch.bool).split(counts)
         out, offset = [], 0
         for flags, n, start in zip(scored, counts, starts, strict=True):
@@ -75,7 +80,8 @@ class WindowTable:
             chunk = torch.from_numpy(np.ascontiguousarray(positions[:, cols]))
             disp = torch.from_numpy(np.ascontiguousarray(rel[:, cols]))
             agents = tuple(ids[cols])
-            out.append(Window(chunk, agents, source, start, flags, self.obs_len, disp))
+            p64 = None if exact is None else torch.from_numpy(np.ascontiguousarray(exact[:, cols]))
+            out.append(Window(chunk, agents, source, start, flags, self.obs_len, disp, p64))
             offset += n
         return out
 
@@ -128,8 +134,9 @@ def window_table(data: np.ndarray, params: WindowParams = DEFAULT_PARAMS) -> Win
     starts, counts = np.unique(fi[rows], return_counts=True)
     keep = counts >= params.min_agents
     rows = rows[np.repeat(keep, counts)]
+    frame_rows = rows[None, :] + np.arange(seq_len)[:, None]
     xy = np.round(data[order, 2:4], 4)  # upstream: np.around(float64, 4), then float32
-    positions = xy[rows[None, :] + np.arange(seq_len)[:, None]]
+    positions = xy[frame_rows]
     return WindowTable(
         positions=torch.from_numpy(positions.astype(np.float32)),
         agent_ids=torch.from_numpy(ai[rows].astype(np.int64)),
@@ -137,6 +144,7 @@ def window_table(data: np.ndarray, params: WindowParams = DEFAULT_PARAMS) -> Win
         start_frames=torch.from_numpy(frames[starts[keep]]),
         rel=displacements_from(positions),  # from the float64 positions, as upstream
         obs_len=params.obs_len,
+        positions64=torch.from_numpy(np.ascontiguousarray(data[order, 2:4][frame_rows])),
     )
 
 
@@ -148,6 +156,7 @@ def _empty_table(params: WindowParams) -> WindowTable:
         start_frames=torch.zeros(0, dtype=torch.float64),
         rel=torch.zeros(params.seq_len, 0, 2),
         obs_len=params.obs_len,
+        positions64=torch.zeros(params.seq_len, 0, 2, dtype=torch.float64),
     )
 
 

@@ -26,6 +26,9 @@ class ModelMeta:
     version: str = ""  # the model's own version (a plugin's release, a checkpoint set)
     source: str = ""  # where the code comes from: a URL, a repository, a paper's code
     license: str = ""  # e.g. "MIT"; for weights or code a user may not redistribute
+    # the batches it reads: "float32" (positions rounded as Social-STGCNN's loader) or
+    # "float64" (unrounded positions, float64 displacements: Social-Implicit's loader)
+    input_dtype: str = "float32"
 
 
 @dataclass(frozen=True)

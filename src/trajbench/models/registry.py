@@ -32,6 +32,7 @@ _BUILTIN_MODULES = (
     "trajbench.models.cvae_stgcnn",
     "trajbench.models.spp_cvae",
     "trajbench.models.cvae_variants",
+    "trajbench.models.social_implicit",
 )
 
 Factory = Callable[..., Predictor]

@@ -77,6 +77,15 @@ def prediction_groups(windows: Sequence[Window]) -> list[list[int]]:
     return groups
 
 
+def input_dtype(model) -> torch.dtype:
+    """The batches ``model`` reads (``ModelMeta.input_dtype``): float32 unless it asks for
+    float64 (then the windows' unrounded positions, and the metrics score against them)."""
+    name = getattr(getattr(model, "meta", None), "input_dtype", "float32")
+    if name not in ("float32", "float64"):
+        raise ValueError(f"meta.input_dtype must be 'float32' or 'float64', not {name!r}")
+    return getattr(torch, name)
+
+
 def evaluate_windows(
     model: Predictor,
     windows: Sequence[Window],
@@ -97,18 +106,20 @@ def evaluate_windows(
     ``batch_size`` is accepted for compatibility and changes nothing: predict and the
     metrics run on the canonical prediction groups (see the module docstring).
     ``device``: where the batches, the noise and ``model`` (moved by the caller) live; a
-    CUDA generator draws other numbers than the CPU's for the same seed.
+    CUDA generator draws other numbers than the CPU's for the same seed. A model whose
+    ``meta.input_dtype`` is float64 gets float64 batches of the unrounded positions.
     """
     del batch_size
     if not windows:
         raise ValueError("no windows to evaluate")
     root = WindowNoise(seed, [window_key(w) for w in windows], sampler=sampler, device=device)
+    dtype = input_dtype(model)
     parts: dict[str, list[MetricStats]] = {m: [] for m in metrics}
     undefined: set[str] = set()
     with torch.inference_mode():
         for idx in prediction_groups(windows):
             chunk = [windows[i] for i in idx]
-            batch = collate(chunk, kernel, graph_frames=chunk[0].obs_len).to(device)
+            batch = collate(chunk, kernel, graph_frames=chunk[0].obs_len, dtype=dtype).to(device)
             noise = root.subset(idx)
             pred = predict_checked(
                 model,

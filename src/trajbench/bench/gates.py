@@ -77,7 +77,7 @@ class GateResult:
 
 
 def build_case_model(case: MetricCase, data_root: Path):
-    path = resolve_weights(case.weights, case.scene, data_root)
+    path = resolve_weights(case.weights, case.scene, data_root, model=case.model)
     return create_model(case.model, weights=path, **case.options)
 
 
@@ -282,7 +282,8 @@ def latency_ratio(entry: dict[str, Any], data_root: Path, repeats: int = 60) -> 
     batch = collate(windows, graph_frames=windows[0].obs_len)
     models = {}
     for side, prefix in (("model", ""), ("reference", "reference_")):
-        path = resolve_weights(entry.get(f"{prefix}weights"), scene, data_root)
+        weights = entry.get(f"{prefix}weights")
+        path = resolve_weights(weights, scene, data_root, model=entry[side])
         m = create_model(entry[side], weights=path, **entry.get(f"{prefix}options", {}))
         models[side] = m.eval() if hasattr(m, "eval") else m
     threads = torch.get_num_threads()

@@ -27,7 +27,12 @@ def add_common(p: argparse.ArgumentParser, *, model_required: bool = True) -> No
         "--model", required=model_required, help="registered model name (see trajbench list)"
     )
     p.add_argument("--weights", default=None, help="checkpoint file/dir, or 'official'")
-    p.add_argument("--scenes", default="all", help="'all' or comma-separated scene names")
+    p.add_argument(
+        "--scenes",
+        default="all",
+        help="'all' (the five ETH/UCY scenes) or comma-separated scene or dataset names "
+        "(sdd, eth_ucy, a described dataset's: trajbench list)",
+    )
     p.add_argument(
         "--split",
         choices=("test", "val"),
@@ -132,8 +137,6 @@ def run(args) -> int:
     if args.protocol == "robot":
         if args.split != "test":
             raise SystemExit("--split applies to ETH/UCY; the robot protocol scores every window")
-        from trajbench.bench.robot_eval import run_robot_cmd
-
         if args.predictions:
             raise SystemExit("--predictions scores ETH/UCY windows; drop --protocol robot")
         return run_robot_cmd(args)
@@ -159,13 +162,13 @@ def run(args) -> int:
 
 def run_predictions(args, data_root) -> int:
     """Prediction files as a predictor: the same evaluation, metrics and JSON as --model."""
-    from trajbench.datasets.scenes import SCENES
+    from trajbench.datasets.registry import scene_names
     from trajbench.models.file_predictions import FilePredictions, scenes_in
 
     if args.weights or args.model_option:
         raise SystemExit("--weights and --model-option apply to --model, not --predictions")
     if args.scenes == "all":  # every scene the folder has files for (printed below)
-        found = scenes_in(args.predictions, SCENES)
+        found = scenes_in(args.predictions, scene_names(data_root))  # any described scene
         if not found:
             raise FileNotFoundError(
                 f"no <scene>.npz or <scene>.jsonl prediction files in {args.predictions}"
@@ -190,6 +193,24 @@ def run_predictions(args, data_root) -> int:
     result.weights = f"predictions:{args.predictions}"
     print(f"{spec.model} (predictions from {args.predictions})  split={spec.split}  K={spec.k}")
     print(result_table(result))
+    if args.output:
+        result.save(args.output)
+        print(f"wrote {args.output}")
+    return 0
+
+
+def run_robot_cmd(args) -> int:
+    from trajbench.bench.robot_eval import run_robot
+
+    data_root = resolve_data_root(args.data_root)
+    spec = spec_from_args(args)
+    with tqdm(unit="win", disable=args.no_progress, file=sys.stderr) as bar:
+        result = run_robot(
+            spec, data_root, include_robot=not args.no_robot_node, progress=bar.update
+        )
+    label = "without" if args.no_robot_node else "with"
+    print(f"{spec.model} on the robot set ({label} the robot node), K={spec.k}")
+    print(result_table(result, average=False))
     if args.output:
         result.save(args.output)
         print(f"wrote {args.output}")

@@ -5,11 +5,12 @@ checkpoint configs): a fresh clone gets byte-identical tables. ``--recompute`` f
 re-runs the evaluations whose stored result is missing or was made with other settings
 or other checkpoint bytes (see ``paper_jobs``). Steps, for ``--only``:
 
-- ``results``: the evaluations (ETH/UCY and the robot set) -> ``results/*/``, and the
-  paired bootstrap of CVAE z20 against Social-STGCNN per training seed -> ``results/paired/``
-- ``latent``: CVAE latent diagnostics -> ``results/latent/``
+- ``results``: the evaluations of the spec's rows (ETH/UCY, the robot set, sampling
+  variants) -> ``results/*/``, and its paired bootstraps -> ``results/paired/``
+- ``latent``: the latent diagnostics of its ``latent`` rows -> ``results/latent/``
 - ``timing``: ``bench.timing.run_timing`` -> ``timing/``
 - ``tables``, ``figures``, ``readme``: the renderings (``README.md``, ``provenance.md``)
+- ``site``: the browsable page ``site/index.html`` (``trajbench.reports.site``)
 """
 
 from __future__ import annotations
@@ -21,11 +22,11 @@ from pathlib import Path
 from trajbench.atomic import atomic_write_text
 from trajbench.cli.args import positive_int
 from trajbench.datasets.scenes import resolve_data_root
-from trajbench.paper import paper, paper_figures, paper_jobs, staging
+from trajbench.paper import findings, paper, paper_figures, paper_jobs, plan, staging
 from trajbench.train.runlock import run_lock
 
-STEPS = ("results", "latent", "timing", "tables", "figures", "readme")
-RENDER = ("tables", "figures", "readme")
+STEPS = ("results", "latent", "timing", "tables", "figures", "readme", "site")
+RENDER = ("tables", "figures", "readme", "site")
 COMPARISON = "comparison.md"
 
 
@@ -112,7 +113,7 @@ def dry_run(plan: paper_jobs.Plan, reports: Path, data_root: Path) -> None:
 
 
 def load_paper_spec(path: str | None, reports: Path):
-    """``--spec``, else ``<reports>/paper.toml``, else None (the built-in rows: the same)."""
+    """``--spec``, else ``<reports>/paper.toml``."""
     from trajbench.paper.spec import SpecError, load_spec
     from trajbench.paper.spec_jobs import checked, default_spec
 
@@ -138,7 +139,7 @@ def run(args) -> int:
     spec = load_paper_spec(args.spec, reports)
     status = 0
     if {"results", "latent"} & set(steps) or args.dry_run:
-        plan = paper_jobs.plan_jobs(
+        jobs = plan.plan_jobs(
             reports,
             data_root,
             protocols=[p.strip() for p in args.protocols.split(",") if p.strip()],
@@ -149,14 +150,14 @@ def run(args) -> int:
             spec=spec,
         )
         if "results" not in steps and not args.dry_run:
-            plan.jobs, plan.paired = [], []
+            jobs.jobs, jobs.paired = [], []
         if args.dry_run:
-            dry_run(plan, reports, data_root)
+            dry_run(jobs, reports, data_root)
             return 0
-        for note in plan.notes:
+        for note in jobs.notes:
             print(f"note: {note}", file=sys.stderr)
         summary = paper_jobs.recompute(
-            plan, reports, data_root, force=args.force, progress=not args.no_progress
+            jobs, reports, data_root, force=args.force, progress=not args.no_progress
         )
         print(
             f"evaluations: {len(summary.ran)} run, {len(summary.skipped)} already current, "
@@ -201,10 +202,49 @@ def _render(inp, built, steps, reports: Path, out: Path, stage: Path, data) -> N
                 print(f"  not drawn: {e.stem}: {e.note}", file=sys.stderr)
     if "readme" in steps:
         comparison = reports / COMPARISON
-        text = comparison.read_text(encoding="utf-8") if comparison.is_file() else None
+        findings_file = reports / findings.FINDINGS_FILE
+        if findings_file.is_file():  # the findings report is generated from the tables
+            try:
+                text = findings.render(findings_file, findings.records_from_tables(built)).text
+            except findings.FindingsError as e:
+                raise SystemExit(f"trajbench paper: {e}") from None
+            atomic_write_text(stage / COMPARISON, text)
+        else:
+            text = comparison.read_text(encoding="utf-8") if comparison.is_file() else None
         # this render's figure index, else the one already published
         entries = paper_figures.figure_entries(stage if "figures" in steps else out)
         readme = paper.readme_text(inp, built, entries, text)
         atomic_write_text(stage / "README.md", readme)
         atomic_write_text(stage / "provenance.md", paper.provenance_text(inp))
         print(f"wrote {out / 'README.md'} and {out / 'provenance.md'}")
+    if "site" in steps:
+        _write_site(inp, built, steps, reports, out, stage)
+        print(f"wrote {out / 'site' / 'index.html'}")
+
+
+def _write_site(inp, built, steps, reports: Path, out: Path, stage: Path) -> None:
+    """The page from this render's tables and rows; figures and timing reports from this
+    render where it made them, else from those already published."""
+    from trajbench.reports import site
+
+    # the findings report this render wrote (from findings.toml), else the published one
+    comparison = stage / COMPARISON if (stage / COMPARISON).is_file() else reports / COMPARISON
+    models = tuple(
+        site.SiteModel(
+            r.label,
+            r.kind,
+            r.model,
+            tuple(r.results),
+            site.stale_words(paper.vintage(r.results), r.results),
+        )
+        for r in inp.eth
+    )
+    pages = site.SiteInputs(
+        tables=tuple(built),
+        models=models,
+        comparison=comparison.read_text(encoding="utf-8") if comparison.is_file() else None,
+        figures_dir=(stage if "figures" in steps else out) / "figures",
+        timing_dir=(stage if "tables" in steps else out) / "timing",
+        notes=tuple(inp.notes),
+    )
+    site.write_site(pages, stage / "site")

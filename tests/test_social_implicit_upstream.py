@@ -103,7 +103,9 @@ def _ade_fde_spread(scene: str, seeds: int = 10) -> None:
 
 @pytest.mark.parametrize("scene", ["eth", "hotel"])
 def test_ade_fde_within_upstream_spread(scene):
-    _ade_fde_spread(scene)
+    # small scenes: their seed-to-seed spread is wide (ETH: 181 agents) and each seed
+    # costs a fraction of a second, so 40 seeds pin trajbench's mean and spread down
+    _ade_fde_spread(scene, seeds=40)
 
 
 @pytest.mark.slow

@@ -149,7 +149,7 @@ class ResultError(ValueError):
 
 # Metrics whose range is known; any other metric value need only be a finite number.
 _NONNEGATIVE = ("ade", "fde", "ade_joint", "fde_joint", "amd", "amv", "apd", "fpd")
-_FRACTIONS = ("collision", "miss_rate", "ece", "kde_degenerate")
+_FRACTIONS = ("collision", "miss_rate", "ece", "kde_degenerate", "amd_degenerate")
 METRIC_RANGES: Mapping[str, tuple[float, float]] = {
     **{m: (0.0, math.inf) for m in _NONNEGATIVE},
     **{m: (0.0, 1.0) for m in _FRACTIONS},

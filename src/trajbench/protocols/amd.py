@@ -34,7 +34,7 @@ Identical samples (a deterministic model) give a k = 1 fit of covariance reg_cov
 comes from such sets (per (agent, step), clip(1 - lambda_min / 1e-4 m^2, 0, 1) of the
 samples' covariance: 1 for identical or collinear samples, 0 for a spread over 1 cm).
 
-Deliberate differences from the anchor (measured effects: docs/metrics.md):
+Deliberate differences from the anchor (their measured effects: ``docs/metrics.md``):
 
 - The k-means that starts each fit is deterministic (``initial_params``: the sample
   nearest the mean, then greedy potential reduction over every ceil(N / 64)-th sample,

@@ -130,7 +130,7 @@ def test_amd_amv_kde_at_1000_samples_within_upstream_spread(scene):
     every = UPSTREAM["amd_amv_kde"][scene][0]["every"]
     windows = windows[::every]  # the windows upstream's run covered
     metrics = ["amd", "amv", "kde_nll"]
-    runs = [evaluate_windows(model, windows, metrics=metrics, k=20, seed=s) for s in range(5)]
+    runs = [evaluate_windows(model, windows, metrics=metrics, k=20, seed=s) for s in range(20)]
     ours = {
         "amd": [r.values["amd"] for r in runs],
         "amv": [r.values["amv"] for r in runs],

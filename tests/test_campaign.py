@@ -13,10 +13,19 @@ from trajbench.train.campaign import Run, epochs, paper_grid, status
 from trajbench.train.runlock import run_lock
 
 
-def _state(reports: Path, run: Run, done: int, planned: int = 250) -> None:
+def _state(
+    reports: Path, run: Run, done: int, planned: int = 250, packing: str = "packed"
+) -> None:
+    """A run folder's last/meta.json, as today's trainer writes it (packed, pipeline now)."""
+    from trajbench.datasets import PIPELINE_VERSION
+
     last = run.dir(reports) / "last"
     last.mkdir(parents=True)
-    meta = {"epochs_done": done, "config": {"epochs": planned}}
+    meta = {
+        "epochs_done": done,
+        "config": {"epochs": planned, "packing": packing},
+        "provenance": {"data_pipeline": PIPELINE_VERSION},
+    }
     (last / "meta.json").write_text(json.dumps(meta))
 
 
@@ -77,6 +86,26 @@ def test_time_left_reads_the_epoch_times(tmp_path: Path, capsys) -> None:
     out = capsys.readouterr().out
     assert "| cvae_stgcnn.z20 | eth     |      0 | partial  | 240/250  | 1 min  |" in out
     assert "training left: about 1 min of one core, 0 min at --jobs 2" in out
+
+
+def test_time_left_uses_only_epochs_of_the_trainer_a_run_would_get_now(tmp_path: Path):
+    today, bucketed = Run("spp_cvae", "eth", 0), Run("spp_cvae", "eth", 1)
+    stale, new = Run("spp_cvae", "eth", 2), Run("spp_cvae", "hotel", 0)
+    _state(tmp_path, today, 250)
+    _history(tmp_path, today, [4.0] * 250)
+    _state(tmp_path, bucketed, 250, packing="bucket")  # before the packed trainer
+    _history(tmp_path, bucketed, [40.0] * 250)
+    _state(tmp_path, stale, 100)
+    _provenance(tmp_path, stale, 1)  # trained on data pipeline 1: retrained from scratch
+    _history(tmp_path, stale, [30.0] * 100)
+    assert campaign.trainer_of(bucketed, tmp_path)[0] == "bucket"
+    assert campaign.trainer_of(today, tmp_path) == campaign.current_trainer(new)
+    left = campaign.time_left([today, bucketed, stale, new], tmp_path)
+    assert left[today] == left[bucketed] == 0.0
+    # 0 of 250 epochs done, at the median epoch of today's trainer: not 40 s, nor 30 s
+    assert left[stale] == left[new] == 250 * 4.0
+    only_old = campaign.time_left([bucketed, new], tmp_path)
+    assert only_old[new] is None  # nothing measured with today's trainer
 
 
 def test_a_run_another_campaign_took_meanwhile_is_not_started_twice(tmp_path: Path, monkeypatch):
@@ -210,6 +239,51 @@ def test_compare_names_runs_whose_weights_differ(tmp_path: Path, capsys) -> None
     assert "2 runs done in both, 1 with different weights" in out  # univ is in neither
 
 
+def test_stacks_group_one_models_runs_in_order(tmp_path: Path) -> None:
+    grid = paper_grid(2)
+    groups = campaign.stacks(grid, 3, tmp_path)
+    assert sorted((r for g in groups for r in g), key=grid.index) == grid  # nothing lost
+    assert all(len(g) <= 3 and len({(r.model, r.folder, r.sets) for r in g}) == 1 for g in groups)
+    assert groups[0] == [Run("social_stgcnn", "eth", 0)] + [
+        Run("social_stgcnn", s, 0) for s in ("hotel", "univ")
+    ]
+    assert campaign.stacks(grid, 1, tmp_path) == [[r] for r in grid]
+    old = Run("social_stgcnn", "eth", 0)  # begun solo: it resumes solo
+    _state(tmp_path, old, 3)
+    assert campaign.stacks(grid[:6], 3, tmp_path)[0] == [old]
+    meta = old.dir(tmp_path) / "last" / "meta.json"  # begun in a stack: it stacks again
+    doc = json.loads(meta.read_text()) | {"provenance": {"trainer": {"stack": ["a", "b"]}}}
+    meta.write_text(json.dumps(doc))
+    assert campaign.stacks(grid[:6], 3, tmp_path)[0] == [grid[0], grid[3], grid[5]]
+
+
+def test_a_stack_is_one_job_and_its_runs_end_each_with_their_own_state(
+    tmp_path: Path, monkeypatch
+) -> None:
+    import sys
+
+    runs = [Run("social_stgcnn", s, 0) for s in ("eth", "hotel", "univ")]
+    started = []
+
+    def fake_stack(group, reports, data_root, extra=()):
+        from trajbench.datasets import PIPELINE_VERSION
+
+        started.append(list(group))
+        _state(reports, group[0], 2, 2)  # done
+        meta = group[0].dir(reports) / "last" / "meta.json"
+        doc = json.loads(meta.read_text()) | {"provenance": {"data_pipeline": PIPELINE_VERSION}}
+        meta.write_text(json.dumps(doc))
+        (group[1].dir(reports) / "diverged.json").write_text("{}")
+        return [sys.executable, "-c", "raise SystemExit(3)"]
+
+    monkeypatch.setattr(campaign, "stack_command", fake_stack)
+    pause = campaign.time.sleep
+    monkeypatch.setattr(campaign.time, "sleep", lambda s: pause(min(s, 0.05)))
+    finished = campaign.run_campaign(runs, tmp_path, jobs=1, stack=2, epochs=2, retries=2)
+    assert started[0] == runs[:2]
+    assert dict(finished)[runs[0]] == 0 and dict(finished)[runs[1]] == 3
+
+
 def _provenance(reports: Path, run: Run, pipeline: int | None) -> None:
     path = run.dir(reports) / "last" / "meta.json"
     meta = json.loads(path.read_text())
@@ -262,3 +336,32 @@ def test_a_complete_stale_run_still_feeds_the_tables_until_retrained(tmp_path: P
         True, False, False]  # fmt: skip
     with run_lock(complete.dir(tmp_path)):  # being retrained now: not finished
         assert not campaign.finished(complete, tmp_path)
+
+
+def test_without_spec_the_campaign_trains_the_reports_folders_own_spec(tmp_path: Path, capsys):
+    (tmp_path / "paper.toml").write_text(
+        '[[row]]\nname = "klbal"\nmodel = "cvae_stgcnn_klbal.z20"\ntables = ["table1_compare"]\n'
+        '[row.train]\nscenes = ["hotel"]\nseeds = [4]\n',
+        encoding="utf-8",
+    )
+    assert main(["campaign", "status", "--reports", str(tmp_path)]) == 0
+    rows = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("| klbal")]
+    assert rows == ["| klbal   | hotel   |      4 | new      |          | ?      |"]
+    # --seeds asks for the built-in grid instead
+    assert main(["campaign", "status", "--reports", str(tmp_path), "--seeds", "1"]) == 0
+    assert "| klbal" not in capsys.readouterr().out
+
+
+def test_the_ray_driver_claims_a_shipped_run_with_its_run_lock(tmp_path: Path) -> None:
+    from trajbench.train.campaign_ray import NOT_SHIPPED, _Claims
+
+    run = Run("social_stgcnn", "eth", 0)
+    mine, other = _Claims(), _Claims()
+    assert mine.take(run, tmp_path) and run in mine
+    assert status(run, tmp_path) == "running"  # what another campaign sees
+    assert not other.take(run, tmp_path)  # held: a second driver leaves it alone
+    assert not (run.dir(tmp_path) / "campaign.pid").exists()
+    assert "run.lock" in NOT_SHIPPED  # a worker's lock file never replaces the driver's
+    mine.release(run)
+    assert status(run, tmp_path) == "new" and other.take(run, tmp_path)
+    other.release(run)

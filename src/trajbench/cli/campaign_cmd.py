@@ -8,31 +8,26 @@ registered model; an own row's runs in ``runs/<row>/<scene>/seed<k>/``, see
 from __future__ import annotations
 
 from pathlib import Path
-
-from tabulate import tabulate
+from typing import TYPE_CHECKING
 
 from trajbench.cli.args import positive_int
-from trajbench.datasets import registry
-from trajbench.datasets.scenes import SCENES
-from trajbench.train.campaign import (
-    ETH_ONLY,
-    FULL,
-    Run,
-    differing_weights,
-    epochs,
-    paper_grid,
-    run_campaign,
-    status,
-    time_left,
-)
-from trajbench.train.campaign_state import is_live, load_state, shown
+
+# the campaign's modules (torch among them) are imported where they are used, so that
+# `trajbench campaign --help` stays cheap (issue 23)
+if TYPE_CHECKING:
+    from trajbench.train.campaign import Run
 
 
 def register(sub) -> None:
     p = sub.add_parser("campaign", help="train the paper's grid of runs (resumable)")
     p.add_argument("action", choices=("run", "status", "compare"))
     p.add_argument("--reports", default="reports", help="reports folder holding runs/")
-    p.add_argument("--seeds", type=positive_int, default=3, help="training seeds 0..N-1")
+    p.add_argument(
+        "--seeds",
+        type=positive_int,
+        default=None,
+        help="training seeds 0..N-1 of the built-in grid (then no spec is read; default 3)",
+    )
     p.add_argument("--seed", type=int, default=None, help="only this training seed")
     p.add_argument("--jobs", type=positive_int, default=2, help="runs at a time (one thread each)")
     p.add_argument("--models", default=None, help="comma-separated subset of models")
@@ -63,15 +58,34 @@ def register(sub) -> None:
         default=None,
         help="cpu (default), cuda or cuda:N for training (under Ray: a GPU per run)",
     )
+    p.add_argument(
+        "--stack",
+        type=positive_int,
+        default=None,
+        # None: train.campaign.DEFAULT_STACK, not imported here (it brings torch) so that
+        # `--help` stays cheap (issue 23)
+        help="local executor: train up to this many runs of one model as one process "
+        "(trajbench train-stack; counts as one job; CPU only; default: "
+        "train.campaign.DEFAULT_STACK, the fastest measured here, docs/training.md)",
+    )
     p.add_argument("--against", default=None, help="compare: the other reports folder")
     p.set_defaults(func=run)
 
 
 def select(args) -> list[Run]:
-    """The grid's (or --spec's) runs that the --seeds/--seed/--models/--scenes filters keep."""
+    """The runs of --spec (default: ``<reports>/paper.toml`` where it exists, the spec
+    ``trajbench paper`` plans from; else the built-in grid) that the filters keep."""
+    if not getattr(args, "spec", None) and getattr(args, "seeds", None) is None:
+        default = Path(args.reports) / "paper.toml"
+        if default.is_file():
+            args.spec = str(default)
+    from trajbench.datasets.scenes import SCENES
+    from trajbench.train.campaign import ETH_ONLY, FULL, paper_grid
+
     if getattr(args, "spec", None):
         return _spec_runs(args)
-    seeds = args.seeds if args.seed is None else max(args.seeds, args.seed + 1)
+    base = args.seeds or 3
+    seeds = base if args.seed is None else max(base, args.seed + 1)
     runs = paper_grid(seeds)
     for name, field, known in (
         ("models", "model", FULL + ETH_ONLY),
@@ -91,6 +105,7 @@ def select(args) -> list[Run]:
 
 
 def _spec_runs(args) -> list[Run]:
+    from trajbench.datasets import registry
     from trajbench.paper.spec import SpecError, load_spec
     from trajbench.paper.spec_jobs import campaign_runs, checked, select_runs
 
@@ -111,6 +126,8 @@ def _spec_runs(args) -> list[Run]:
 
 
 def run(args) -> int:
+    from trajbench.train.campaign import DEFAULT_STACK, run_campaign
+
     reports = Path(args.reports)
     runs = select(args)
     if args.action == "status":
@@ -134,13 +151,22 @@ def run(args) -> int:
     else:
         if args.address:
             raise SystemExit("--address is a Ray cluster's; add --executor ray")
-        finished = run_campaign(runs, reports, retries=args.retries, device=args.device, **common)
+        finished = run_campaign(
+            runs,
+            reports,
+            retries=args.retries,
+            device=args.device,
+            stack=args.stack or DEFAULT_STACK,
+            **common,
+        )
     return 1 if any(rc != 0 for _, rc in finished) else 0
 
 
 def compare(runs: list[Run], reports: Path, against: str | None) -> int:
     """Whether the finished runs of two reports folders have bitwise the same weights
     (one campaign on Ray, one local, say); 1 if any differ or none could be compared."""
+    from trajbench.train.campaign import differing_weights, status
+
     if not against:
         raise SystemExit("campaign compare: --against DIR names the reports folder to compare with")
     other, compared, differ = Path(against), 0, 0
@@ -168,6 +194,11 @@ def _duration(seconds: float | None) -> str:
 def print_status(runs: list[Run], reports: Path, jobs: int, planned: int = 250) -> None:
     """The run table, the counts by state, and an estimate of the training left; with a
     Ray campaign's state file, also queued and failed runs and where each one runs."""
+    from tabulate import tabulate
+
+    from trajbench.train.campaign import epochs, status, time_left
+    from trajbench.train.campaign_state import is_live, load_state, shown
+
     left = time_left(runs, reports, planned)
     doc = load_state(reports)
     rows, counts = [], {}

@@ -4,22 +4,20 @@ from __future__ import annotations
 
 import argparse
 import sys
+from typing import TYPE_CHECKING
 
-from tabulate import tabulate
-from tqdm import tqdm
-
-from trajbench.bench.device import resolve_device
-from trajbench.bench.run_eval import EvalSpec, average_row, parse_scenes, run_eval
 from trajbench.cli.args import (
     check_metric_options,
     check_output,
     check_sample_memory,
     positive_int,
 )
-from trajbench.datasets.scenes import load_split, resolve_data_root
-from trajbench.protocols.metric_registry import resolve_metrics
-from trajbench.protocols.results import EvalResult
-from trajbench.train.config import parse_assignment
+
+# the evaluation's modules (torch among them) are imported where they are used, so that
+# `trajbench eval --help` stays cheap (issue 23)
+if TYPE_CHECKING:
+    from trajbench.bench.run_eval import EvalSpec
+    from trajbench.protocols.results import EvalResult
 
 
 def add_common(p: argparse.ArgumentParser, *, model_required: bool = True) -> None:
@@ -93,6 +91,10 @@ def register(sub) -> None:
 
 
 def spec_from_args(args) -> EvalSpec:
+    from trajbench.bench.run_eval import EvalSpec, parse_scenes
+    from trajbench.protocols.metric_registry import resolve_metrics
+    from trajbench.train.config import parse_assignment
+
     check_sample_memory(args.k, args.batch_size)
     options = dict(parse_assignment(a) for a in args.metric_option)
     check_metric_options(options)
@@ -120,6 +122,10 @@ def fmt(value: float | None, std: float | None = None) -> str:
 
 
 def result_table(result: EvalResult, average: bool = True) -> str:
+    from tabulate import tabulate
+
+    from trajbench.bench.run_eval import average_row
+
     names = list(result.scenes[0].metrics)
     rows = [
         [s.scene, s.num_windows, s.num_agents]
@@ -133,6 +139,12 @@ def result_table(result: EvalResult, average: bool = True) -> str:
 
 
 def run(args) -> int:
+    from tqdm import tqdm
+
+    from trajbench.bench.device import resolve_device
+    from trajbench.bench.run_eval import run_eval
+    from trajbench.datasets.scenes import load_split, resolve_data_root
+
     check_output(args.output)  # before the work, not after it
     if args.protocol == "robot":
         if args.split != "test":
@@ -150,7 +162,7 @@ def run(args) -> int:
     windows = {s: load_split(data_root, s, spec.split, strict=spec.strict) for s in spec.scenes}
     total = sum(len(w) for w in windows.values()) * len(spec.seeds)
     with tqdm(total=total, unit="win", disable=args.no_progress, file=sys.stderr) as bar:
-        result = run_eval(spec, data_root, progress=bar.update)
+        result = run_eval(spec, data_root, windows_by_scene=windows, progress=bar.update)
     extra = f"  {spec.overrides}" if spec.overrides else ""
     print(f"{spec.model}  split={spec.split}  K={spec.k}  seeds={spec.seeds}{extra}")
     print(result_table(result))
@@ -162,7 +174,11 @@ def run(args) -> int:
 
 def run_predictions(args, data_root) -> int:
     """Prediction files as a predictor: the same evaluation, metrics and JSON as --model."""
+    from tqdm import tqdm
+
+    from trajbench.bench.run_eval import run_eval
     from trajbench.datasets.registry import scene_names
+    from trajbench.datasets.scenes import load_split
     from trajbench.models.file_predictions import FilePredictions, scenes_in
 
     if args.weights or args.model_option:
@@ -200,7 +216,10 @@ def run_predictions(args, data_root) -> int:
 
 
 def run_robot_cmd(args) -> int:
+    from tqdm import tqdm
+
     from trajbench.bench.robot_eval import run_robot
+    from trajbench.datasets.scenes import resolve_data_root
 
     data_root = resolve_data_root(args.data_root)
     spec = spec_from_args(args)

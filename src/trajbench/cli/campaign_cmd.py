@@ -10,7 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from trajbench.cli.args import positive_int
+from trajbench.cli.args import nonnegative_int, positive_int
 
 # the campaign's modules (torch among them) are imported where they are used, so that
 # `trajbench campaign --help` stays cheap (issue 23)
@@ -28,7 +28,9 @@ def register(sub) -> None:
         default=None,
         help="training seeds 0..N-1 of the built-in grid (then no spec is read; default 3)",
     )
-    p.add_argument("--seed", type=int, default=None, help="only this training seed")
+    p.add_argument(
+        "--seed", type=nonnegative_int, default=None, help="only this training seed"
+    )
     p.add_argument("--jobs", type=positive_int, default=2, help="runs at a time (one thread each)")
     p.add_argument("--models", default=None, help="comma-separated subset of models")
     p.add_argument(
@@ -38,8 +40,12 @@ def register(sub) -> None:
     )
     p.add_argument("--scenes", default=None, help="comma-separated subset of scenes")
     p.add_argument("--data-root", default=None)
-    p.add_argument("--epochs", type=int, default=None, help="epochs per run (default: paper's)")
-    p.add_argument("--retries", type=int, default=2, help="restarts of a failed run (not diverged)")
+    p.add_argument(
+        "--epochs", type=positive_int, default=None, help="epochs per run (default: paper's)"
+    )
+    p.add_argument(
+        "--retries", type=nonnegative_int, default=2, help="restarts of a failed run (not diverged)"
+    )
     p.add_argument(
         "--executor",
         choices=("local", "ray"),

@@ -146,6 +146,10 @@ def run(args) -> int:
     from trajbench.datasets.scenes import load_split, resolve_data_root
 
     check_output(args.output)  # before the work, not after it
+    if args.model:
+        from trajbench.models.registry import require_model
+
+        require_model(args.model)  # before any data is read (issue 27)
     if args.protocol == "robot":
         if args.split != "test":
             raise SystemExit("--split applies to ETH/UCY; the robot protocol scores every window")

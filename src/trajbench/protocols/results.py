@@ -49,6 +49,49 @@ class SceneResult:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
+# metrics whose values may be negative (log densities); every other one is a distance,
+# a fraction, a count or an error and is >= 0
+SIGNED_UNITS = ("nats",)
+
+
+def check_scene(s: Any) -> None:
+    """A stored scene's values: numbers a metric can take, or a ValueError saying which is
+    not (``load_results`` reads results written by hand or by other tools; ``paper``
+    checks its planned results against its own ranges)."""
+    import math
+
+    if not isinstance(s, dict):
+        raise ValueError(f"a scene is a {type(s).__name__}; expected an object")
+    where = f"scene {s.get('scene')!r}"
+    for key in ("metrics", "metrics_std"):
+        values = s.get(key, {})
+        if not isinstance(values, dict):
+            raise ValueError(f"{where}: {key} is a {type(values).__name__}; expected an object")
+        for m, v in values.items():
+            if v is None:
+                continue
+            ok = not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+            unit = _unit(m) if key == "metrics" else "std"
+            lo = -math.inf if unit in SIGNED_UNITS else 0.0
+            hi = 1.0 if unit == "fraction" else math.inf
+            if not ok or not lo <= v <= hi:
+                want = "" if unit in SIGNED_UNITS else " >= 0" if hi > 1 else " in [0, 1]"
+                raise ValueError(f"{where}: {m} is {v!r}; expected a finite number{want} or null")
+    for key in ("num_windows", "num_agents"):
+        v = s.get(key)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise ValueError(f"{where}: {key} is {v!r}; expected a whole number >= 0")
+
+
+def _unit(metric: str) -> str | None:
+    from trajbench.protocols.metric_registry import get_metric
+
+    try:
+        return get_metric(metric).unit
+    except KeyError:  # a metric of a plugin not installed here: its sign is unknown
+        return "nats"
+
+
 @dataclass
 class EvalResult:
     model: str

@@ -23,10 +23,12 @@ from typing import Any
 from trajbench.bench.device import resolve_device
 from trajbench.datasets import PIPELINE_VERSION
 from trajbench.datasets.scenes import SCENES
+from trajbench.paths import under
 from trajbench.train.runlock import is_locked
 
-FULL = ("social_stgcnn", "cvae_stgcnn.z20", "spp_cvae")
-ETH_ONLY = ("cvae_stgcnn.z10", "cvae_stgcnn.z30")
+FULL = ("social_stgcnn", "cvae_stgcnn.z20", "spp_cvae", "cvae_stgcnn_klbal.z20")
+ETH_ONLY = ("cvae_stgcnn.z10", "cvae_stgcnn.z30", "cvae_stgcnn_klbal.z10", "cvae_stgcnn_klbal.z30")
+# FULL[:2] train every scene first (Table I), FULL[2:] after the latent-length study
 
 
 @dataclass(frozen=True)
@@ -40,20 +42,22 @@ class Run:
     sets: tuple[str, ...] = ()
 
     def dir(self, reports: Path) -> Path:
-        return reports / "runs" / (self.folder or self.model) / self.scene / f"seed{self.seed}"
+        folder = self.folder or self.model
+        return under(reports, "runs", folder, self.scene, f"seed{self.seed}", what="run folder")
 
 
 def paper_grid(seeds: int = 3) -> list[Run]:
-    """Every run of the grid, most needed first: seed by seed, the ETH comparison
-    (Social-STGCNN, CVAE z20, SPP), then Table I's other scenes, then the latent-length
-    study, then the SPP ablation on the remaining scenes."""
+    """Every run of the grid (``reports/paper.toml``'s trained rows), most needed first:
+    seed by seed, the ETH comparison (Social-STGCNN, CVAE z20, SPP, KL-balanced z20), then
+    Table I's other scenes, then the latent-length study, then the SPP ablation and the
+    KL-balanced CVAE on the remaining scenes."""
     others = [s for s in SCENES if s != "eth"]
     runs = []
     for seed in range(seeds):
         runs += [Run(m, "eth", seed) for m in FULL]
         runs += [Run(m, s, seed) for s in others for m in FULL[:2]]
         runs += [Run(m, "eth", seed) for m in ETH_ONLY]
-        runs += [Run(FULL[2], s, seed) for s in others]
+        runs += [Run(m, s, seed) for m in FULL[2:] for s in others]
     return runs
 
 

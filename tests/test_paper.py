@@ -27,6 +27,7 @@ from trajbench.paper import plan as paper_plan
 from trajbench.paper.inputs import _uneven_seeds_note
 from trajbench.paper.runs import train_seed_of
 from trajbench.paper.spec import load_spec
+from trajbench.protocols.evaluate import EVAL_PROTOCOL_VERSION
 from trajbench.protocols.results import EvalResult, SceneResult
 from trajbench.reports.paper_numbers import SCENES
 
@@ -116,7 +117,7 @@ def _prov() -> dict:
         "dirty": False,
         "trajbench_version": "0.1.0",
         "data_pipeline": 2,
-        "eval_protocol": 2,
+        "eval_protocol": EVAL_PROTOCOL_VERSION,
         "torch_version": "2.13.0+cpu",
         "machine": {"cpu": "Test CPU", "cpu_count": 2, "torch_threads": 2},
         "seeds": [0],

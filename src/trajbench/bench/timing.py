@@ -101,9 +101,10 @@ def make_model(name: str, device: torch.device | str = "cpu") -> Any:
     default = getattr(model.meta, "default_weights", None)
     if default is not None:
         try:
-            path = resolve_weights(default, "eth", resolve_data_root(None, must_exist=False))
+            root = resolve_data_root(None, must_exist=False)
+            path = resolve_weights(default, "eth", root, model=name)
             model = create_model(name, weights=path)
-        except FileNotFoundError:
+        except (FileNotFoundError, ValueError):
             pass  # timing does not depend on the weights' values
     if hasattr(model, "to"):
         model = model.to(device)

@@ -69,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
     overrides = dict(parse_assignment(a) for a in args.model_option)
     out: dict[str, Any] = {}
     for scene in scenes:
-        weights = resolve_weights(args.weights, scene, data_root)
+        weights = resolve_weights(args.weights, scene, data_root, model=args.model)
         try:
             out[scene] = measure(
                 args.model,

@@ -165,12 +165,18 @@ class ObsBatch:
 
 
 def collate(
-    windows: Sequence[Window], kernel: Kernel = "displacement", graph_frames: int | None = None
+    windows: Sequence[Window],
+    kernel: Kernel = "displacement",
+    graph_frames: int | None = None,
+    dtype: torch.dtype = torch.float32,
 ) -> TrajBatch:
     """Pad windows to the largest agent count and build their graphs in one pass.
 
     ``graph_frames`` limits the graph to the first frames (evaluation needs only the
     observed ones); by default every frame gets one, as a CVAE's recognition net needs.
+    ``dtype`` float64 gives the windows' unrounded positions and their float64
+    displacements (``Window.positions_as``), for a model that reads float64
+    (``ModelMeta.input_dtype``); the graphs stay float32.
     """
     if not windows:
         raise ValueError("collate needs at least one window")
@@ -182,19 +188,19 @@ def collate(
     b, v = len(windows), max(w.num_agents for w in windows)
     if all(w.num_agents == v for w in windows):  # evaluation's groups: no padding
         # one stack per field rather than four copies per window (issue 23)
-        positions = torch.stack([w.positions for w in windows]).float()
-        rel = torch.stack([w.rel for w in windows])
+        positions = torch.stack([w.positions_as(dtype) for w in windows]).to(dtype)
+        rel = torch.stack([w.rel_as(dtype) for w in windows])
         mask = torch.ones(b, v, dtype=torch.bool)
         scored = torch.stack([w.scored for w in windows]).bool()
     else:
-        positions = torch.zeros(b, seq_len, v, 2)
-        rel = torch.zeros(b, seq_len, v, 2)
+        positions = torch.zeros(b, seq_len, v, 2, dtype=dtype)
+        rel = torch.zeros(b, seq_len, v, 2, dtype=dtype)
         mask = torch.zeros(b, v, dtype=torch.bool)
         scored = torch.zeros(b, v, dtype=torch.bool)
         for i, w in enumerate(windows):
             n = w.num_agents
-            positions[i, :, :n] = w.positions
-            rel[i, :, :n] = w.rel  # upstream's float64-then-float32 values, not re-derived
+            positions[i, :, :n] = w.positions_as(dtype)
+            rel[i, :, :n] = w.rel_as(dtype)  # float32: upstream's float64-then-float32 values
             mask[i, :n] = True
             scored[i, :n] = w.scored
     t = seq_len if graph_frames is None else graph_frames

@@ -169,7 +169,8 @@ class PairedJob:
         if files is None:
             files = {}
             for scene in self.scenes:
-                path = Path(resolve_weights(side.weights, scene, self.data_root) or "")
+                path = resolve_weights(side.weights, scene, self.data_root, model=side.model)
+                path = Path(path or "")
                 files[scene] = path / "weights.pt" if path.is_dir() else path
         return {s: file_sha256(files[s]) for s in self.scenes if s in files}
 
@@ -231,7 +232,8 @@ def checkpoint_digests(job: Job, data_root: Path) -> dict[str, str]:
     scenes = SCENES if job.protocol == "robot" else job.spec.scenes
     out = {}
     for scene in scenes:
-        path = Path(resolve_weights(job.spec.weights, scene, data_root) or "")
+        path = resolve_weights(job.spec.weights, scene, data_root, model=job.spec.model)
+        path = Path(path or "")
         out[scene] = file_sha256(path / "weights.pt" if path.is_dir() else path)
     return out
 

@@ -89,6 +89,9 @@ def test_a_stale_row_is_cited_with_a_dagger(tmp_path: Path) -> None:
     body = CLAIM.replace("CVAE z_len=20, trained *", "SPP-CVAE, trained *")
     text = render(_write(tmp_path, body), RECORDS).text
     assert "0.78† against" in text and "provisional until the row is recomputed" in text
+    # the citation may leave the stale tag out: it still finds the row, and marks it
+    exact = CLAIM.replace("CVAE z_len=20, trained *", "SPP-CVAE, trained (2 seeds)")
+    assert "0.78† against" in render(_write(tmp_path, exact), RECORDS).text
 
 
 @pytest.mark.parametrize(

@@ -12,7 +12,8 @@ table cell through a placeholder, so the report cannot drift from the tables:
 ``ROW`` is a row label (a quoted paper row's ends in " (reported)", as its table shows
 it) in which ``*`` stands for any text (every other character is
 literal), so a citation survives a label's seed count changing; it must match exactly one
-row (``cell``) or at least one (``sig``). A row the tables mark stale ("[trained on data
+row (``cell``) or at least one (``sig``); a row's stale tags may be left out of ``ROW``.
+A row the tables mark stale ("[trained on data
 pipeline N]", "[evaluated by older code]") is cited with a dagger and a footnote.
 
 A number typed into a claim's measurement, verdict or the closing sections is refused
@@ -101,6 +102,17 @@ def records_from_folder(tables_dir: Path) -> dict[str, list[dict[str, Any]]]:
     return out
 
 
+def _without_stale_tags(row: str) -> str:
+    """The label without the tags that mark it stale: a citation names the row, and keeps
+    finding it while the row is stale (then with a dagger)."""
+    for tag in STALE_TAGS:
+        at = row.find(" " + tag)
+        if at >= 0:
+            end = row.find("]", at)
+            row = row[:at] + row[end + 1 :] if end >= 0 else row[:at]
+    return row
+
+
 def _row_pattern(text: str) -> re.Pattern[str]:
     return re.compile("^" + ".*".join(re.escape(p) for p in text.split("*")) + "$")
 
@@ -114,7 +126,10 @@ class _Resolver:
             known = ", ".join(sorted(self.records)) or "none"
             raise FindingsError(f"{context}: no table {table!r} (tables: {known})")
         pattern = _row_pattern(row)
-        rows = sorted({str(r["row"]) for r in self.records[table] if pattern.match(str(r["row"]))})
+        rows = sorted({
+            str(r["row"]) for r in self.records[table]
+            if pattern.match(str(r["row"])) or pattern.match(_without_stale_tags(str(r["row"])))
+        })  # fmt: skip
         if not rows:
             raise FindingsError(f"{context}: no row of {table} matches {row!r}")
         return rows

@@ -251,7 +251,8 @@ def test_stacks_group_one_models_runs_in_order(tmp_path: Path) -> None:
     meta = old.dir(tmp_path) / "last" / "meta.json"  # begun in a stack: it stacks again
     doc = json.loads(meta.read_text()) | {"provenance": {"trainer": {"stack": ["a", "b"]}}}
     meta.write_text(json.dumps(doc))
-    assert campaign.stacks(grid[:6], 3, tmp_path)[0] == [grid[0], grid[3], grid[5]]
+    socials = [r for r in grid if r.model == "social_stgcnn"][:3]
+    assert campaign.stacks(grid[: grid.index(socials[-1]) + 1], 3, tmp_path)[0] == socials
 
 
 def test_a_stack_is_one_job_and_its_runs_end_each_with_their_own_state(

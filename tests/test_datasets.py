@@ -50,17 +50,18 @@ def test_shipped_descriptions():
 
 
 def test_eth_ucy_cache_entries_keep_their_names_and_keys():
-    """The window cache of ETH/UCY must not move: the whitespace reader adds nothing."""
+    """The window cache of ETH/UCY moves only with its code version (v4: the unrounded
+    float64 positions for Social-Implicit); the whitespace reader adds nothing."""
     sha = "cf8d3fd342a15f409ebc2a1fc76b91a0f06390bd21f1e11410f3859331ab082b"
     assert cache_path("biwi_eth.txt", sha, DEFAULT_PARAMS).name == (
-        "biwi_eth-cf8d3fd342a1-obs8-pred12-min2-span-v3.pt"
+        "biwi_eth-cf8d3fd342a1-obs8-pred12-min2-span-v4.pt"
     )
     assert cache_key(sha, DEFAULT_PARAMS) == {
         "sha256": sha, "obs_len": 8, "pred_len": 12, "min_agents": 2, "strict": False,
-        "code_version": 3,
+        "code_version": 4,
     }  # fmt: skip
     assert cache_key(sha, DEFAULT_PARAMS, "comma")["delimiter"] == "comma"
-    assert cache_path("a.txt", sha, DEFAULT_PARAMS, "comma").name.endswith("-span-comma-v3.pt")
+    assert cache_path("a.txt", sha, DEFAULT_PARAMS, "comma").name.endswith("-span-comma-v4.pt")
 
 
 @pytest.mark.parametrize(

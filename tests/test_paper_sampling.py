@@ -56,7 +56,7 @@ def test_sampling_jobs_have_their_own_folders_and_rows(
     for scene in ("eth", "hotel"):
         _checkpoint(tmp_path, "cvae_stgcnn.z20", scene, 0)
     _checkpoint(tmp_path, "social_stgcnn", "eth", 1)
-    _checkpoint(tmp_path, "spp_cvae", "eth", 0)  # no sampling variants
+    _checkpoint(tmp_path, "spp_cvae", "eth", 0)  # spread-matched only (paper.toml)
     plan = paper_plan.plan_jobs(tmp_path, tmp_path / "data", latent=False)
     variants = {(j.where, j.name): j for j in plan.jobs if j.folder is not None}
     assert sorted(variants) == [
@@ -66,6 +66,7 @@ def test_sampling_jobs_have_their_own_folders_and_rows(
         ("spread_matched", "constant_velocity_sampled"),
         ("spread_matched", "cvae_stgcnn.z20.seed0"),
         ("spread_matched", "social_stgcnn.seed1"),
+        ("spread_matched", "spp_cvae.seed0"),
     ]
     spread = variants[("spread_matched", "cvae_stgcnn.z20.seed0")]
     assert spread.path(tmp_path) == tmp_path / "results/spread_matched/cvae_stgcnn.z20.seed0.json"
@@ -84,12 +85,13 @@ def test_sampling_jobs_have_their_own_folders_and_rows(
     qmc_only = paper_plan.plan_jobs(tmp_path, tmp_path / "data", rows=["qmc/*"], latent=False)
     assert {j.where for j in qmc_only.jobs} == {"qmc"} and len(qmc_only.jobs) == 3
     expected = paper_plan.expected_results(tmp_path)
-    for folder in ("spread_matched", "qmc"):
+    for folder, extra in (("spread_matched", ["spp_cvae.seed0"]), ("qmc", [])):
         assert sorted(expected[folder]) == [
             "constant_velocity_sampled",
             "cvae_stgcnn.z20.seed0",
             "social_stgcnn.official",
             "social_stgcnn.seed1",
+            *extra,
         ]
     # the temperature protocol decides a spread-matched result; the sampler a QMC one
     other = paper_jobs.Job(spread.name, "eth_ucy", spread.spec, 0, spread.folder, (1.0, 2.0), "fde")

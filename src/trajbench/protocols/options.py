@@ -12,6 +12,7 @@ from typing import Any
 METRIC_OPTIONS = frozenset(
     {
         "amd_backend",
+        "amd_degenerate_var",
         "amd_max_components",
         "amd_samples",
         "amd_workers",

@@ -19,26 +19,26 @@ from trajbench.protocols.options import (  # noqa: F401  (re-exported)
 )
 
 
-def positive_int(text: str) -> int:
-    """argparse type: a whole number >= 1."""
+def _int_at_least(text: str, low: int) -> int:
     try:
         value = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{value} is not allowed; expected a whole number >= 1")
+    if value < low:
+        raise argparse.ArgumentTypeError(
+            f"{value} is not allowed; expected a whole number >= {low}"
+        )
     return value
+
+
+def positive_int(text: str) -> int:
+    """argparse type: a whole number >= 1."""
+    return _int_at_least(text, 1)
 
 
 def nonnegative_int(text: str) -> int:
     """argparse type: a whole number >= 0."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"{value} is not allowed; expected a whole number >= 0")
-    return value
+    return _int_at_least(text, 0)
 
 
 def open_unit(text: str) -> float:

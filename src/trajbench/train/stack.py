@@ -50,6 +50,7 @@ from trajbench.train.train import (
     _load_state,
     _means,
     load_data,
+    training_settings,
 )
 
 log = logging.getLogger("trajbench.train")
@@ -254,14 +255,8 @@ def _train_stack_locked(configs, *, resume, data, progress) -> list[Path]:
         log.addHandler(h)
         handlers.append(h)
     log.setLevel(logging.INFO)
-    threads = torch.get_num_threads()
-    deterministic = torch.are_deterministic_algorithms_enabled()
-    warn_only = torch.is_deterministic_algorithms_warn_only_enabled()
     try:
-        with torch.random.fork_rng(devices=[]):
-            if configs[0].num_threads is not None:
-                torch.set_num_threads(configs[0].num_threads)
-            torch.use_deterministic_algorithms(True, warn_only=True)
+        with training_settings(configs[0].num_threads):
             trainers, loaded = [], {}
             for j, c in enumerate(configs):
                 if data is not None:
@@ -286,8 +281,6 @@ def _train_stack_locked(configs, *, resume, data, progress) -> list[Path]:
         log.exception("stacked training failed")
         raise
     finally:
-        torch.set_num_threads(threads)
-        torch.use_deterministic_algorithms(deterministic, warn_only=warn_only)
         for h in handlers:
             log.removeHandler(h)
             h.close()

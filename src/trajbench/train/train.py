@@ -644,14 +644,8 @@ def _train_locked(
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
     log.addHandler(handler)
     log.setLevel(logging.INFO)
-    threads = torch.get_num_threads()
-    deterministic = torch.are_deterministic_algorithms_enabled()
-    warn_only = torch.is_deterministic_algorithms_warn_only_enabled()
     try:
-        with torch.random.fork_rng(devices=[]):
-            if config.num_threads is not None:
-                torch.set_num_threads(config.num_threads)
-            torch.use_deterministic_algorithms(True, warn_only=True)
+        with training_settings(config.num_threads):
             data = data if data is not None else load_data(config)
             log.info("run %s: %d train / %d val windows", run_dir, len(data.train), len(data.val))
             trainer = Trainer(config, data, progress=progress)
@@ -670,10 +664,26 @@ def _train_locked(
         log.exception("training failed")
         raise
     finally:
-        torch.set_num_threads(threads)
-        torch.use_deterministic_algorithms(deterministic, warn_only=warn_only)
         log.removeHandler(handler)
         handler.close()
+
+
+@contextmanager
+def training_settings(num_threads: int | None) -> Iterator[None]:
+    """Run training under its own RNG state, thread count and deterministic algorithms,
+    and give the caller's back afterwards (a solo run and a stack alike)."""
+    threads = torch.get_num_threads()
+    deterministic = torch.are_deterministic_algorithms_enabled()
+    warn_only = torch.is_deterministic_algorithms_warn_only_enabled()
+    try:
+        with torch.random.fork_rng(devices=[]):
+            if num_threads is not None:
+                torch.set_num_threads(num_threads)
+            torch.use_deterministic_algorithms(True, warn_only=True)
+            yield
+    finally:
+        torch.set_num_threads(threads)
+        torch.use_deterministic_algorithms(deterministic, warn_only=warn_only)
 
 
 # -------------------------------------------------------------------------- helpers

@@ -107,6 +107,8 @@ def test_refit_states_follow_the_source_and_its_checkpoint(tmp_path: Path, capsy
     # a refit to go is estimated from the refits that are done (20 epochs of 3 s)
     assert "training left: about 1 min of one core" in out and "refits included" in out
     assert "nothing left" not in out
+    # the done refit's 20 epochs of 3 s; the partial one has no refit.json to count
+    assert ", 1 min of refits (wall: the same sum over 1 done refit(s); refit.json" in out
     assert main([*args, "univ", "--models", f"{MODEL},{MODEL}.refit_prior"]) == 0
     assert "nothing left to train or refit" in capsys.readouterr().out
 

@@ -142,7 +142,12 @@ def run(args) -> int:
     reports = Path(args.reports)
     runs, refits = select(args)
     if args.action == "status":
-        print_status(runs, reports, args.jobs, planned=args.epochs, refits=refits)
+        from trajbench.cli.campaign_status import evaluation_counts, print_status
+
+        evaluation = evaluation_counts(args.spec, reports, args.data_root)
+        print_status(
+            runs, reports, args.jobs, planned=args.epochs, refits=refits, evaluation=evaluation
+        )
         return 0
     if args.action == "compare":
         return compare(runs, reports, args.against)
@@ -194,75 +199,3 @@ def compare(runs: list[Run], reports: Path, against: str | None) -> int:
         )
     print(f"{compared} runs done in both, {differ} with different weights")
     return 1 if differ or not compared else 0
-
-
-def _duration(seconds: float | None) -> str:
-    if seconds is None:
-        return "?"
-    if seconds == 0:
-        return ""
-    minutes = seconds / 60
-    return f"{minutes:.0f} min" if minutes < 90 else f"{minutes / 60:.1f} h"
-
-
-def print_status(
-    runs: list[Run],
-    reports: Path,
-    jobs: int,
-    planned: int | None = None,
-    refits: list[Refit] = (),
-) -> None:
-    """The run table (then the refits), the counts by state, and an estimate of the
-    training and refitting left; with a Ray campaign's state file, also queued and failed
-    runs and where each one runs."""
-    from tabulate import tabulate
-
-    from trajbench.train.campaign import epochs, status, time_left
-    from trajbench.train.campaign_refit import refit_status, refit_time_left
-    from trajbench.train.campaign_state import is_live, load_state, shown
-
-    left = time_left(runs, reports, planned)
-    fit_left = refit_time_left(list(refits), reports)
-    doc = load_state(reports)
-    rows, counts, fit_counts = [], {}, {}
-    for r in runs:
-        state, where = shown(doc, r, status(r, reports))
-        done = epochs(r, reports)
-        counts[state] = counts.get(state, 0) + 1
-        progress = f"{done[0]}/{done[1]}" if done else ""
-        rows.append([r.folder or r.model, r.scene, r.seed, state, progress, _duration(left[r])])
-        if doc:
-            rows[-1].append(where)
-    for f in refits:
-        state = refit_status(f, reports)
-        fit_counts[state] = fit_counts.get(state, 0) + 1
-        rows.append([f.folder, f.scene, f.seed, state, "refit", _duration(fit_left[f])])
-        if doc:
-            rows[-1].append("")
-    headers = ["model", "scene", "seed", "status", "epochs", "left"] + (["where"] if doc else [])
-    print(tabulate(rows, headers=headers, tablefmt="github"))
-    if doc:
-        going = "going" if is_live(doc) else "ended"
-        print(f"{doc.get('executor')} campaign {going} (state of {doc.get('updated')}, "
-              f"driver on {doc.get('driver', {}).get('host')})")  # fmt: skip
-    if runs:
-        print(", ".join(f"{n} {state}" for state, n in sorted(counts.items())))
-    if refits:
-        print("refits: " + ", ".join(f"{n} {state}" for state, n in sorted(fit_counts.items())))
-    times = list(left.values()) + list(fit_left.values())
-    known = [v for v in times if v]
-    unknown = sum(v is None for v in times)
-    if known or unknown:
-        total = sum(known)
-        line = (
-            f"training left: about {_duration(total) or '0 min'} of one core, "
-            f"{_duration(total / max(jobs, 1)) or '0 min'} at --jobs {jobs} "
-            "(from the epoch times in each history.jsonl"
-            + (", refits included)" if any(fit_left.values()) else ")")
-        )
-        if unknown:
-            line += f"; {unknown} run(s) have no epoch times to estimate from"
-        print(line)
-    ended = ("done", "diverged")  # a diverged run is not resumed, nor refitted
-    if all(s in ended for s in counts) and all(s in ended for s in fit_counts):
-        print("nothing left to train or refit")

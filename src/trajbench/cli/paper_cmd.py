@@ -100,21 +100,19 @@ def parse_steps(only: str | None, recompute: bool, reports: Path, force: bool) -
 
 def dry_run(plan: paper_jobs.Plan, reports: Path, data_root: Path) -> None:
     from trajbench.paper import paper_jobs
+    from trajbench.paper.job_states import plan_states
 
-    stored: dict = {}
-    for job in plan.jobs:
-        state = paper_jobs.job_state(job, reports, data_root, stored)
-        cfg = job.spec
-        print(
-            f"{job.where}/{job.name}: {state}  ({len(cfg.scenes)} scenes, "
-            f"seeds {list(cfg.seeds)}, {len(cfg.metrics)} metrics)"
-        )
-    for job in plan.latent:
-        state = "current" if paper_jobs.latent_is_current(job, reports, data_root) else "to run"
-        print(f"latent/{job.name}: {state}")
-    for job in plan.paired:
-        state = "current" if paper_jobs.paired_is_current(job, reports, data_root) else "to run"
-        print(f"paired/{job.name}: {state}  ({', '.join(job.scenes)})")
+    for label, job, state in plan_states(plan, reports, data_root):
+        if isinstance(job, paper_jobs.Job):
+            cfg = job.spec
+            print(
+                f"{label}: {state}  ({len(cfg.scenes)} scenes, "
+                f"seeds {list(cfg.seeds)}, {len(cfg.metrics)} metrics)"
+            )
+        elif isinstance(job, paper_jobs.PairedJob):
+            print(f"{label}: {state}  ({', '.join(job.scenes)})")
+        else:
+            print(f"{label}: {state}")
     for note in plan.notes:
         print(f"note: {note}")
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -37,6 +37,7 @@ from trajbench.paper.plan import expected_results, resolve_spec, row_datasets
 from trajbench.paper.runs import Run, spec_runs, train_seed_of
 from trajbench.paper.spec import BenchmarkSpec, SpecRow
 from trajbench.paper.spec_jobs import row_label
+from trajbench.protocols.latent import diagnostic_fields
 from trajbench.protocols.results import EvalResult
 
 # ---------------------------------------------------------------------------- rows
@@ -63,41 +64,78 @@ class Row:
         return sorted({s for r in self.results if (s := train_seed_of(r)) is not None})
 
 
-def vintage(results: Sequence[EvalResult]) -> str:
-    """A mark for rows made before the current data pipeline or evaluation protocol:
-    checkpoints trained on older model inputs, or results evaluated by older code. Empty
-    for a current row."""
+def stale_mark(
+    trained: Iterable[int | None], made: Iterable[Mapping[str, int]], older_code: bool = False
+) -> str:
+    """The mark of rows made before the current data pipeline or evaluation protocol, the
+    one rule of every table: ``trained``, the data pipelines of the checkpoints behind the
+    row (None: unknown); ``made``, the versions each of its records was made with
+    (``paper_jobs.versions``); ``older_code``, another sign of older code. Empty for a
+    current row."""
     marks = []
-    trained = [v for r in results if (v := _trained_pipeline(r)) is not None]
-    if trained and min(trained) < CURRENT_VERSIONS["data_pipeline"]:
-        marks.append(f"trained on data pipeline {min(trained)}")
-    made = [versions(r.provenance) for r in results if r.provenance]  # {}: made by hand
-    if any(m["data_pipeline"] < CURRENT_VERSIONS["data_pipeline"] for m in made) or any(
-        m["eval_protocol"] < CURRENT_VERSIONS["eval_protocol"] for m in made
+    known = [v for v in trained if v is not None]
+    if known and min(known) < CURRENT_VERSIONS["data_pipeline"]:
+        marks.append(f"trained on data pipeline {min(known)}")
+    if older_code or any(
+        m["data_pipeline"] < CURRENT_VERSIONS["data_pipeline"]
+        or m["eval_protocol"] < CURRENT_VERSIONS["eval_protocol"]
+        for m in made
     ):
         marks.append("evaluated by older code")
     return f" [{'; '.join(marks)}]" if marks else ""
 
 
+def vintage(results: Sequence[EvalResult]) -> str:
+    """``stale_mark`` of evaluation results: checkpoints trained on older model inputs, or
+    results evaluated by older code."""
+    made = [versions(r.provenance) for r in results if r.provenance]  # {}: made by hand
+    return stale_mark((_trained_pipeline(r) for r in results), made)
+
+
+def latent_vintage(docs: Sequence[Mapping[str, Any]], reports: Path, spec: BenchmarkSpec) -> str:
+    """``stale_mark`` of latent diagnostics documents (``load_latent``'s): the checkpoints
+    they measured (their run's ``best/meta.json``) and the code that measured them (its
+    versions, and the diagnostics it knew: a document without one made now is older)."""
+    trained, made, older = [], [], False
+    for doc in docs:
+        cfg = doc["config"]
+        folder = spec.row(doc["spec_row"]).run_folder
+        if folder is not None:
+            seed = f"seed{cfg.get('train_seed')}"
+            trained.append(checkpoint_pipeline(reports / "runs" / folder / latent_scene(doc)
+                                               / seed / "best"))  # fmt: skip
+        if doc.get("provenance"):
+            made.append(versions(doc["provenance"]))
+        older = older or cfg.get("diagnostics") != diagnostic_fields()
+    return stale_mark(trained, made, older)
+
+
+def checkpoint_pipeline(path: Path) -> int | None:
+    """The data pipeline a checkpoint folder (or the folder of a weights file) was
+    trained on, from its meta.json (a meta without the field predates it: 1); None where
+    no meta.json can be read or it has no provenance."""
+    for meta in (path / "meta.json", path.parent / "meta.json"):
+        try:
+            with open(meta, encoding="utf-8") as f:
+                doc = json.load(f)
+        except (OSError, ValueError):
+            continue
+        if isinstance(doc, dict) and "provenance" in doc:
+            return versions(doc.get("provenance"))["data_pipeline"]
+        return None
+    return None
+
+
 def _trained_pipeline(result: EvalResult) -> int | None:
-    """The oldest data pipeline the result's checkpoints were trained on (their meta.json;
-    a checkpoint without the field predates it: 1), or None where none can be read."""
+    """The oldest data pipeline the result's checkpoints were trained on, or None where
+    none can be read."""
     found = []
     for sc in result.scenes:
         weights = (sc.extra or {}).get("weights")
-        if not isinstance(weights, str) or weights == OFFICIAL:
-            continue
-        path = Path(weights)
-        for meta in (path / "meta.json", path.parent / "meta.json"):
-            try:
-                with open(meta, encoding="utf-8") as f:
-                    doc = json.load(f)
-            except (OSError, ValueError):
-                continue
-            if isinstance(doc, dict) and "provenance" in doc:
-                found.append(versions(doc.get("provenance"))["data_pipeline"])
-            break
-    return min(found) if found else None
+        if isinstance(weights, str) and weights != OFFICIAL:
+            found.append(checkpoint_pipeline(Path(weights)))
+    known = [v for v in found if v is not None]
+    return min(known) if known else None
 
 
 def _seeds_per_scene(results: Sequence[EvalResult]) -> dict[str, set]:

@@ -7,7 +7,7 @@ import statistics
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from trajbench.paper.inputs import Inputs, latent_scene
+from trajbench.paper.inputs import Inputs, latent_scene, latent_vintage
 from trajbench.paper.tables.common import placeholder_table
 from trajbench.reports import paper_numbers
 from trajbench.reports.cells import UNDEFINED, Cell, fmt_cell
@@ -52,6 +52,13 @@ def _latent_cells(
     return cells
 
 
+def _marked(inp: Inputs, name: str, docs: Sequence[Mapping[str, Any]]) -> str:
+    """The row's label, marked as the evaluation tables mark rows made from checkpoints
+    of an older data pipeline or by older code (``inputs.stale_mark``)."""
+    assert inp.spec is not None
+    return inp.label(name) + latent_vintage(docs, inp.reports, inp.spec)
+
+
 def latent_groups(inp: Inputs, scene: str = "eth") -> dict[str, list[Mapping[str, Any]]]:
     """``scene``'s latent documents by spec row, in spec order (seeds sorted)."""
     by_row: dict[str, list[Mapping[str, Any]]] = {}
@@ -83,7 +90,7 @@ def latent_table(inp: Inputs) -> Table:
     rows, records = [], []
     for name, docs in groups.items():
         diags = [d["diagnostics"] for d in docs]
-        label = inp.label(name)
+        label = _marked(inp, name, docs)
         seeds = ", ".join(str(d["config"].get("train_seed")) for d in docs)
         cells = _latent_cells(label, "eth val", diags, _LATENT_COLUMNS, records)
         rows.append((label, seeds, str(diags[0]["num_units"]), *cells))
@@ -140,12 +147,12 @@ def latent_scenes_table(inp: Inputs) -> Table:
     by_scene = {scene: latent_groups(inp, scene) for scene in paper_numbers.SCENES}
     groups, records = [], []
     for model in models:
-        label = inp.label(model)
         rows = []
         for scene, by_model in by_scene.items():
             docs = by_model.get(model)
             if not docs:
                 continue
+            label = _marked(inp, model, docs)  # each scene's own checkpoints decide its mark
             diags = [d["diagnostics"] for d in docs]
             seeds = ", ".join(str(d["config"].get("train_seed")) for d in docs)
             cells = _latent_cells(label, f"{scene} val", diags, _LATENT_SCENE_COLUMNS, records)

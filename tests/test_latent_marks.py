@@ -1,0 +1,86 @@
+"""The latent-diagnostics tables mark stale rows as the evaluation tables do: checkpoints
+of an older data pipeline, or diagnostics made by older code (``inputs.stale_mark``)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from trajbench.datasets import PIPELINE_VERSION
+from trajbench.paper.inputs import Inputs, vintage
+from trajbench.paper.spec import parse_spec
+from trajbench.paper.tables.latent import latent_scenes_table, latent_table
+from trajbench.protocols.evaluate import EVAL_PROTOCOL_VERSION
+from trajbench.protocols.latent import diagnostic_fields
+from trajbench.protocols.results import EvalResult, SceneResult
+
+OLD = PIPELINE_VERSION - 1
+ROWS = ("cvae_stgcnn.z20", "cvae_stgcnn.z10", "cvae_stgcnn.z30")
+
+
+def _best(reports: Path, row: str, scene: str, seed: int, pipeline: int) -> Path:
+    """A run's best/ with the meta.json the trainer writes (its data pipeline)."""
+    best = reports / "runs" / row / scene / f"seed{seed}" / "best"
+    best.mkdir(parents=True)
+    (best / "meta.json").write_text(json.dumps({"provenance": {"data_pipeline": pipeline}}))
+    return best
+
+
+def _doc(row: str, seed: int, scene: str = "eth", protocol: int = EVAL_PROTOCOL_VERSION,
+         diagnostics: list[str] | None = None) -> dict:  # fmt: skip
+    diag = {"kl_per_unit": [1.0, 2.0], "kl_total": 3.0, "num_units": 2, "active_units": 2}
+    cfg = {"model": row, "train_seed": seed, "scene": scene, "split": "val", "num_samples": 20,
+           "diagnostics": diagnostic_fields() if diagnostics is None else diagnostics}  # fmt: skip
+    prov = {"data_pipeline": PIPELINE_VERSION, "eval_protocol": protocol}
+    return {"config": cfg, "diagnostics": diag, "provenance": prov, "spec_row": row}
+
+
+def _inputs(reports: Path, docs: list[dict]) -> Inputs:
+    rows = [{"name": r, "model": r, "label": r[-3:], "tables": ["table1_compare"],
+             "latent": True, "train": {"scenes": ["eth", "hotel"]}} for r in ROWS]  # fmt: skip
+    return Inputs(reports, [], [], docs, None, [], spec=parse_spec({"row": rows}))
+
+
+def _labels(table) -> list[str]:
+    return [row[0] for group in table.groups for row in group]
+
+
+def test_latent_rows_carry_the_stale_marks_of_the_evaluation_tables(tmp_path: Path):
+    z20, z10, z30 = ROWS
+    # z20: seed 0 on the current pipeline, seed 1 on the old one: the pooled row is marked
+    _best(tmp_path, z20, "eth", 0, PIPELINE_VERSION)
+    _best(tmp_path, z20, "eth", 1, OLD)
+    _best(tmp_path, z20, "hotel", 0, PIPELINE_VERSION)
+    # z10: current checkpoints, diagnostics of an older evaluation protocol
+    _best(tmp_path, z10, "eth", 0, PIPELINE_VERSION)
+    # z30: current all through
+    _best(tmp_path, z30, "eth", 0, PIPELINE_VERSION)
+    docs = [_doc(z20, 0), _doc(z20, 1), _doc(z20, 0, scene="hotel"),
+            _doc(z10, 0, protocol=EVAL_PROTOCOL_VERSION - 1), _doc(z30, 0)]  # fmt: skip
+    inp = _inputs(tmp_path, docs)
+    assert _labels(latent_table(inp)) == [
+        f"z20 [trained on data pipeline {OLD}]",
+        "z10 [evaluated by older code]",
+        "z30",
+    ]
+    # per scene, each scene's own checkpoints decide: HOTEL has only the current seed 0
+    assert _labels(latent_scenes_table(inp)) == [
+        f"z20 [trained on data pipeline {OLD}]",
+        "z20",
+    ]
+    # the same checkpoint, read for an evaluation result, gets the same mark
+    weights = str(tmp_path / "runs" / z20 / "eth" / "seed1" / "best")
+    result = EvalResult(z20, weights, "eth_ucy", 20, [0],
+                        [SceneResult("eth", {"ade": 0.5}, 1, 1, {}, {"weights": weights})],
+                        {}, docs[0]["provenance"])  # fmt: skip
+    assert vintage([result]) == f" [trained on data pipeline {OLD}]"
+
+
+def test_diagnostics_made_before_a_diagnostic_existed_are_older_code(tmp_path: Path):
+    z20 = ROWS[0]
+    _best(tmp_path, z20, "eth", 0, PIPELINE_VERSION)
+    older = _doc(z20, 0, diagnostics=diagnostic_fields()[:-1])  # lacks the newest one
+    assert _labels(latent_table(_inputs(tmp_path, [older]))) == [
+        "z20 [evaluated by older code]"
+    ]
+    assert _labels(latent_table(_inputs(tmp_path, [_doc(z20, 0)]))) == ["z20"]

@@ -151,16 +151,16 @@ def test_a_spread_matched_pair_samples_each_side_at_its_chosen_temperature(
     assert table.header[:4] == ("A - B", "Scene", "Seed", "Sampling")
     cells = [row[:4] for group in table.groups for row in group]
     assert cells == [
-        ("Wide - Narrow", "ETH", "None", "default"),
-        ("Wide - Narrow", "HOTEL", "None", "default"),
-        ("Wide - Narrow", "ETH", "None", "spread-matched (T 2 / 0.5)"),
-        ("Wide - Narrow", "HOTEL", "None", "spread-matched (T 0.5 / 2)"),
+        ("Wide - Narrow", "ETH", "—", "default"),  # neither row is trained: no seed
+        ("Wide - Narrow", "HOTEL", "—", "default"),
+        ("Wide - Narrow", "ETH", "—", "spread-matched (T 2 / 0.5)"),
+        ("Wide - Narrow", "HOTEL", "—", "spread-matched (T 0.5 / 2)"),
     ]
     assert table.notes[-1] == "Claim: wide beats narrow."
     fde = [r for r in table.records if r.metric == "fde_diff" and r.column == "eth"]
     assert [(r.row, r.value) for r in fde] == [
-        ("Wide - Narrow, seed None", plain["rows"][1]["diff"]),
-        ("Wide - Narrow, seed None, spread-matched", rows[("eth", "fde")]["diff"]),
+        ("Wide - Narrow", plain["rows"][1]["diff"]),
+        ("Wide - Narrow, spread-matched", rows[("eth", "fde")]["diff"]),
     ]
     entry = paper_figures.paired_forest(inputs, reports)
     drawn = json.loads((reports / "figures" / "paired_bootstrap.json").read_text())
@@ -179,7 +179,7 @@ def _findings_tell_the_samplings_apart(tmp_path: Path, table, plain: dict, doc: 
 id = "x"
 claim = "c"
 paper = "p"
-measured = "{{{{sig paired_bootstrap | Wide - Narrow, seed * | {metric}{how}}}}}"
+measured = "{{{{sig paired_bootstrap | Wide - Narrow* | {metric}{how}}}}}"
 verdict = "undecided"
 """
         path = tmp_path / "findings.toml"
@@ -214,3 +214,50 @@ def test_the_table_shows_planned_pairs_without_results_as_not_yet_computed() -> 
     assert both.groups[-1] == (("a - b", "—", "—", "spread-matched", "—", "—", "not yet computed"),)
     assert both.groups[0][0][3] == "default" and "Not yet computed" in " ".join(both.notes)
     assert [r.row for r in both.records] == [r.row for r in plain.records]  # cited as before
+
+
+def test_a_planned_pair_without_a_result_says_what_it_waits_for(tmp_path: Path) -> None:
+    """A pair whose trained row has no runs says so, where the table used to show an
+    empty seed; a computed pair of untrained rows shows no seed ("—"), never "None"."""
+    from trajbench.paper.inputs import Inputs
+    from trajbench.paper.runs import Run
+
+    rows = [
+        {"name": "mine", "model": "social_stgcnn", "label": "Mine", "tables": ["table1_compare"],
+         "train": {"scenes": ["eth"]}},
+        {"name": "theirs", "model": "social_stgcnn", "label": "Theirs",
+         "tables": ["table1_compare"], "train": {"scenes": ["eth"]}},
+        {"name": "cv", "model": "constant_velocity", "label": "CV", "tables": ["table1_compare"]},
+        {"name": "cvs", "model": "constant_velocity_sampled", "label": "CVS",
+         "tables": ["table1_compare"]},
+    ]  # fmt: skip
+    pairs = [{"a": "cvs", "b": "cv"}, {"a": "mine", "b": "cv"}, {"a": "mine", "b": "theirs"}]
+    spec = parse_spec({"row": rows, "paired": pairs})
+    done = {"config": {"model_a": "constant_velocity_sampled", "model_b": "constant_velocity",
+                       "train_seed": None, "scenes": ["eth"], "metrics": ["ade", "fde"],
+                       "level": 0.95, "k": 20, "seed": 0, "bootstrap": 9},
+            "rows": [{"scene": "eth", "metric": m, "a": 1.0, "b": 2.0, "diff": -1.0, "lo": -1.5,
+                      "hi": -0.5, "significant": True} for m in ("ade", "fde")],
+            "spec_rows": ["cvs", "cv"], "sampling": "default"}  # fmt: skip
+
+    def table(runs: list[Run]):
+        return paper.paired(Inputs(tmp_path, [], [], [], None, runs, [done], spec=spec))
+
+    (computed,), missing = table([]).groups
+    assert computed[:3] == ("CVS - CV", "ETH", "—")
+    assert [r.row for r in table([]).records][:1] == ["CVS - CV"]
+    assert missing == (
+        ("Mine - CV", "—", "—", "—", "—", "not computed: no trained runs of Mine yet",
+         "—", "—", "—"),
+        ("Mine - Theirs", "—", "—", "—", "—", "not computed: no trained runs of Mine or Theirs "
+         "yet", "—", "—", "—"),
+    )  # fmt: skip
+    # runs of both rows, but of no common seed; then a pair that only waits for recompute
+    ckpt = {"eth": tmp_path}
+    runs = [Run("social_stgcnn", 0, ckpt, "mine", "mine"),
+            Run("social_stgcnn", 1, ckpt, "theirs", "theirs")]  # fmt: skip
+    _, missing = table(runs).groups
+    assert [row[5] for row in missing] == [
+        "not computed: `trajbench paper --recompute`",
+        "not computed: no training seed with finished runs of both rows yet",
+    ]

@@ -419,8 +419,10 @@ def paired_forest(inp: Inputs, out: Path) -> FigureEntry:
             # a spread-matched pair: a panel of its own, beside the default one
             tag = "" if how == DEFAULT_SAMPLING else f" ({PAIRED_SAMPLING.get(how, how)})"
             panels[f"{metric.upper()}: {inp.label(a)} - {inp.label(b)}{tag}"] = [
-                figures.PairedInterval(f"{scene_label(r['scene'])}, seed {seed}", *_ci(r))
-                for _, seed, r in sorted(rows, key=lambda t: t[:2])
+                figures.PairedInterval(
+                    scene_label(r["scene"]) + ("" if seed is None else f", seed {seed}"), *_ci(r)
+                )  # a pair of rows without training seeds has no seed to name
+                for _, seed, r in sorted(rows, key=lambda t: (t[0], t[1] or 0))
             ]
     level = inp.paired[0]["config"]["level"]
     fig = figures.paired_forest_figure(panels, xlabel="A - B (m)", ncols=len(pairs))

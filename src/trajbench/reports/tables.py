@@ -700,7 +700,7 @@ def paired_table(
     label: Callable[[str], str] = str,
     *,
     claim: str = PAIRED_CLAIM,
-    missing: Sequence[tuple[str, str, str]] = (),
+    missing: Sequence[tuple[str, ...]] = (),
     samplings: bool = False,
 ) -> Table:
     """Per pair, sampling, training seed and scene: A, B and A - B with its
@@ -709,8 +709,10 @@ def paired_table(
     ``docs`` are ``paper_jobs.run_paired_job`` documents (config + rows, ``sampling``
     "default" where absent); ``label`` maps a model name to its display name; ``claim``
     is the note that says what the pairs test; ``missing`` (a, b, sampling) are planned
-    pairs without a result, shown as not yet computed; ``samplings`` adds the Sampling
-    column (with a spread-matched pair's temperatures, A / B)."""
+    pairs without a result, shown as not yet computed (a fourth element: why, shown as
+    "not computed: <why>"); ``samplings`` adds the Sampling column (with a spread-matched
+    pair's temperatures, A / B). A pair of rows without training seeds (no trained row)
+    shows "—" as its seed, and its records are named without one."""
     metrics = list(docs[0]["config"]["metrics"])
     level = docs[0]["config"]["level"]
     header = ["A - B", "Scene", "Seed", *(["Sampling"] if samplings else [])]
@@ -726,10 +728,11 @@ def paired_table(
         by = {(r["scene"], r["metric"]): r for r in doc["rows"]}
         rows = []
         for scene in cfg["scenes"]:
-            cells = [pair, scene_label(scene), str(cfg["train_seed"])]
+            seed = cfg["train_seed"]
+            cells = [pair, scene_label(scene), "—" if seed is None else str(seed)]
             if samplings:
                 cells.append(_sampling_cell(doc, scene))
-            row_id = f"{pair}, seed {cfg['train_seed']}{tag}"
+            row_id = f"{pair}{tag}" if seed is None else f"{pair}, seed {seed}{tag}"
             for m in metrics:
                 r = by[(scene, m)]
                 cells += [fmt_number(r["a"]), fmt_number(r["b"]), _diff_text(r)]
@@ -744,10 +747,12 @@ def paired_table(
         groups.append(tuple(rows))
     if missing:
         rows = []
-        for a, b, how in missing:
+        for a, b, how, *why in missing:
             cells = [f"{label(a)} - {label(b)}", "—", "—"]
             cells += [PAIRED_SAMPLING.get(how, how)] if samplings else []
-            rows.append(tuple(cells + ["—", "—", "not yet computed"] * len(metrics)))
+            said = f"not computed: {why[0]}" if why and why[0] else "not yet computed"
+            # the reason once, in the first metric's A - B cell
+            rows.append(tuple(cells + ["—", "—", said] + ["—", "—", "—"] * (len(metrics) - 1)))
         groups.append(tuple(rows))
     cfg = docs[0]["config"]
     notes = [

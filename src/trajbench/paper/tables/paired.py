@@ -1,6 +1,6 @@
 """The paired-bootstrap table: the spec's ``[[paired]]`` comparisons, per sampling,
 training seed and scene, each side named by its spec row's label; a planned pair without
-a result is shown as not yet computed."""
+a result is shown as not computed, with what it waits for."""
 
 from __future__ import annotations
 
@@ -21,6 +21,21 @@ def by_row(doc: Mapping[str, Any]) -> dict[str, Any]:
     return {**doc, "config": {**doc["config"], "model_a": row_a, "model_b": row_b}}
 
 
+def why_missing(inp: Inputs, a: str, b: str, sampling: str) -> str:
+    """Why a planned pair has no result: what it waits for, in words."""
+    assert inp.spec is not None
+    trained = [r for r in (a, b) if inp.spec.row(r).kind == "trained"]
+    seeds = {r: {run.seed for run in inp.runs_of(r)} for r in trained}
+    untrained = [r for r in trained if not seeds[r]]
+    if untrained:
+        return f"no trained runs of {' or '.join(inp.label(r) for r in untrained)} yet"
+    if len(trained) == 2 and not seeds[a] & seeds[b]:
+        return "no training seed with finished runs of both rows yet"
+    if sampling != DEFAULT_SAMPLING:
+        return "needs both rows' spread-matched results, then `trajbench paper --recompute`"
+    return "`trajbench paper --recompute`"
+
+
 def paired(inp: Inputs) -> Table:
     if not inp.paired:
         return placeholder_table(
@@ -34,7 +49,8 @@ def paired(inp: Inputs) -> Table:
         )
     plans = inp.spec.paired if inp.spec is not None else ()
     have = {(*d["spec_rows"], d["sampling"]) for d in inp.paired}
-    missing = [(p.a, p.b, p.sampling) for p in plans if (p.a, p.b, p.sampling) not in have]
+    missing = [(p.a, p.b, p.sampling, why_missing(inp, p.a, p.b, p.sampling))
+               for p in plans if (p.a, p.b, p.sampling) not in have]  # fmt: skip
     samplings = {p.sampling for p in plans} | {d["sampling"] for d in inp.paired}
     return tables.paired_table(
         [by_row(d) for d in inp.paired],

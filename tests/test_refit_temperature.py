@@ -306,8 +306,33 @@ def test_refit_takes_the_run_lock(tmp_path: Path, capsys):
 
     run, data = _trained_run(tmp_path)
     with run_lock(run):  # a live trainer holds the run
-        with pytest.raises(RuntimeError, match="in use by another running process"):
+        with pytest.raises(RuntimeError, match="being written by another running process"):
             refit_prior(run, refit=RefitConfig(epochs=1), data=data)
         assert main(["refit-prior", str(run), "--epochs", "1"]) == 2
-    assert "in use by another running process" in capsys.readouterr().err
+    assert "being written by another running process" in capsys.readouterr().err
     assert not (run / "refit_prior" / "best").exists()
+
+
+def test_a_refit_holds_its_source_as_a_reader(tmp_path: Path, monkeypatch):
+    # while it reads best/, a trainer is kept out but the source still counts as finished
+    # (not "training"), so the paper's planner keeps its scenes in the row's jobs
+    from trajbench.train import refit_prior as module
+    from trajbench.train.runlock import RunLocked, is_locked, run_lock
+
+    run, data = _trained_run(tmp_path)
+    seen, real = {}, module._refit
+
+    def spy(*args, **kwargs):
+        seen["written"] = is_locked(run)
+        try:
+            with run_lock(run):
+                seen["trainer"] = "let in"
+        except RunLocked:
+            seen["trainer"] = "refused"
+        with run_lock(run, shared=True):
+            seen["reader"] = "let in"
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(module, "_refit", spy)
+    refit_prior(run, refit=RefitConfig(epochs=1), data=data)
+    assert seen == {"written": False, "trainer": "refused", "reader": "let in"}

@@ -75,3 +75,19 @@ def test_campaign_running_asks_the_lock_not_a_reused_pid(tmp_path: Path):
         holder.wait()
     time.sleep(0.05)
     assert campaign.running(run, tmp_path) is False
+
+
+def test_readers_share_a_run_and_keep_its_writer_out(tmp_path: Path):
+    from trajbench.train.runlock import RunLocked, is_locked, run_lock
+
+    run = tmp_path / "run"
+    with run_lock(run, shared=True), run_lock(run, shared=True):
+        assert not is_locked(run)  # read, not written: not "running"
+        with pytest.raises(RunLocked, match="in use by another running process"):
+            with run_lock(run):
+                pass
+    with run_lock(run):
+        assert is_locked(run)
+        with pytest.raises(RunLocked, match="being written by another running process"):
+            with run_lock(run, shared=True):
+                pass

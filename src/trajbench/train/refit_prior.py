@@ -156,8 +156,9 @@ def refit_prior(
     threads = torch.get_num_threads()
     try:
         with contextlib.ExitStack() as locks, torch.random.fork_rng(devices=[]):
-            # a trainer still writing the run, or a second refit, must not run beside this
-            locks.enter_context(run_lock(run_dir))
+            # a trainer must not write the source while it is read; as a reader, so the
+            # source still counts as a finished run meanwhile (a refit of it is no training)
+            locks.enter_context(run_lock(run_dir, shared=out.resolve() != run_dir.resolve()))
             if out.resolve() != run_dir.resolve():
                 locks.enter_context(run_lock(out))
             if num_threads is not None:

@@ -1,5 +1,10 @@
 """One process per run directory: an exclusive OS lock held for the whole run.
 
+A process that only reads a finished run and must keep writers out while it does (a
+prior refit reads the source's ``best/``) holds it shared: writers are refused, other
+readers are not, and ``is_locked`` (a "someone is writing this run" probe) stays False,
+so a run being read still counts as finished rather than training.
+
 The lock is ``fcntl.flock`` on ``<run_dir>/run.lock``, held open for as long as the run
 lasts. The kernel releases it when the holder exits for any reason (return, exception,
 SIGKILL, power loss of the process), so a stale lock cannot exist and nothing has to
@@ -31,31 +36,34 @@ def _open(run_dir: Path) -> int:
 
 
 @contextlib.contextmanager
-def run_lock(run_dir: str | os.PathLike) -> Iterator[Path]:
-    """Hold ``run_dir`` exclusively; raises ``RunLocked`` at once if another process does."""
+def run_lock(run_dir: str | os.PathLike, *, shared: bool = False) -> Iterator[Path]:
+    """Hold ``run_dir`` exclusively (``shared``: as one of its readers); raises
+    ``RunLocked`` at once if another process holds it in a way that excludes this."""
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     fd = _open(run_dir)
     try:
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(fd, (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | fcntl.LOCK_NB)
         except OSError as e:
             if e.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
                 raise
+            how = "being written" if shared else "in use"
             raise RunLocked(
-                f"{run_dir} is in use by another running process (it holds {LOCK_FILE}); "
+                f"{run_dir} is {how} by another running process (it holds {LOCK_FILE}); "
                 "wait for it to finish or choose another --out"
             ) from None
-        # for a person looking: who holds it (informational only, never trusted)
-        os.ftruncate(fd, 0)
-        os.write(fd, f"{os.getpid()}\n".encode())
+        if not shared:  # for a person looking: who writes it (informational, never trusted)
+            os.ftruncate(fd, 0)
+            os.write(fd, f"{os.getpid()}\n".encode())
         yield run_dir
     finally:
         os.close(fd)  # closing the descriptor releases the lock
 
 
 def is_locked(run_dir: str | os.PathLike) -> bool:
-    """Whether a live process holds ``run_dir``'s lock now (False when there is none)."""
+    """Whether a live process holds ``run_dir``'s lock exclusively now, i.e. writes it
+    (False when there is none, or only readers hold it)."""
     path = Path(run_dir) / LOCK_FILE
     try:
         fd = os.open(path, os.O_RDONLY | os.O_CLOEXEC)

@@ -498,6 +498,22 @@ def test_rows_take_several_globs_separated_by_commas(
     assert jobs == ["eth_ucy/constant_velocity", "eth_ucy/constant_velocity.amd"]
 
 
+def test_a_glob_may_name_one_job_of_a_row_and_a_glob_naming_none_is_refused(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
+    monkeypatch.setenv("TRAJBENCH_REFERENCE", str(tmp_path / "no-reference"))
+    data, reports = tmp_path / "data", tmp_path / "reports"
+    _synthetic_data(data)
+    base = ["paper", "--reports", str(reports), "--data-root", str(data), "--dry-run",
+            "--protocols", "eth_ucy"]  # fmt: skip
+    assert main([*base, "--rows", "constant_velocity_sampled.prob*", "--rows", "!*.amd"]) == 0
+    jobs = [ln.split(":")[0] for ln in capsys.readouterr().out.splitlines() if ": to run" in ln]
+    assert jobs == ["eth_ucy/constant_velocity_sampled.prob"]  # not its row's other jobs
+    assert main([*base, "--rows", "no_such_row*,!*.amd"]) == 2
+    out = capsys.readouterr()
+    assert out.out == "" and "--rows no_such_row*,!*.amd matches no job" in out.err
+
+
 def test_a_result_of_every_metric_is_cut_into_the_split_jobs_unrun(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -170,13 +170,23 @@ def run(args) -> int:
             data_root,
             protocols=[p.strip() for p in protocols.split(",") if p.strip()],
             metrics=args.metrics,
-            rows=[g for value in args.rows for g in value.split(",") if g],
+            rows=[g for value in args.rows for g in value.split(",") if g],  # globs, below
             latent="latent" in steps or args.dry_run,
             unfinished=args.unfinished,
             spec=spec,
         )
         if "results" not in steps and not args.dry_run:
             jobs.jobs, jobs.paired = [], []
+        globs = [g for value in args.rows for g in value.split(",") if g]
+        if any(not g.startswith("!") for g in globs) and not (
+            jobs.jobs or jobs.paired or jobs.latent
+        ):
+            print(
+                f"error: --rows {','.join(globs)} matches no job of the steps asked "
+                "(trajbench paper --recompute --dry-run lists every job's name)",
+                file=sys.stderr,
+            )
+            return 2
         if args.dry_run:
             dry_run(jobs, reports, data_root)
             return 0

@@ -438,19 +438,20 @@ def _dataset_jobs(spec, reports, metrics, rows, unfinished, usable, plan) -> lis
 def _selected_jobs(
     plan: Plan, source: Source, protocols: Sequence[str], metrics: str | None, rows
 ) -> list[Job]:
+    # a glob may name the source, its row or one of its jobs (``x.prob``, ``x.prob.amd``)
     names = (source.name, source.row.name)
-    if not selected(rows, *names):
+    if source.predictions is not None and not source.scenes:
+        if protocols[0] == "eth_ucy" and selected(rows, *names):
+            plan.notes.append(f"{source.name}: no prediction files in {source.predictions}")
         return []
-    if "robot" in protocols and "robot" in source.row.tables and not source.robot_ok():
+    jobs = [j for j in source_jobs(source, protocols, metrics) if selected(rows, j.name, *names)]
+    asked = bool(jobs) or selected(rows, *names)
+    if asked and "robot" in protocols and "robot" in source.row.tables and not source.robot_ok():
         plan.notes.append(
             f"{source.name}: robot protocol skipped, it needs all five leave-one-out "
             "checkpoints and a model (not prediction files)"
         )
-    if source.predictions is not None and not source.scenes:
-        if protocols[0] == "eth_ucy":
-            plan.notes.append(f"{source.name}: no prediction files in {source.predictions}")
-        return []
-    return [j for j in source_jobs(source, protocols, metrics) if selected(rows, j.name, *names)]
+    return jobs
 
 
 def expected_results(

@@ -108,7 +108,13 @@ def test_refit_states_follow_the_source_and_its_checkpoint(tmp_path: Path, capsy
     assert "training left: about 1 min of one core" in out and "refits included" in out
     assert "nothing left" not in out
     # the done refit's 20 epochs of 3 s; the partial one has no refit.json to count
-    assert ", 1 min of refits (wall: the same sum over 1 done refit(s); refit.json" in out
+    assert ", 1 min of refits (wall: the same sum over 1 done refit(s))" in out
+    assert ", none recorded by the 1 done refit(s) (wall only)" in out  # refit.json: no cpu_s
+    doc = json.loads((_fit(done).dir(tmp_path) / "refit.json").read_text())
+    (_fit(done).dir(tmp_path) / "refit.json").write_text(json.dumps(doc | {"cpu_s": 150.0}))
+    assert main([*args, "hotel,univ", "--models", f"{MODEL},{MODEL}.refit_prior"]) == 0
+    out = capsys.readouterr().out
+    assert ", 2 min of refits (cpu_s in the refit.json of 1 of 1 done refit(s))" in out
     assert main([*args, "univ", "--models", f"{MODEL},{MODEL}.refit_prior"]) == 0
     assert "nothing left to train or refit" in capsys.readouterr().out
 

@@ -15,14 +15,18 @@ from trajbench.train.campaign import Run
 
 
 def _run(reports: Path, run: Run, done: int, times: list[float], pipeline: int = PIPELINE_VERSION,
-         diverged: bool = False) -> None:  # fmt: skip
-    """A run folder: last/meta.json after ``done`` of 250 epochs, and its history."""
+         diverged: bool = False, cpu: list[float | None] | None = None) -> None:  # fmt: skip
+    """A run folder: last/meta.json after ``done`` of 250 epochs, and its history (with
+    ``cpu`` the epochs' cpu_s, None: an epoch from before cpu_s)."""
     d = run.dir(reports)
     (d / "last").mkdir(parents=True)
     meta = {"epochs_done": done, "config": {"epochs": 250, "packing": "packed"},
             "provenance": {"data_pipeline": pipeline}}  # fmt: skip
     (d / "last" / "meta.json").write_text(json.dumps(meta))
-    lines = [json.dumps({"epoch": i, "time_s": t}) for i, t in enumerate(times)]
+    cpu = cpu or [None] * len(times)
+    records = [{"epoch": i, "time_s": t} | ({} if c is None else {"cpu_s": c})
+               for i, (t, c) in enumerate(zip(times, cpu, strict=True))]  # fmt: skip
+    lines = [json.dumps(r) for r in records]
     (d / "history.jsonl").write_text("\n".join(lines) + "\n")
     if diverged:
         (d / "diverged.json").write_text("{}")
@@ -43,12 +47,34 @@ def test_the_time_recorded_sums_the_epoch_times_of_the_runs_trained(tmp_path: Pa
     # (15,000 + 3,000 + 600) s = 5.2 h, of the three runs with epochs; the stale run's not
     assert (
         "time recorded: 5.2 h of training (wall: the sum of the epoch times, time_s, in the "
-        "history.jsonl of 3 run(s)); no CPU time is recorded; 1 stale run(s) not counted"
+        "history.jsonl of 3 run(s)); CPU: none recorded for training (its 355 epoch(s) "
+        "predate cpu_s and recorded wall only); 1 stale run(s) not counted"
     ) in out
     assert new.dir(tmp_path).exists() is False
     # no paper.toml in the folder: the evaluations are not counted, and it says why
     assert f"evaluation: not planned: no spec {tmp_path / 'paper.toml'}" in out
     assert "nothing left" not in out
+
+
+def test_the_cpu_time_recorded_sums_cpu_s_where_epochs_record_it(tmp_path: Path, capsys):
+    """Runs resumed across issue 22 hold epochs with and without cpu_s: the CPU sum is of
+    the epochs that record it, and the line says how many did not (nothing estimated)."""
+    model = "social_stgcnn"
+    new, resumed, old, stale = (Run(model, s, 0) for s in ("eth", "hotel", "univ", "zara1"))
+    _run(tmp_path, new, 250, [60.0] * 250, cpu=[40.0] * 250)  # 10,000 s of CPU
+    _run(tmp_path, resumed, 100, [30.0] * 100, cpu=[None] * 60 + [20.0] * 40)  # 800 s
+    _run(tmp_path, old, 5, [120.0] * 5, diverged=True)  # wall only
+    _run(tmp_path, stale, 250, [1.0] * 250, pipeline=PIPELINE_VERSION - 1, cpu=[1.0] * 250)
+    args = ["campaign", "status", "--reports", str(tmp_path), "--seeds", "1", "--models", model]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    # wall (15,000 + 3,000 + 600) s = 5.2 h; CPU (10,000 + 800) s = 3.0 h
+    assert (
+        "time recorded: 5.2 h of training (wall: the sum of the epoch times, time_s, in the "
+        "history.jsonl of 3 run(s)); CPU: 3.0 h of training (the sum of cpu_s over the 290 "
+        "epoch(s) of 2 run(s) that record it; 65 older epoch(s) of 2 run(s) recorded wall "
+        "only and are not in it); 1 stale run(s) not counted (they train again)"
+    ) in out
 
 
 SPEC = """

@@ -109,6 +109,11 @@ def test_refit_changes_only_the_prior(tmp_path: Path):
     assert [h["epoch"] for h in history] == [-1, 0, 1, 2]
     best = min(history, key=lambda h: h["val_kl"])
     assert record["best"]["epoch"] == best["epoch"]
+    # its own totals (issue 22): at least what its epochs record, which is all they did
+    epochs = history[1:]
+    assert all(h["cpu_s"] >= 0 and h["time_s"] > 0 for h in epochs)
+    assert record["cpu_s"] >= sum(h["cpu_s"] for h in epochs) > 0
+    assert record["wall_s"] >= sum(h["time_s"] for h in epochs)
     create_model("cvae_stgcnn.z10", weights=str(out / "best"))  # loads as the run's own
     with pytest.raises(FileExistsError):
         refit_prior(run, refit=RefitConfig(epochs=1), data=data)

@@ -10,6 +10,7 @@ computations of the same step."""
 from __future__ import annotations
 
 import copy
+import json
 
 import pytest
 import torch
@@ -223,6 +224,13 @@ def test_stacked_runs_write_run_folders_and_resume_bit_identically(tmp_path):
         assert str(full[1 - k]) in meta and '"stack_size": 2' in meta
         assert (full[k] / "best" / "weights.pt").is_file()
         assert len((full[k] / "history.jsonl").read_text().splitlines()) == 3
+    # each run records its share of the stack's epoch, wall and CPU (issue 22)
+    lines = [(full[k] / "history.jsonl").read_text().splitlines() for k in range(2)]
+    for a, b in zip(*lines, strict=True):
+        a, b = json.loads(a), json.loads(b)
+        assert a["stack_size"] == 2 and a["stack_cpu_s"] == b["stack_cpu_s"] >= 0
+        assert a["cpu_s"] == b["cpu_s"] == pytest.approx(a["stack_cpu_s"] / 2)
+        assert a["time_s"] == pytest.approx(a["stack_time_s"] / 2)
 
 
 def test_stack_matches_solo_train_within_tolerance(tmp_path):

@@ -297,6 +297,28 @@ def test_resume_refuses_a_changed_config(tmp_path: Path):
     train(small_config(tmp_path / "r", epochs=2), resume=True, data=data, progress=False)
 
 
+def test_history_records_cpu_seconds_and_a_resume_keeps_older_epochs_as_they_were(
+    tmp_path: Path,
+):
+    """Each epoch records the process's CPU seconds (issue 22); a run resumed from a state
+    written before cpu_s existed keeps those epochs wall-only, and adds cpu_s after."""
+    data = synthetic_data(n_train=16, n_val=4)
+    run = train(small_config(tmp_path / "r", epochs=1), data=data, progress=False)
+    (first,) = [json.loads(x) for x in (run / "history.jsonl").read_text().splitlines()]
+    assert first["cpu_s"] >= 0 and first["time_s"] > 0
+    state_path = run / "last" / STATE_FILE
+    state = torch.load(state_path, weights_only=True)
+    for record in state["history"]:  # as a trainer before issue 22 saved it
+        del record["cpu_s"]
+    torch.save(state, state_path)
+    train(small_config(run, epochs=3), resume=True, data=data, progress=False)
+    history = [json.loads(x) for x in (run / "history.jsonl").read_text().splitlines()]
+    assert [h["epoch"] for h in history] == [0, 1, 2]
+    assert "cpu_s" not in history[0]
+    assert history[0] == {k: v for k, v in first.items() if k != "cpu_s"}
+    assert all(h["cpu_s"] >= 0 for h in history[1:])
+
+
 # --------------------------------------------------------------------- checkpoints
 
 

@@ -67,23 +67,30 @@ def recorded_time(
     runs: list[tuple[Run, str]], refits: list[tuple[Refit, str]], reports: Path
 ) -> str:
     """The line of the time the runs (done, diverged, partial, running) and the done
-    refits have taken: the sums of the wall seconds their ``history.jsonl`` records per
-    epoch (``time_s``; a stacked run's share of its process's epoch)."""
-    from trajbench.train.campaign import epoch_seconds
-    from trajbench.train.campaign_refit import refit_seconds
+    refits have taken: wall, the sums of the seconds their ``history.jsonl`` records per
+    epoch (``time_s``; a stacked run's share of its process's epoch); CPU, the sum of
+    ``cpu_s`` over the epochs that record it (issue 22; older epochs recorded wall only and
+    are left out of it, not estimated) and of the done refits' ``refit.json`` ``cpu_s``."""
+    from trajbench.train.campaign import epoch_times
+    from trajbench.train.campaign_refit import refit_cpu_seconds, refit_seconds
 
     train, counted, stale = 0.0, 0, 0
+    cpu = _CpuSum()
     for run, state in runs:
-        times = epoch_seconds(run, reports)
+        times = epoch_times(run, reports)
         if state in TRAINED and times:
-            train, counted = train + sum(times), counted + 1
+            train, counted = train + sum(wall for wall, _ in times), counted + 1
+            cpu.add([c for _, c in times])
         elif state == "stale" and times:
             stale += 1
-    fit, fitted = 0.0, 0
+    fit, fitted, fit_cpu, fit_cpu_n = 0.0, 0, 0.0, 0
     for refit, state in refits:
         took = refit_seconds(refit.dir(reports)) if state == "done" else None
         if took is not None:
             fit, fitted = fit + took, fitted + 1
+            c = refit_cpu_seconds(refit.dir(reports))
+            if c is not None:
+                fit_cpu, fit_cpu_n = fit_cpu + c, fit_cpu_n + 1
     line = (
         f"time recorded: {_duration(train) or '0 min'} of training (wall: the sum of the "
         f"epoch times, time_s, in the history.jsonl of {counted} run(s))"
@@ -91,12 +98,55 @@ def recorded_time(
     if refits:
         line += (
             f", {_duration(fit) or '0 min'} of refits (wall: the same sum over {fitted} done "
-            "refit(s); refit.json records no time)"
+            "refit(s))"
         )
-    line += "; no CPU time is recorded"
+    line += "; CPU: " + cpu.text()
+    if refits:
+        if fit_cpu_n:
+            line += (
+                f", {_duration(fit_cpu) or '0 min'} of refits (cpu_s in the refit.json of "
+                f"{fit_cpu_n} of {fitted} done refit(s)"
+                + ("; the others recorded wall only)" if fit_cpu_n < fitted else ")")
+            )
+        else:
+            line += f", none recorded by the {fitted} done refit(s) (wall only)"
     if stale:
         line += f"; {stale} stale run(s) not counted (they train again)"
     return line
+
+
+class _CpuSum:
+    """The CPU seconds of the epochs that record ``cpu_s``, and a count of those that
+    do not (older epochs: wall only)."""
+
+    def __init__(self) -> None:
+        self.seconds, self.epochs, self.runs = 0.0, 0, 0
+        self.wall_epochs, self.wall_runs = 0, 0
+
+    def add(self, cpu: list[float | None]) -> None:
+        known = [c for c in cpu if c is not None]
+        self.seconds += sum(known)
+        self.epochs += len(known)
+        self.runs += bool(known)
+        self.wall_epochs += len(cpu) - len(known)
+        self.wall_runs += len(known) < len(cpu)
+
+    def text(self) -> str:
+        if not self.epochs:
+            return (
+                f"none recorded for training (its {self.wall_epochs} epoch(s) predate cpu_s "
+                "and recorded wall only)"
+            )
+        text = (
+            f"{_duration(self.seconds) or '0 min'} of training (the sum of cpu_s over the "
+            f"{self.epochs} epoch(s) of {self.runs} run(s) that record it"
+        )
+        if self.wall_epochs:
+            text += (
+                f"; {self.wall_epochs} older epoch(s) of {self.wall_runs} run(s) recorded "
+                "wall only and are not in it"
+            )
+        return text + ")"
 
 
 def evaluation_line(evaluation: Evaluation, training_ended: bool) -> str:

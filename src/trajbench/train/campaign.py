@@ -161,17 +161,30 @@ def epochs(run: Run, reports: Path) -> tuple[int, int] | None:
 
 def epoch_seconds(run: Run, reports: Path) -> list[float]:
     """Wall seconds of each epoch the run has logged (``history.jsonl``), in order."""
+    return [wall for wall, _ in epoch_times(run, reports)]
+
+
+def epoch_times(run: Run, reports: Path) -> list[tuple[float, float | None]]:
+    """(wall, CPU) seconds of each epoch the run has logged (``history.jsonl``'s
+    ``time_s`` and ``cpu_s``), in order; CPU None where the epoch predates ``cpu_s``."""
     out = []
     try:
         with open(run.dir(reports) / "history.jsonl") as f:
             for line in f:
                 try:
-                    out.append(float(json.loads(line)["time_s"]))
+                    record = json.loads(line)
+                    wall = float(record["time_s"])
                 except (ValueError, KeyError, TypeError):
                     continue  # a line cut by a kill; the trainer rewrites it on resume
+                out.append((wall, _seconds(record.get("cpu_s"))))
     except OSError:
         pass
     return out
+
+
+def _seconds(value: object) -> float | None:
+    ok = isinstance(value, int | float) and not isinstance(value, bool)
+    return float(value) if ok and value >= 0 else None
 
 
 def trainer_of(run: Run, reports: Path) -> tuple[str, int] | None:

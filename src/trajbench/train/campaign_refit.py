@@ -189,6 +189,18 @@ def refit_seconds(folder: Path) -> float | None:
     return total
 
 
+def refit_cpu_seconds(folder: Path) -> float | None:
+    """CPU seconds a complete refit took (``refit.json``'s ``cpu_s``); None where it
+    records none (a refit from before issue 22, or not complete)."""
+    try:
+        with open(folder / "refit.json") as f:
+            value = json.load(f).get("cpu_s")
+    except (OSError, ValueError, AttributeError):
+        return None
+    ok = isinstance(value, int | float) and not isinstance(value, bool) and value >= 0
+    return float(value) if ok else None
+
+
 def refit_time_left(refits: list[Refit], reports: Path) -> dict[Refit, float | None]:
     """Estimated seconds per refit: 0 where done (or its source diverged); else the
     median of the complete refits of the same model and scene, else of the same model,

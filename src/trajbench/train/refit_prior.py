@@ -27,8 +27,10 @@ registered model ``<model>.refit_prior`` (the same network, its own name), which
 
 The output directory (default ``RUN/refit_prior``) holds ``best/`` (a checkpoint that
 loads like the run's own: ``create_model(model, weights=".../refit_prior/best")``),
-``history.jsonl`` and ``refit.json`` (the refit's settings and provenance, with the
-source checkpoint's path and sha256).
+``history.jsonl`` (per epoch: train and val KL, ``time_s`` wall and ``cpu_s`` CPU
+seconds) and ``refit.json`` (the refit's settings and provenance, with the source
+checkpoint's path and sha256, and ``wall_s`` / ``cpu_s``, the refit's own total wall
+and CPU seconds).
 """
 
 from __future__ import annotations
@@ -138,6 +140,7 @@ def refit_prior(
     scene (train and val splits only)."""
     if num_threads is not None and (isinstance(num_threads, bool) or num_threads < 1):
         raise ValueError(f"refit needs num_threads None or >= 1, got {num_threads!r}")
+    started = time.perf_counter(), time.process_time()  # refit.json's totals (issue 22)
     run_dir = Path(run_dir)
     source = run_dir / "best"
     if not (source / WEIGHTS_FILE).is_file():
@@ -164,7 +167,7 @@ def refit_prior(
             if num_threads is not None:
                 torch.set_num_threads(num_threads)
             data = data if data is not None else load_data(config)
-            return _refit(config, refit, data, source, out, batch_size, seed)
+            return _refit(config, refit, data, source, out, batch_size, seed, started)
     finally:
         torch.set_num_threads(threads)
 
@@ -177,7 +180,10 @@ def _refit(
     out: Path,
     batch_size: int,
     seed: int,
+    started: tuple[float, float],
 ) -> Path:
+    """``started``: (perf_counter, process_time) when the refit began (data loading
+    included), for the totals refit.json records."""
     model = _load(config, source)
     check_refittable(model, config.model)
     trained = set(prior_parameters(model))
@@ -213,7 +219,7 @@ def _refit(
     history.append({"epoch": -1, "val_kl": best["value"], "note": "source checkpoint"})
     out.mkdir(parents=True, exist_ok=True)
     for epoch in range(refit.epochs):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         perm = torch.randperm(len(train_store), generator=shuffle)
         total = 0.0
         for start in range(0, len(train_store), batch_size):
@@ -233,6 +239,7 @@ def _refit(
                 "val_kl": value,
                 "best": improved,
                 "time_s": time.perf_counter() - t0,
+                "cpu_s": time.process_time() - c0,
             }
         )
         if improved:
@@ -258,7 +265,9 @@ def _refit(
                 "config": config.to_dict(), "provenance": prov}  # fmt: skip
         save_checkpoint(out / "best", _load(config, source).state_dict(), _finite(meta),
                         config.to_toml())  # fmt: skip
-    atomic_write_json(out / "refit.json", _finite({**record, "best": best, "provenance": prov}))
+    took = {"wall_s": time.perf_counter() - started[0], "cpu_s": time.process_time() - started[1]}
+    doc = {**record, "best": best, **took, "provenance": prov}
+    atomic_write_json(out / "refit.json", _finite(doc))
     return out
 
 

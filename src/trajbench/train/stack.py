@@ -158,14 +158,14 @@ class StackTrainer:
 
     def run(self, handlers: list[logging.Handler]) -> list[Path]:
         while active := self.active():
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             lrs = {i: self.trainers[i].optimizer.param_groups[0]["lr"] for i in active}
             train_stats = self.train_epoch(active)
             t1 = time.perf_counter()
             for i in active:
                 self.trainers[i].scheduler.step()
             val_stats = self.validate(active)
-            wall = time.perf_counter() - t0
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
             for i in active:  # the commit points of the epoch start here (module docstring)
                 _keep_previous_state(self.trainers[i].run_dir)
             for i in active:
@@ -181,6 +181,8 @@ class StackTrainer:
                     "train_s": (t1 - t0) / len(active),
                     "time_s": wall / len(active),
                     "stack_time_s": wall,
+                    "cpu_s": cpu / len(active),
+                    "stack_cpu_s": cpu,
                     "stack_size": len(active),
                 }
                 with _only(handlers[i]):

@@ -484,7 +484,7 @@ class Trainer:
         )
         with bar:
             for epoch in range(self.epoch, cfg.epochs):
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 lr = self.optimizer.param_groups[0]["lr"]
                 train_stats = self.train_epoch(epoch)
                 t1 = time.perf_counter()
@@ -499,6 +499,8 @@ class Trainer:
                     "val": val_stats,
                     "train_s": t1 - t0,
                     "time_s": time.perf_counter() - t0,
+                    # the process's CPU seconds, all its threads (issue 22)
+                    "cpu_s": time.process_time() - c0,
                 }
                 self._end_epoch(epoch, record)
                 bar.set_postfix(

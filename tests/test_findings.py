@@ -94,6 +94,25 @@ def test_a_stale_row_is_cited_with_a_dagger(tmp_path: Path) -> None:
     assert "0.78† against" in render(_write(tmp_path, exact), RECORDS).text
 
 
+@pytest.mark.parametrize("mark", [
+    " [checkpoint retrained since its evaluation]",
+    " [evaluated by older code; checkpoint retrained since its evaluation]",
+])  # fmt: skip
+def test_a_row_made_from_a_replaced_checkpoint_is_cited_with_a_dagger(tmp_path, mark) -> None:
+    records = {**RECORDS, "table1_compare": [
+        {**r, "row": r["row"] + mark} if r["row"].startswith("Social") else r
+        for r in RECORDS["table1_compare"]
+    ]}  # fmt: skip
+    text = render(_write(tmp_path, CLAIM), records).text
+    assert "0.778 ± 0.011†;" in text and "made from a checkpoint trained again" in text
+    # a bracket that is not a stale mark is no reason for a dagger
+    records["table1_compare"][2] = {**RECORDS["table1_compare"][2], "row": "Social-STGCNN, "
+                                    "trained (3 seeds) [K=20]"}  # fmt: skip
+    claim = CLAIM.replace("Social-STGCNN, trained *", "Social-STGCNN, trained (3 seeds) [K=20]")
+    text = render(_write(tmp_path, claim), records).text
+    assert "0.778 ± 0.011;" in text and "†" not in text.split("## Cells cited")[0]
+
+
 @pytest.mark.parametrize(
     "change, message",
     [

@@ -84,3 +84,74 @@ def test_diagnostics_made_before_a_diagnostic_existed_are_older_code(tmp_path: P
         "z20 [evaluated by older code]"
     ]
     assert _labels(latent_table(_inputs(tmp_path, [_doc(z20, 0)]))) == ["z20"]
+
+
+# ------------------------------------------------ results made from a replaced checkpoint
+
+
+def _sha(data: bytes) -> str:
+    import hashlib
+
+    return hashlib.sha256(data).hexdigest()
+
+
+def test_latent_diagnostics_of_a_checkpoint_since_replaced_are_marked(tmp_path: Path):
+    """A document whose checkpoint_sha256 is no longer its run's best/weights.pt measured
+    the old checkpoint: marked, and the new checkpoint's pipeline is not claimed for it."""
+    z20, z10 = ROWS[:2]
+    _best(tmp_path, z20, "eth", 0, OLD)  # the retrained checkpoint, on the old pipeline
+    (tmp_path / "runs" / z20 / "eth" / "seed0" / "best" / "weights.pt").write_bytes(b"new")
+    _best(tmp_path, z10, "eth", 0, PIPELINE_VERSION)
+    (tmp_path / "runs" / z10 / "eth" / "seed0" / "best" / "weights.pt").write_bytes(b"same")
+    replaced, current = _doc(z20, 0), _doc(z10, 0)
+    replaced["config"]["checkpoint_sha256"] = _sha(b"old")
+    current["config"]["checkpoint_sha256"] = _sha(b"same")
+    assert _labels(latent_table(_inputs(tmp_path, [replaced, current]))) == [
+        "z20 [checkpoint retrained since its evaluation]",
+        "z10",
+    ]
+
+
+def test_results_of_a_checkpoint_since_replaced_are_marked_in_their_rows(tmp_path: Path):
+    """Through the plan: ``expected_results`` names each trained job's checkpoint files,
+    and a row whose result recorded other bytes than the file holds now is marked."""
+    import torch
+    from helpers import paper_spec
+
+    from trajbench.models.checkpoint import save_checkpoint
+    from trajbench.models.registry import create_model
+    from trajbench.paper.inputs import build_rows
+    from trajbench.paper.plan import expected_results, resolve_spec
+    from trajbench.reports.site import stale_words
+
+    model = "cvae_stgcnn.z20"
+    best = tmp_path / "runs" / model / "eth" / "seed0" / "best"
+    net = create_model(model)
+    meta = {"model_config": {}, "provenance": {"data_pipeline": PIPELINE_VERSION}}
+    save_checkpoint(best, net.state_dict(), meta)
+    paper_spec(tmp_path)
+    spec = resolve_spec(None, tmp_path)
+    exp = expected_results(tmp_path, spec=spec)["eth_ucy"][f"{model}.seed0"]
+    assert exp.checkpoints == (("eth", str(best / "weights.pt")),)
+    sha = _sha((best / "weights.pt").read_bytes())
+
+    def result(recorded: str) -> EvalResult:
+        scene = SceneResult("eth", {"ade": 0.5}, 1, 1, {}, {"weights": str(best)})
+        prov = {"data_pipeline": PIPELINE_VERSION, "eval_protocol": EVAL_PROTOCOL_VERSION}
+        cfg = {"checkpoint_sha256": {"eth": recorded},
+               "paper_job": {"name": f"{model}.seed0", "train_seed": 0}}  # fmt: skip
+        return EvalResult(model, str(best), "eth_ucy", 20, [0], [scene], cfg, prov)
+
+    (row,) = build_rows([(exp, result(sha))], spec)
+    assert row.mark == "" and "[" not in row.label
+    # trained again: other bytes (here on the old pipeline, which is not the result's)
+    with torch.no_grad():
+        next(iter(net.parameters())).add_(1.0)
+    save_checkpoint(best, net.state_dict(), {**meta, "provenance": {"data_pipeline": OLD}})
+    (row,) = build_rows([(exp, result(sha))], spec)
+    assert row.mark == " [checkpoint retrained since its evaluation]"
+    assert row.label.endswith(row.mark)
+    assert "trained again since" in stale_words(row.mark, row.results)[0]
+    # a result made from the new checkpoint is current, and the pipeline mark is its own
+    (row,) = build_rows([(exp, result(_sha((best / "weights.pt").read_bytes())))], spec)
+    assert row.mark == f" [trained on data pipeline {OLD}]"

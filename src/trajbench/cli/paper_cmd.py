@@ -254,7 +254,6 @@ def _render(inp, built, steps, reports: Path, out: Path, stage: Path, data) -> N
 def _write_site(inp, built, steps, reports: Path, out: Path, stage: Path) -> None:
     """The page from this render's tables and rows; figures and timing reports from this
     render where it made them, else from those already published."""
-    from trajbench.paper import paper
     from trajbench.reports import site
 
     # the findings report this render wrote (from findings.toml), else the published one
@@ -265,7 +264,7 @@ def _write_site(inp, built, steps, reports: Path, out: Path, stage: Path) -> Non
             r.kind,
             r.model,
             tuple(r.results),
-            site.stale_words(paper.vintage(r.results), r.results),
+            site.stale_words(r.mark, r.results),
         )
         for r in inp.eth
     )

@@ -18,7 +18,8 @@ it) in which ``*`` stands for any text (every other character is
 literal), so a citation survives a label's seed count changing; it must match exactly one
 row (``cell``) or at least one (``sig``); a row's stale tags may be left out of ``ROW``.
 A row the tables mark stale ("[trained on data
-pipeline N]", "[evaluated by older code]") is cited with a dagger and a footnote.
+pipeline N]", "[evaluated by older code]", "[checkpoint retrained since its evaluation]",
+or several of them in one bracket) is cited with a dagger and a footnote.
 
 A number typed into a claim's measurement, verdict or the closing sections is refused
 (``FindingsError``): integers that name things (z_len=20, best-of-20) are allowed, a
@@ -41,7 +42,11 @@ from trajbench.reports.tables import PAIRED_SAMPLING_TAGS
 
 FINDINGS_FILE = "findings.toml"
 VERDICTS = ("holds", "does not hold", "holds only under", "undecided")
-STALE_TAGS = ("[trained on data pipeline", "[evaluated by older code]")
+# the stale mark of a row made from a checkpoint since replaced (``inputs.stale_mark``)
+RETRAINED = "checkpoint retrained since its evaluation"
+# the parts of a stale mark (``inputs.stale_mark``: " [part; part]" in a row's label)
+STALE_PARTS = re.compile(rf"trained on data pipeline \d+|evaluated by older code|{RETRAINED}")
+_BRACKETS = re.compile(r" \[([^\[\]]*)\]")
 _PLACEHOLDER = re.compile(r"\{\{(.*?)\}\}", re.S)
 _DECIMAL = re.compile(r"(?<![\w.])[-+]?\d+\.\d+")
 _CLAIM_KEYS = {"id", "claim", "paper", "measured", "verdict", "verdict_text"}
@@ -108,14 +113,25 @@ def records_from_folder(tables_dir: Path) -> dict[str, list[dict[str, Any]]]:
     return out
 
 
+def _stale_spans(row: str) -> list[tuple[int, int]]:
+    """Where the label holds a stale mark: a bracketed " [...]" whose every part is one."""
+    return [
+        m.span()
+        for m in _BRACKETS.finditer(row)
+        if all(STALE_PARTS.fullmatch(p.strip()) for p in m.group(1).split(";"))
+    ]
+
+
+def is_stale(row: str) -> bool:
+    """Whether a row's label carries a stale mark (its cells are cited with a dagger)."""
+    return bool(_stale_spans(row))
+
+
 def _without_stale_tags(row: str) -> str:
     """The label without the tags that mark it stale: a citation names the row, and keeps
     finding it while the row is stale (then with a dagger)."""
-    for tag in STALE_TAGS:
-        at = row.find(" " + tag)
-        if at >= 0:
-            end = row.find("]", at)
-            row = row[:at] + row[end + 1 :] if end >= 0 else row[:at]
+    for start, end in reversed(_stale_spans(row)):
+        row = row[:start] + row[end:]
     return row
 
 
@@ -172,7 +188,7 @@ class _Resolver:
             raise FindingsError(f"{context}: {table} has no cell {rows[0]!r} / {column} / {metric}")
         rec = hits[0]
         cell = Cell(table, rows[0], column, metric, rec.get("value"), rec.get("std"),
-                    any(tag in rows[0] for tag in STALE_TAGS))  # fmt: skip
+                    is_stale(rows[0]))  # fmt: skip
         self.cited.append(cell)
         return _number(cell.value, cell.std, fmt) + ("†" if cell.stale else "")
 
@@ -198,7 +214,7 @@ class _Resolver:
             lo, hi = pair.get(f"{metric}_lo"), pair.get(f"{metric}_hi")
             if lo is None or hi is None or lo.get("value") is None or hi.get("value") is None:
                 continue
-            stale = any(tag in name for tag in STALE_TAGS)
+            stale = is_stale(name)
             for m, rec in ((f"{metric}_lo", lo), (f"{metric}_hi", hi)):
                 self.cited.append(Cell(table, name, column, m, rec["value"], None, stale))
             if hi["value"] < 0:
@@ -314,9 +330,15 @@ def render(path: Path, records: Mapping[str, Sequence[Mapping[str, Any]]]) -> Re
                   fill(str(section["text"]), res, f"{where}: section {section['title']!r}"),
                   ""]  # fmt: skip
     if any(c.stale for c in res.cited):
+        why = "trained on an older data pipeline or evaluated by older code"
+        if any(RETRAINED in c.row for c in res.cited if c.stale):
+            why = (
+                "trained on an older data pipeline, evaluated by older code, or made from a "
+                "checkpoint trained again since"
+            )
         lines += [
-            "† from a row that its table marks stale (trained on an older data pipeline or "
-            "evaluated by older code): provisional until the row is recomputed.",
+            f"† from a row that its table marks stale ({why}): provisional until the row is "
+            "recomputed.",
             "",
         ]
     lines += ["## Cells cited", "", "| table | row | column | metric | value |",

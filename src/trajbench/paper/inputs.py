@@ -25,12 +25,14 @@ from typing import Any
 
 from trajbench.bench.timing import load_timing
 from trajbench.bench.weights import OFFICIAL
+from trajbench.paper.findings import RETRAINED
 from trajbench.paper.paper_jobs import (
     CURRENT_VERSIONS,
     DEFAULT_SAMPLING,
     QMC,
     SPREAD,
     Expected,
+    replaced_checkpoints,
     versions,
 )
 from trajbench.paper.plan import expected_results, resolve_spec, row_datasets
@@ -55,6 +57,7 @@ class Row:
     order: int = 0  # the spec row's place in the spec
     name: str = ""  # the spec row's name
     spec_row: SpecRow | None = None
+    mark: str = ""  # the stale mark its label ends with (``vintage``), "" for a current row
 
     def enters(self, table: str) -> bool:
         return self.tables is None or table in self.tables
@@ -65,13 +68,18 @@ class Row:
 
 
 def stale_mark(
-    trained: Iterable[int | None], made: Iterable[Mapping[str, int]], older_code: bool = False
+    trained: Iterable[int | None],
+    made: Iterable[Mapping[str, int]],
+    older_code: bool = False,
+    retrained: bool = False,
 ) -> str:
-    """The mark of rows made before the current data pipeline or evaluation protocol, the
-    one rule of every table: ``trained``, the data pipelines of the checkpoints behind the
-    row (None: unknown); ``made``, the versions each of its records was made with
-    (``paper_jobs.versions``); ``older_code``, another sign of older code. Empty for a
-    current row."""
+    """The mark of rows made before the current data pipeline or evaluation protocol, or
+    from a checkpoint since replaced, the one rule of every table: ``trained``, the data
+    pipelines of the checkpoints behind the row (None: unknown); ``made``, the versions
+    each of its records was made with (``paper_jobs.versions``); ``older_code``, another
+    sign of older code; ``retrained``, a record made from a checkpoint whose file now holds
+    other bytes (``paper_jobs.replaced_checkpoints``: its numbers are the old
+    checkpoint's). Empty for a current row."""
     marks = []
     known = [v for v in trained if v is not None]
     if known and min(known) < CURRENT_VERSIONS["data_pipeline"]:
@@ -82,32 +90,51 @@ def stale_mark(
         for m in made
     ):
         marks.append("evaluated by older code")
+    if retrained:
+        marks.append(RETRAINED)
     return f" [{'; '.join(marks)}]" if marks else ""
 
 
-def vintage(results: Sequence[EvalResult]) -> str:
-    """``stale_mark`` of evaluation results: checkpoints trained on older model inputs, or
-    results evaluated by older code."""
+def vintage(
+    results: Sequence[EvalResult], checkpoints: Sequence[Mapping[str, str]] | None = None
+) -> str:
+    """``stale_mark`` of evaluation results: checkpoints trained on older model inputs,
+    results evaluated by older code, or, given ``checkpoints`` (per result its scenes'
+    checkpoint files, ``Expected.checkpoints``), results made from a checkpoint since
+    replaced. A replaced checkpoint's meta.json is the new one's: it says nothing of the
+    pipeline the result's checkpoint was trained on, so it is not read."""
     made = [versions(r.provenance) for r in results if r.provenance]  # {}: made by hand
-    return stale_mark((_trained_pipeline(r) for r in results), made)
+    trained, retrained = [], False
+    for i, r in enumerate(results):
+        files = checkpoints[i] if checkpoints is not None else {}
+        replaced = replaced_checkpoints(r.config.get("checkpoint_sha256"), files)
+        retrained = retrained or bool(replaced)
+        trained.append(_trained_pipeline(r, skip=replaced))
+    return stale_mark(trained, made, retrained=retrained)
 
 
 def latent_vintage(docs: Sequence[Mapping[str, Any]], reports: Path, spec: BenchmarkSpec) -> str:
     """``stale_mark`` of latent diagnostics documents (``load_latent``'s): the checkpoints
-    they measured (their run's ``best/meta.json``) and the code that measured them (its
-    versions, and the diagnostics it knew: a document without one made now is older)."""
-    trained, made, older = [], [], False
+    they measured (their run's ``best/meta.json``; a document whose ``checkpoint_sha256``
+    is no longer that run's ``best/weights.pt`` was made from a checkpoint since replaced)
+    and the code that measured them (its versions, and the diagnostics it knew: a
+    document without one made now is older)."""
+    trained, made, older, retrained = [], [], False, False
     for doc in docs:
         cfg = doc["config"]
         folder = spec.row(doc["spec_row"]).run_folder
         if folder is not None:
-            seed = f"seed{cfg.get('train_seed')}"
-            trained.append(checkpoint_pipeline(reports / "runs" / folder / latent_scene(doc)
-                                               / seed / "best"))  # fmt: skip
+            scene, seed = latent_scene(doc), f"seed{cfg.get('train_seed')}"
+            best = reports / "runs" / folder / scene / seed / "best"
+            current = {scene: best / "weights.pt"}
+            if replaced_checkpoints(cfg.get("checkpoint_sha256"), current):
+                retrained = True
+            else:
+                trained.append(checkpoint_pipeline(best))
         if doc.get("provenance"):
             made.append(versions(doc["provenance"]))
         older = older or cfg.get("diagnostics") != diagnostic_fields()
-    return stale_mark(trained, made, older)
+    return stale_mark(trained, made, older, retrained)
 
 
 def checkpoint_pipeline(path: Path) -> int | None:
@@ -126,11 +153,13 @@ def checkpoint_pipeline(path: Path) -> int | None:
     return None
 
 
-def _trained_pipeline(result: EvalResult) -> int | None:
+def _trained_pipeline(result: EvalResult, skip: Sequence[str] = ()) -> int | None:
     """The oldest data pipeline the result's checkpoints were trained on, or None where
-    none can be read."""
+    none can be read; ``skip``: scenes whose checkpoint is not the result's any more."""
     found = []
     for sc in result.scenes:
+        if sc.scene in skip:
+            continue
         weights = (sc.extra or {}).get("weights")
         if isinstance(weights, str) and weights != OFFICIAL:
             found.append(checkpoint_pipeline(Path(weights)))
@@ -176,16 +205,19 @@ def build_rows(pairs: Sequence[tuple[Expected, EvalResult]], spec: BenchmarkSpec
     """Planned results (with what the plan expected of each) grouped into one row per
     spec row, in the spec's order; labels from the spec (a trained row adds its seeds)."""
     groups: dict[str, list[EvalResult]] = {}
+    checkpoints: dict[str, list[dict[str, str]]] = {}
     for exp, r in pairs:
         groups.setdefault(exp.row or r.model, []).append(r)
+        checkpoints.setdefault(exp.row or r.model, []).append(dict(exp.checkpoints))
     order = {r.name: i for i, r in enumerate(spec.rows)}
     rows = []
     for name in sorted(groups, key=lambda n: order.get(n, len(order))):
         results, srow = groups[name], spec.row(name)
         base = row_label(spec, srow)
         label = f"{base}, trained ({_seed_count(results)})" if srow.kind == "trained" else base
-        rows.append(Row(srow.kind, results[0].model, label + vintage(results), results,
-                        srow.tables, order[name], name, srow))  # fmt: skip
+        mark = vintage(results, checkpoints[name])
+        rows.append(Row(srow.kind, results[0].model, label + mark, results,
+                        srow.tables, order[name], name, srow, mark))  # fmt: skip
     return rows
 
 

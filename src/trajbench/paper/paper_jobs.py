@@ -12,7 +12,7 @@ import fnmatch
 import json
 import statistics
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -22,7 +22,7 @@ from tqdm import tqdm
 from trajbench.atomic import atomic_write_json
 from trajbench.bench.provenance import provenance
 from trajbench.bench.run_eval import EvalSpec, run_eval
-from trajbench.bench.weights import resolve_weights
+from trajbench.bench.weights import OFFICIAL, resolve_weights
 from trajbench.datasets import PIPELINE_VERSION
 from trajbench.datasets.cache import file_sha256
 from trajbench.datasets.scenes import SCENES, data_checksums, load_split, split_files
@@ -245,6 +245,9 @@ class Expected:
     row: str | None = None
     row_b: str | None = None
     sampling: str = DEFAULT_SAMPLING  # a paired result's
+    # (scene, checkpoint file) of a trained row's job: what ``checkpoint_digests`` hashes,
+    # so the tables can tell a result made from a checkpoint since replaced
+    checkpoints: tuple[tuple[str, str], ...] = ()
 
 
 # ---------------------------------------------------------------------------- matching
@@ -252,19 +255,65 @@ class Expected:
 
 def checkpoint_digests(job: Job, data_root: Path) -> dict[str, str]:
     """sha256 of each scene's checkpoint file (weights.pt of a checkpoint folder)."""
+    return {s: file_sha256(path) for s, path in checkpoint_files(job, data_root).items()}
+
+
+def checkpoint_files(job: Job, data_root: Path | None) -> dict[str, Path]:
+    """The file per scene whose bytes decide the job's result: its checkpoint (weights.pt
+    of a checkpoint folder) or its prediction file. ``data_root`` None: official
+    checkpoints are left out (their folder is found from the data root)."""
     if job.predictions is not None:  # the prediction files' bytes decide the result
         from trajbench.models.file_predictions import prediction_file
 
-        return {s: file_sha256(prediction_file(job.predictions, s)) for s in job.spec.scenes}
-    if job.spec.weights is None:
+        return {s: Path(prediction_file(job.predictions, s)) for s in job.spec.scenes}
+    if job.spec.weights is None or (data_root is None and job.spec.weights == OFFICIAL):
         return {}
     scenes = SCENES if job.protocol == "robot" else job.spec.scenes
     out = {}
     for scene in scenes:
         path = resolve_weights(job.spec.weights, scene, data_root, model=job.spec.model)
         path = Path(path or "")
-        out[scene] = file_sha256(path / "weights.pt" if path.is_dir() else path)
+        out[scene] = path / "weights.pt" if path.is_dir() else path
     return out
+
+
+def replaced_checkpoints(stored: Any, current: Mapping[str, str | Path]) -> list[str]:
+    """The scenes whose checkpoint file (``current``, scene -> file) no longer holds the
+    bytes a stored result recorded (``stored``: its ``checkpoint_sha256``, scene -> sha256,
+    or one sha256 for a one-scene record): the check by which ``recompute`` finds such a
+    result stale ("other checkpoint bytes"), for the tables to mark it. A scene the record
+    has no digest for, or whose file is gone, is not counted (nothing to compare)."""
+    if isinstance(stored, str):
+        stored = dict.fromkeys(current, stored)
+    if not isinstance(stored, Mapping):
+        return []
+    out = []
+    for scene, path in current.items():
+        recorded = stored.get(scene)
+        if isinstance(recorded, str) and (now := cached_sha256(Path(path))) is not None:
+            if now != recorded:
+                out.append(scene)
+    return out
+
+
+_SHA_CACHE: dict[tuple[str, int, int, int], str] = {}
+
+
+def cached_sha256(path: Path) -> str | None:
+    """``file_sha256`` of ``path``, once per version of the file (its path, inode, size
+    and mtime: a checkpoint is replaced by an atomic rename, a new inode), so a render
+    hashes each checkpoint once however many results name it; None: no such file."""
+    try:
+        st = path.stat()
+    except OSError:
+        return None
+    key = (str(path.resolve()), st.st_ino, st.st_size, st.st_mtime_ns)
+    if key not in _SHA_CACHE:
+        try:
+            _SHA_CACHE[key] = file_sha256(path)
+        except OSError:
+            return None
+    return _SHA_CACHE[key]
 
 
 def _canonical(obj: Any) -> str:

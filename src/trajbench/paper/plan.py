@@ -56,6 +56,7 @@ from trajbench.paper.paper_jobs import (
     PairedJob,
     PairSide,
     Plan,
+    checkpoint_files,
     selected,
 )
 from trajbench.paper.runs import Run, ordered, row_runs
@@ -453,6 +454,19 @@ def _selected_jobs(
     return [j for j in source_jobs(source, protocols, metrics) if selected(rows, j.name, *names)]
 
 
+def _trained_checkpoints(job: Job) -> tuple[tuple[str, str], ...]:
+    """(scene, checkpoint file) of a job that evaluates checkpoint files (not official
+    ones, not a prediction file), for ``Expected.checkpoints``; () where a checkpoint is
+    missing (a job that cannot run has no result to mark)."""
+    if job.predictions is not None:
+        return ()
+    try:
+        files = checkpoint_files(job, None)
+    except FileNotFoundError:
+        return ()
+    return tuple((scene, str(path)) for scene, path in files.items())
+
+
 def expected_results(
     reports: Path, *, unfinished: bool = False, spec: BenchmarkSpec | None = None
 ) -> dict[str, dict[str, Expected]]:
@@ -468,7 +482,10 @@ def expected_results(
     for dataset in dict.fromkeys(d for r in spec.rows for d in row_datasets(r)):
         out[dataset] = {}  # planned, if empty: its table says why
     for job in plan.jobs:
-        out[job.where][job.name] = Expected(job.spec.model, job.train_seed, row=job.row)
+        files = _trained_checkpoints(job)
+        out[job.where][job.name] = Expected(
+            job.spec.model, job.train_seed, row=job.row, checkpoints=files
+        )
     for lj in plan.latent:
         out["latent"][lj.name] = Expected(lj.run.model, lj.run.seed, lj.scene, row=lj.run.row)
     for pj in plan.paired:

@@ -89,6 +89,13 @@ def stale_words(mark: str, results: Sequence[EvalResult]) -> tuple[str, ...]:
                 f"and evaluation protocol {EVAL_PROTOCOL_VERSION}: {which}; "
                 "`trajbench paper --recompute` evaluates it again."
             )
+        elif part == "checkpoint retrained since its evaluation":
+            out.append(
+                "Some of its results were made from a checkpoint that has been trained again "
+                "since (the run's best/weights.pt now holds other bytes than they record), "
+                "so their numbers are the old checkpoint's; `trajbench paper --recompute` "
+                "evaluates them again."
+            )
         elif part:
             out.append(part[0].upper() + part[1:] + ".")
     return tuple(out)

@@ -120,7 +120,7 @@ def test_results_of_a_checkpoint_since_replaced_are_marked_in_their_rows(tmp_pat
 
     from trajbench.models.checkpoint import save_checkpoint
     from trajbench.models.registry import create_model
-    from trajbench.paper.inputs import build_rows
+    from trajbench.paper.inputs import build_rows, shown_mark
     from trajbench.paper.plan import expected_results, resolve_spec
     from trajbench.reports.site import stale_words
 
@@ -152,6 +152,9 @@ def test_results_of_a_checkpoint_since_replaced_are_marked_in_their_rows(tmp_pat
     assert row.mark == " [checkpoint retrained since its evaluation]"
     assert row.label.endswith(row.mark)
     assert "trained again since" in stale_words(row.mark, row.results)[0]
+    # a table row made of rows' results (the sampling table's) marks what it shows
+    assert shown_mark([(row, row.results), (None, [])]) == row.mark
+    assert shown_mark([(row, [])]) == ""
     # a result made from the new checkpoint is current, and the pipeline mark is its own
     (row,) = build_rows([(exp, result(_sha((best / "weights.pt").read_bytes())))], spec)
     assert row.mark == f" [trained on data pipeline {OLD}]"

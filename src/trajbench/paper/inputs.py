@@ -58,6 +58,8 @@ class Row:
     name: str = ""  # the spec row's name
     spec_row: SpecRow | None = None
     mark: str = ""  # the stale mark its label ends with (``vintage``), "" for a current row
+    # per result, its scenes' checkpoint files (``Expected.checkpoints``), for ``shown_mark``
+    checkpoints: list[dict[str, str]] = field(default_factory=list)
 
     def enters(self, table: str) -> bool:
         return self.tables is None or table in self.tables
@@ -111,6 +113,20 @@ def vintage(
         retrained = retrained or bool(replaced)
         trained.append(_trained_pipeline(r, skip=replaced))
     return stale_mark(trained, made, retrained=retrained)
+
+
+def shown_mark(shown: Sequence[tuple[Row | None, Sequence[EvalResult]]]) -> str:
+    """``vintage`` of the results a table shows from several rows (each row with the
+    results of it that it shows): the mark of a table row made of other rows' results."""
+    results, files = [], []
+    for row, picked in shown:
+        if row is None:
+            continue
+        of = {id(r): c for r, c in zip(row.results, row.checkpoints, strict=False)}
+        for r in picked:
+            results.append(r)
+            files.append(of.get(id(r), {}))
+    return vintage(results, files)
 
 
 def latent_vintage(docs: Sequence[Mapping[str, Any]], reports: Path, spec: BenchmarkSpec) -> str:
@@ -217,7 +233,7 @@ def build_rows(pairs: Sequence[tuple[Expected, EvalResult]], spec: BenchmarkSpec
         label = f"{base}, trained ({_seed_count(results)})" if srow.kind == "trained" else base
         mark = vintage(results, checkpoints[name])
         rows.append(Row(srow.kind, results[0].model, label + mark, results,
-                        srow.tables, order[name], name, srow, mark))  # fmt: skip
+                        srow.tables, order[name], name, srow, mark, checkpoints[name]))  # fmt: skip
     return rows
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from trajbench.paper.inputs import Inputs
+from trajbench.paper.inputs import Inputs, shown_mark
 from trajbench.paper.runs import train_seed_of
 from trajbench.paper.tables.common import placeholder_table, with_notes
 from trajbench.protocols.results import EvalResult
@@ -39,6 +39,9 @@ def sampling(inp: Inputs) -> Table:
                 if have != seeds:
                     got = ", ".join(str(s) for s in sorted(have)) or "none"
                     notes.append(f"{label}: {name} has training seeds {got} only.")
+            # marked as every table marks stale rows, from the results it shows
+            shown_rows = [(row, row.results) for row in (spread, qmc) if row]
+            label += shown_mark([(default, default_results), *shown_rows])
         rows.append(
             tables.SamplingRow(
                 label, default_results, spread.results if spread else [], qmc.results if qmc else []

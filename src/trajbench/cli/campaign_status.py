@@ -134,16 +134,16 @@ class _CpuSum:
     def text(self) -> str:
         if not self.epochs:
             return (
-                f"none recorded for training (its {self.wall_epochs} epoch(s) predate cpu_s "
+                f"none recorded for training (its {self.wall_epochs:,} epoch(s) predate cpu_s "
                 "and recorded wall only)"
             )
         text = (
             f"{_duration(self.seconds) or '0 min'} of training (the sum of cpu_s over the "
-            f"{self.epochs} epoch(s) of {self.runs} run(s) that record it"
+            f"{self.epochs:,} epoch(s) of {self.runs} run(s) that record it"
         )
         if self.wall_epochs:
             text += (
-                f"; {self.wall_epochs} older epoch(s) of {self.wall_runs} run(s) recorded "
+                f"; {self.wall_epochs:,} older epoch(s) of {self.wall_runs} run(s) recorded "
                 "wall only and are not in it"
             )
         return text + ")"

@@ -158,3 +158,20 @@ def test_results_of_a_checkpoint_since_replaced_are_marked_in_their_rows(tmp_pat
     # a result made from the new checkpoint is current, and the pipeline mark is its own
     (row,) = build_rows([(exp, result(_sha((best / "weights.pt").read_bytes())))], spec)
     assert row.mark == f" [trained on data pipeline {OLD}]"
+
+
+def test_a_robot_result_takes_the_mark_of_the_checkpoints_its_template_names(tmp_path: Path):
+    # robot results score all five leave-one-out checkpoints per scenario: no scene names one
+    row = ROWS[0]
+    for scene in ("eth", "hotel", "univ", "zara1", "zara2"):
+        _best(tmp_path, row, scene, 0, PIPELINE_VERSION if scene != "univ" else OLD)
+        _best(tmp_path, row, scene, 1, PIPELINE_VERSION)
+    prov = {"data_pipeline": PIPELINE_VERSION, "eval_protocol": EVAL_PROTOCOL_VERSION}
+
+    def robot(seed: int) -> EvalResult:
+        template = str(tmp_path / "runs" / row / "{scene}" / f"seed{seed}" / "best")
+        return EvalResult(row, template, "robot", 20, [0],
+                          [SceneResult("S2-S4", {"ade": 0.5}, 1, 1, {}, {})], {}, prov)  # fmt: skip
+
+    assert vintage([robot(0)]) == f" [trained on data pipeline {OLD}]"
+    assert vintage([robot(1)]) == ""

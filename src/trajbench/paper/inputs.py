@@ -25,6 +25,7 @@ from typing import Any
 
 from trajbench.bench.timing import load_timing
 from trajbench.bench.weights import OFFICIAL
+from trajbench.datasets.scenes import SCENES
 from trajbench.paper.findings import RETRAINED
 from trajbench.paper.paper_jobs import (
     CURRENT_VERSIONS,
@@ -179,6 +180,12 @@ def _trained_pipeline(result: EvalResult, skip: Sequence[str] = ()) -> int | Non
         weights = (sc.extra or {}).get("weights")
         if isinstance(weights, str) and weights != OFFICIAL:
             found.append(checkpoint_pipeline(Path(weights)))
+    if not found and "{scene}" in (result.weights or ""):
+        # a robot result scores every leave-one-out checkpoint on each of its scenarios,
+        # so its scenes name none: its weights template names the five
+        for scene in SCENES:
+            if scene not in skip:
+                found.append(checkpoint_pipeline(Path(result.weights.format(scene=scene))))
     known = [v for v in found if v is not None]
     return min(known) if known else None
 

@@ -2,12 +2,20 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 from helpers import random_windows
 
 from trajbench.datasets.batch import FutureAccessError, ObsBatch, collate
-from trajbench.models.base import BivariateGaussian, ModelMeta, Prediction, to_absolute
+from trajbench.models.base import (
+    BivariateGaussian,
+    ModelMeta,
+    Prediction,
+    sample_displacements,
+    to_absolute,
+)
 from trajbench.models.registry import create_model
 from trajbench.protocols.contract import NonFinitePredictionError, PredictionContractError
 from trajbench.protocols.evaluate import evaluate_windows
@@ -216,3 +224,20 @@ class BadGaussian(_Plugin):
 def test_a_gaussian_is_checked_for_its_values_too(field, value):
     with pytest.raises(PredictionContractError, match=rf"bad\.predict returned gaussian\.{field}"):
         _eval(BadGaussian("bad", field, value), metrics=("nll",))
+
+
+def test_a_saturated_rho_is_refused_only_where_a_density_is_read():
+    # a float32 tanh reaches exactly 1: the step's samples are defined (on a line), its
+    # density is not; ADE/FDE (the robot set's metrics) score samples, NLL and ECE a density
+    model = BadGaussian("bad", "rho", 1.0)
+    assert torch.tanh(torch.tensor(9.02)) == 1.0  # where the CVAE's rho came from
+    samples_only = _eval(model, metrics=("ade", "fde")).values
+    assert math.isfinite(samples_only["ade"]) and math.isfinite(samples_only["fde"])
+    for metric in ("nll", "ece"):
+        with pytest.raises(PredictionContractError, match="rho that is not strictly between"):
+            _eval(model, metrics=("ade", metric))
+    with pytest.raises(PredictionContractError, match="rho that is not between -1 and 1"):
+        _eval(BadGaussian("bad", "rho", -1.5), metrics=("ade", "fde"))
+    g = model.predict(collate(WINDOWS).observed(), num_samples=1, noise=torch.Generator()).gaussian
+    disp = sample_displacements(g, 4, torch.Generator().manual_seed(0), collate(WINDOWS).mask)
+    assert torch.isfinite(disp).all()  # the degenerate Gaussian's draws

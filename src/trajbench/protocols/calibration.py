@@ -238,6 +238,7 @@ def compute_hdr_levels(ctx: MetricContext) -> MetricStats:
 register_metric(
     Metric(
         name="ece",
+        reads_density=True,
         description=(
             "expected calibration error: mean over p in 0.1..0.9, 0.95 of |coverage(p) - p|, "
             "coverage(p) the fraction of true positions inside the model's p-probability "

@@ -4,7 +4,11 @@
 and must return a ``Prediction`` whose ``samples`` are (S, B, T_pred, V, 2) in the
 batch's dtype, finite on every real agent, and whose optional ``gaussian`` has mu and
 sigma (M, B, T_pred, V, 2) and rho (M, B, T_pred, V), M >= 1 components, in that dtype,
-with mu finite, sigma finite and > 0 and |rho| < 1 on every real agent.
+with mu finite, sigma finite and > 0 and |rho| < 1 on every real agent. An evaluation
+whose metrics only score samples (``density=False``: ADE/FDE, the robot set) admits
+|rho| = 1: a float32 tanh saturates to exactly 1 at 9.01, such a step's Gaussian is a
+line segment's, and its samples (``sample_displacements``) are well defined; only a
+density (NLL, ECE) needs |rho| < 1.
 A violation raises ``PredictionContractError`` (a ``ValueError``: the CLI prints it as one
 line) naming the model, the field, and the expected and actual shapes.
 """
@@ -31,14 +35,21 @@ def model_name(model) -> str:
 
 
 def predict_checked(
-    model, batch: ObsBatch, *, num_samples: int, noise: WindowNoise, windows=None
+    model,
+    batch: ObsBatch,
+    *,
+    num_samples: int,
+    noise: WindowNoise,
+    windows=None,
+    density: bool = True,
 ) -> Prediction:
-    """``model.predict`` on an observation-only batch, its output checked (see module)."""
+    """``model.predict`` on an observation-only batch, its output checked (see module);
+    ``density``: a metric will read the Gaussian's density, not only samples."""
     try:
         pred = call_predict(model, batch, num_samples=num_samples, noise=noise)
     except FutureAccessError as e:
         raise PredictionContractError(f"{model_name(model)}.predict: {e}") from None
-    check_prediction(pred, batch, num_samples, model, windows)
+    check_prediction(pred, batch, num_samples, model, windows, density=density)
     return pred
 
 
@@ -53,7 +64,7 @@ def _fail(model, field: str, expected: str, got) -> None:
 
 
 def check_prediction(
-    pred: Prediction, batch: ObsBatch, num_samples: int, model, windows=None
+    pred: Prediction, batch: ObsBatch, num_samples: int, model, windows=None, density=True
 ) -> None:
     name = model_name(model)
     if not isinstance(pred, Prediction):
@@ -91,19 +102,25 @@ def check_prediction(
                     f"{name}.predict returned gaussian.{field} of dtype {x.dtype}, expected "
                     f"the batch's {dtype}"
                 )
-        check_gaussian_values(g, batch.mask, model)
+        check_gaussian_values(g, batch.mask, model, density=density)
     check_finite(s, batch.mask, windows, model)
 
 
-def check_gaussian_values(g: BivariateGaussian, mask: torch.Tensor, model) -> None:
+def check_gaussian_values(
+    g: BivariateGaussian, mask: torch.Tensor, model, density: bool = True
+) -> None:
     """mu finite, sigma finite and > 0, |rho| < 1 on every real agent (mask (B, V)): any
-    other value gives a finite-looking NLL or NaN, never an error (issue 27)."""
+    other value gives a finite-looking NLL or NaN, never an error (issue 27). Without
+    ``density`` (samples only), |rho| <= 1."""
     real = mask.bool()[None, :, None]  # (1, B, 1, V) against (M, B, T, V)
     sigma_ok = torch.isfinite(g.sigma) & (g.sigma > 0)
+    rho = ("rho", g.rho.abs() < 1, "strictly between -1 and 1")
+    if not density:
+        rho = ("rho", g.rho.abs() <= 1, "between -1 and 1")
     tests = (
         ("mu", torch.isfinite(g.mu).all(-1), "finite"),
         ("sigma", sigma_ok.all(-1), "finite and > 0"),
-        ("rho", g.rho.abs() < 1, "strictly between -1 and 1"),
+        rho,
     )
     for field, ok, want in tests:
         bad = ~ok & real

@@ -187,9 +187,10 @@ def _chunks(ctx: MetricContext, num_samples: int) -> Iterator[tuple[slice, TrajB
 
 
 def predict_chunks(
-    ctx: MetricContext, num_samples: int
+    ctx: MetricContext, num_samples: int, *, density: bool = False
 ) -> Iterator[tuple[slice, Prediction, TrajBatch]]:
-    """(windows, fresh ``num_samples``-sample prediction, sub-batch) per chunk of the batch."""
+    """(windows, fresh ``num_samples``-sample prediction, sub-batch) per chunk of the batch;
+    ``density``: the caller reads the Gaussian's density (contract.py), not only samples."""
     if ctx.model is None:
         raise ValueError(
             f"this metric needs {num_samples} samples but the context has "
@@ -198,7 +199,9 @@ def predict_chunks(
     noise = context_noise(ctx).derive(SALT_DRAW)
     for sl, sub in _chunks(ctx, num_samples):
         obs = sub.observed()
-        pred = predict_checked(ctx.model, obs, num_samples=num_samples, noise=noise.subset(sl))
+        pred = predict_checked(
+            ctx.model, obs, num_samples=num_samples, noise=noise.subset(sl), density=density
+        )
         yield sl, pred, sub
 
 

@@ -116,6 +116,7 @@ def evaluate_windows(
     dtype = input_dtype(model)
     parts: dict[str, list[MetricStats]] = {m: [] for m in metrics}
     undefined: set[str] = set()
+    density = any(get_metric(m).reads_density for m in metrics)
     with torch.inference_mode():
         for idx in prediction_groups(windows):
             chunk = [windows[i] for i in idx]
@@ -127,6 +128,7 @@ def evaluate_windows(
                 num_samples=k,
                 noise=noise.derive(SALT_SAMPLES),
                 windows=chunk,
+                density=density,
             )
             ctx = MetricContext(
                 prediction=pred,

@@ -66,6 +66,9 @@ class Metric:
     unit: str = "m"
     group: str = "core"
     aggregation: str = "mean over scored agents"
+    # reads the predicted Gaussian's density (not only samples drawn from it): the
+    # evaluation then holds |rho| to < 1, where a density exists (contract.py)
+    reads_density: bool = False
 
 
 _METRICS: dict[str, Metric] = {}

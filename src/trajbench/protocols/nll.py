@@ -61,7 +61,7 @@ def compute_nll(ctx: MetricContext) -> MetricStats | None:
         return None
     n = option(ctx, "nll_components", 0)
     if n and g.mu.shape[0] > 1 and n != g.mu.shape[0]:
-        parts = [(sl, pred.gaussian, sub) for sl, pred, sub in predict_chunks(ctx, n)]
+        parts = [(sl, pred.gaussian, sub) for sl, pred, sub in predict_chunks(ctx, n, density=True)]
     else:
         parts = [(slice(0, ctx.batch.batch_size), g, ctx.batch)]
     rows, wins = [], []
@@ -77,6 +77,7 @@ def compute_nll(ctx: MetricContext) -> MetricStats | None:
 register_metric(
     Metric(
         name="nll",
+        reads_density=True,
         description=(
             "analytic NLL of the true *position* at each step under the model's own "
             "distribution: per component N(last_obs + cumsum(mu), cumsum(Sigma)), since "

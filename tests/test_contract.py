@@ -75,6 +75,15 @@ class NaNOnReal(_Plugin):
         return Prediction(s)
 
 
+class FarOnReal(_Plugin):
+    """Finite but beyond the data's ±1e6 m: a square of it overflows float32."""
+
+    def predict(self, batch, *, num_samples, noise):
+        s = super().predict(batch, num_samples=num_samples, noise=noise).samples.clone()
+        s[3, 0, 5, 0, 1] = 3e19
+        return Prediction(s)
+
+
 class WrongDtype(_Plugin):
     def predict(self, batch, *, num_samples, noise):
         return Prediction(
@@ -141,6 +150,13 @@ def test_nan_on_a_real_agent_names_the_window():
         _eval(NaNOnReal("nan"))
     assert issubclass(NonFinitePredictionError, PredictionContractError)
     assert issubclass(PredictionContractError, ValueError)  # the CLI prints one line
+
+
+def test_a_finite_position_beyond_the_data_bound_names_the_window():
+    # what a diverging CVAE gave on PAMELA: finite samples whose squared error is inf
+    assert not torch.isfinite(torch.tensor(3e19) ** 2)
+    with pytest.raises(NonFinitePredictionError, match=r"beyond ±1e\+06 m.*synthetic4 frame 0"):
+        _eval(FarOnReal("far"), metrics=("ade", "fde", "ade_joint"))
 
 
 def test_contract_errors_reach_the_user_as_one_line(capsys, monkeypatch):

@@ -18,6 +18,7 @@ from __future__ import annotations
 import torch
 
 from trajbench.datasets.batch import FutureAccessError, ObsBatch
+from trajbench.datasets.parse import MAX_COORD as LIMIT_M  # the data files' bound
 from trajbench.models.base import BivariateGaussian, Prediction, call_predict
 from trajbench.models.noise import WindowNoise
 
@@ -27,7 +28,9 @@ class PredictionContractError(ValueError):
 
 
 class NonFinitePredictionError(PredictionContractError):
-    """A model predicted inf/NaN positions for real agents: no metric can score that."""
+    """A model predicted inf/NaN (or beyond ±1e6 m) positions for real agents: no metric
+    can score that."""
+
 
 
 def model_name(model) -> str:
@@ -134,11 +137,13 @@ def check_gaussian_values(
 
 
 def check_finite(samples: torch.Tensor, mask: torch.Tensor, windows, model) -> None:
-    """samples (S, B, T, V, 2); mask (B, V). Names the first windows that diverged."""
-    # a finite sum has only finite terms: one reduction answers the usual case (issue 23)
-    if bool(torch.isfinite(samples.sum())):
+    """samples (S, B, T, V, 2); mask (B, V). Names the first windows that diverged: a
+    position that is not finite or lies beyond ``LIMIT_M`` (the bound of the data files
+    and prediction files; a float32 square of it still fits, so every distance is finite)."""
+    # one reduction answers the usual case (issue 23); NaN compares False
+    if samples.numel() == 0 or bool(samples.abs().amax() <= LIMIT_M):
         return
-    bad = (~torch.isfinite(samples)).any(-1).any(2).any(0) & mask.bool()  # (B, V)
+    bad = (~(samples.abs() <= LIMIT_M)).any(-1).any(2).any(0) & mask.bool()  # (B, V)
     if not bad.any():
         return
     rows = bad.any(1).nonzero().flatten().tolist()
@@ -151,7 +156,8 @@ def check_finite(samples: torch.Tensor, mask: torch.Tensor, windows, model) -> N
         where = "; ".join(f"window {i} of the batch" for i in rows[:5])
     more = f" and {len(rows) - 5} more in this batch" if len(rows) > 5 else ""
     raise NonFinitePredictionError(
-        f"{model_name(model)} predicted non-finite positions for {len(rows)} window(s) in a "
-        f"batch of {mask.shape[0]}: {where}{more}. The model diverges on these inputs (e.g. "
-        "an unbounded variance far outside the training data); no metric can score them."
+        f"{model_name(model)} predicted non-finite positions or positions beyond "
+        f"±{LIMIT_M:g} m for {len(rows)} window(s) in a batch of {mask.shape[0]}: "
+        f"{where}{more}. The model diverges on these inputs (e.g. an unbounded variance far "
+        "outside the training data); no metric can score them."
     )

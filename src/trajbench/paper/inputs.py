@@ -180,7 +180,7 @@ def _trained_pipeline(result: EvalResult, skip: Sequence[str] = ()) -> int | Non
         weights = (sc.extra or {}).get("weights")
         if isinstance(weights, str) and weights != OFFICIAL:
             found.append(checkpoint_pipeline(Path(weights)))
-    if not found and "{scene}" in (result.weights or ""):
+    if not found and result.protocol == "robot" and "{scene}" in (result.weights or ""):
         # a robot result scores every leave-one-out checkpoint on each of its scenarios,
         # so its scenes name none: its weights template names the five
         for scene in SCENES:

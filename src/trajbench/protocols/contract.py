@@ -2,7 +2,8 @@
 
 ``predict`` gets an ``ObsBatch`` of B windows padded to V agents and ``num_samples`` = S,
 and must return a ``Prediction`` whose ``samples`` are (S, B, T_pred, V, 2) in the
-batch's dtype, finite on every real agent, and whose optional ``gaussian`` has mu and
+batch's dtype, finite and within ±1e6 m (the data files' bound) on every real agent,
+and whose optional ``gaussian`` has mu and
 sigma (M, B, T_pred, V, 2) and rho (M, B, T_pred, V), M >= 1 components, in that dtype,
 with mu finite, sigma finite and > 0 and |rho| < 1 on every real agent. An evaluation
 whose metrics only score samples (``density=False``: ADE/FDE, the robot set) admits
@@ -30,7 +31,6 @@ class PredictionContractError(ValueError):
 class NonFinitePredictionError(PredictionContractError):
     """A model predicted inf/NaN (or beyond ±1e6 m) positions for real agents: no metric
     can score that."""
-
 
 
 def model_name(model) -> str:

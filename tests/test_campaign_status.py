@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 from synthetic_root import synthetic_root
+from test_spec_wiring import TINY
 
 from trajbench.cli.cli import main
 from trajbench.datasets import PIPELINE_VERSION
@@ -77,21 +78,7 @@ def test_the_cpu_time_recorded_sums_cpu_s_where_epochs_record_it(tmp_path: Path,
     ) in out
 
 
-SPEC = """
-[[row]]
-name = "tiny"
-model = "social_stgcnn"
-tables = ["table1_compare"]
-[row.train]
-scenes = ["eth"]
-config = {epochs = 2, batch_size = 4}
-
-[[row]]
-name = "cv"
-model = "constant_velocity"
-scenes = ["eth"]
-tables = ["table1_compare", "probabilistic"]
-"""
+SPEC = TINY  # a trainable row and a baseline, one scene
 
 
 def test_status_counts_the_evaluations_left_until_nothing_is(tmp_path: Path, monkeypatch, capsys):

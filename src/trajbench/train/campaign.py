@@ -79,9 +79,14 @@ DEFAULT_STACK = 5
 def retire(run: Run, reports: Path) -> Path:
     """Move a stale run's folder to ``<reports>/runs/.retired/`` (git keeps the committed
     copy; the folder is ignored) so that the run trains again from its first epoch."""
-    src = run.dir(reports)
+    return retire_folder(run.dir(reports), reports, f"pipeline{trained_pipeline(run, reports)}")
+
+
+def retire_folder(src: Path, reports: Path, what: str) -> Path:
+    """Move ``src`` (a folder under ``<reports>/runs/``) to the same place under
+    ``runs/.retired/``, its name suffixed ``.<what>``; an earlier one there is replaced."""
     dst = reports / "runs" / ".retired" / src.relative_to(reports / "runs")
-    dst = dst.with_name(f"{dst.name}.pipeline{trained_pipeline(run, reports)}")
+    dst = dst.with_name(f"{dst.name}.{what}")
     if dst.exists():
         shutil.rmtree(dst)
     dst.parent.mkdir(parents=True, exist_ok=True)

@@ -23,7 +23,7 @@ from pathlib import Path
 
 from trajbench.datasets import PIPELINE_VERSION
 from trajbench.paths import under
-from trajbench.train.campaign import Run, epoch_seconds, status
+from trajbench.train.campaign import Run, epoch_seconds, retire_folder, status
 from trajbench.train.runlock import is_locked
 
 SUFFIX = ".refit_prior"
@@ -135,13 +135,7 @@ def retire_refit(refit: Refit, reports: Path) -> Path:
     src = refit.dir(reports)
     record = made_from(src)
     what = (record[0] or "unknown")[:12] if record else "partial"
-    dst = reports / "runs" / ".retired" / src.relative_to(reports / "runs")
-    dst = dst.with_name(f"{dst.name}.{what}")
-    if dst.exists():
-        shutil.rmtree(dst)
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    src.rename(dst)
-    return dst
+    return retire_folder(src, reports, what)
 
 
 def prepare(refit: Refit, reports: Path) -> Path:

@@ -256,3 +256,38 @@ def test_variants_train_their_own_loss_under_the_default_packing(name, kwargs, t
         ra, rb = json.loads(a), json.loads(b)
         assert ra["train_loss"] == pytest.approx(rb["train_loss"], rel=1e-5)
         assert ra["val_loss"] == pytest.approx(rb["val_loss"], rel=1e-5)
+
+
+def test_kl_balanced_selects_best_on_the_paper_objective(tmp_path):
+    """The KL-balanced loss adds KL(sg(q) || p) at full weight; choosing ``best/`` on that
+    sum picks the epoch whose posterior is nearest the prior (best epochs 5 and 3 of 250 on
+    ETH and HOTEL, issue 22). Its paper config selects on NLL + w_KL * KL(q || p) instead,
+    the paper CVAE's own validation loss, recorded in the history."""
+    import json
+
+    from trajbench.models.checkpoint import load_meta
+    from trajbench.train.config import paper_config
+    from trajbench.train.train import TrainData, train
+
+    assert paper_config("cvae_stgcnn_klbal.z20", "eth").select_on == "paper_loss"
+    assert paper_config("cvae_stgcnn.z20", "eth").select_on == "loss"
+    windows = random_windows([2, 3, 4, 2, 3, 5, 2, 4, 3, 2], seed=4)
+    data = TrainData.from_windows(windows[:8], windows[8:])
+    cfg = dataclasses.replace(
+        paper_config("cvae_stgcnn_klbal.z10", "eth"),
+        epochs=4, batch_size=4, kl_weight_per_epoch=0.3, out_dir=str(tmp_path),
+    )  # fmt: skip
+    train(cfg, data=data, progress=False)
+    rows = [json.loads(line) for line in (tmp_path / "history.jsonl").read_text().splitlines()]
+    for r in rows:
+        for part in ("train", "val"):
+            s = r[part]
+            assert s["paper_loss"] == pytest.approx(s["nll"] + s["w_kl"] * s["kl"], rel=1e-12)
+        # the logged loss carries the prior term at full weight: not what selects
+        assert r["val"]["loss"] == pytest.approx(
+            r["val"]["nll"] + (r["val"]["w_kl"] + 1) * r["val"]["kl"], rel=1e-5
+        )
+    best = min(rows, key=lambda r: r["val"]["paper_loss"])
+    meta = load_meta(tmp_path / "best")
+    assert meta["epoch"] == best["epoch"] and meta["select_on"] == "paper_loss"
+    assert meta["best_value"] == pytest.approx(best["val"]["paper_loss"])

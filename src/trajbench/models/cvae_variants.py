@@ -10,8 +10,11 @@ paper's models (``cvae_stgcnn.z*`` and ``spp_cvae`` stay exactly as they are):
   The recognition network and the decoder get exactly the paper's gradients (the second
   term does not depend on them); the prior network gets the gradient of the KL at full
   weight (``prior_kl_weight = 1``), i.e. it fits the posterior as a maximum-likelihood
-  density would. The logged ``loss`` (and the validation loss best/ is chosen on) is that
-  sum.
+  density would. The logged ``loss`` is that sum. ``best/`` is chosen on the validation
+  ``paper_loss`` = NLL + w_KL * KL(q || p), the paper's objective and the quantity its
+  CVAE rows select on: the sum's prior term at full weight would pick the epoch whose
+  posterior is closest to the prior, i.e. the least trained one (best epochs 5 and 3 of
+  250 on ETH and HOTEL before this; docs/cvae.md).
 * ``cvae_stgcnn.z10/z20/z30.refit_prior`` - the paper's CVAE exactly (same class, same
   weights layout), under a name of its own for checkpoints whose prior was refitted by
   ``trajbench refit-prior`` (``trajbench.train.refit_prior``), so that their results
@@ -61,6 +64,11 @@ class KLBalancedCVAE(CVAESTGCNN):
             "KL(sg(q) || p) at full weight",
             self.config,
         )
+
+    @staticmethod
+    def derived_logs(means: dict[str, float]) -> dict[str, float]:
+        """The paper's objective from an epoch's mean logs: what ``best/`` is chosen on."""
+        return {"paper_loss": means["nll"] + means["w_kl"] * means["kl"]}
 
     def kl_loss(
         self, q: LatentGaussian, p: LatentGaussian, w: float, batch: TrajBatch
@@ -184,9 +192,14 @@ class RefitPriorSPP(SPPCVAE):
         )
 
 
+def klbal_train_defaults(scene: str) -> dict:
+    """The paper's config, with ``best/`` chosen on the paper's objective (module docstring)."""
+    return {"select_on": "paper_loss"}
+
+
 for _z in (10, 20, 30):
     _n = f"cvae_stgcnn_klbal.z{_z}"
-    register_model(_n)(_factory(KLBalancedCVAE, _n, z_len=_z))
+    register_model(_n, train_defaults=klbal_train_defaults)(_factory(KLBalancedCVAE, _n, z_len=_z))
     _n = f"cvae_stgcnn.z{_z}.refit_prior"
     register_model(_n)(_factory(RefitPriorCVAE, _n, z_len=_z))
 register_model("spp_cvae.kl_agent")(_factory(PerAgentKLSPP, "spp_cvae.kl_agent"))

@@ -528,6 +528,12 @@ class Trainer:
         return val_stats[key]
 
     def _end_epoch(self, epoch: int, record: dict[str, Any]) -> None:
+        # quantities a model derives from its epoch means (KLBalancedCVAE's paper_loss),
+        # recorded in the history and selectable by ``select_on``
+        derived = getattr(self.model, "derived_logs", None)
+        if derived is not None:
+            for part in ("train", "val"):
+                record[part].update(derived(record[part]))
         value = self._selected(record["val"])
         improved = improves(value, self.best["value"], self.config.select_min_gain or 0.0)
         if improved:

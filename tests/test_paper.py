@@ -477,10 +477,49 @@ def test_a_failed_evaluation_is_recorded_for_the_report_and_cleared(
     assert not (reports / "results" / "eth_ucy" / "constant_velocity.json").exists()
     readme = (reports / "README.md").read_text("utf-8")
     assert "evaluation eth_ucy/constant_velocity failed: NonFinitePredictionError" in readme
+    # the same job with the same inputs is refused as recorded, not run again
+    calls = []
+    monkeypatch.setattr(paper_jobs, "run_job", lambda *a, **kw: calls.append(a) or diverge())
+    capsys.readouterr()
+    assert main(args) == 0 and calls == []
+    assert "1 refused as before" in capsys.readouterr().out
+    dry = ["paper", "--reports", str(reports), "--data-root", str(data), "--dry-run",
+           "--protocols", "eth_ucy", "--rows", "constant_velocity",
+           "--metrics", "ade,fde"]  # fmt: skip
+    assert main(dry) == 0
+    out = capsys.readouterr().out
+    assert "eth_ucy/constant_velocity: refused: NonFinitePredictionError" in out
+    from trajbench.cli.campaign_status import Evaluation
+
+    assert Evaluation(counts={"current": 3, "refused": 1}).left == 0
     monkeypatch.setattr(paper_jobs, "run_job", real)
-    assert main(args) == 0
+    assert main([*args, "--retry-failed"]) == 0
     assert not record.exists()
     assert "failed" not in (reports / "README.md").read_text("utf-8")
+    capsys.readouterr()
+
+
+def test_a_recorded_failure_of_other_inputs_runs_again(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
+    """A failure record made before the key was recorded, or with other checkpoints or
+    data, does not refuse the job: it runs (and here succeeds)."""
+    monkeypatch.setenv("TRAJBENCH_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("TRAJBENCH_REFERENCE", str(tmp_path / "no-reference"))
+    data, reports = tmp_path / "data", tmp_path / "reports"
+    _synthetic_data(data)
+    record = reports / "results" / "failed" / "eth_ucy.constant_velocity.json"
+    record.parent.mkdir(parents=True)
+    for doc in (
+        {"job": "constant_velocity", "protocol": "eth_ucy", "error": "E: old"},
+        {"job": "constant_velocity", "protocol": "eth_ucy", "error": "E", "key": "x"},
+    ):
+        record.write_text(json.dumps(doc))
+        args = ["paper", "--reports", str(reports), "--data-root", str(data), "--recompute",
+                "--only", "results", "--protocols", "eth_ucy", "--rows",
+                "constant_velocity", "--metrics", "ade,fde", "--no-progress"]  # fmt: skip
+        assert main(args) == 0 and not record.exists()
+        (reports / "results" / "eth_ucy" / "constant_velocity.json").unlink()
     capsys.readouterr()
 
 

@@ -16,6 +16,7 @@ ENDED = ("done", "diverged")  # a diverged run is not resumed, nor refitted
 # runs whose logged epochs count as the grid's time so far; a stale run's epochs do not
 # (it trains again from scratch)
 TRAINED = ("done", "diverged", "partial", "running")
+SETTLED = ("current", "refused")  # evaluation states with nothing left to run
 
 
 @dataclass(frozen=True)
@@ -29,7 +30,8 @@ class Evaluation:
 
     @property
     def left(self) -> int:
-        return sum(n for k, n in self.counts.items() if k != "current")
+        # a refused job (its recorded failure has its settings now) is settled, not left
+        return sum(n for k, n in self.counts.items() if k not in SETTLED)
 
 
 def evaluation_counts(spec: str | None, reports: Path, data_root: str | None) -> Evaluation:
@@ -155,6 +157,8 @@ def evaluation_line(evaluation: Evaluation, training_ended: bool) -> str:
         return f"evaluation{where}: {evaluation.why}"
     counts = ", ".join(f"{n} {k}" for k, n in evaluation.counts.items()) or "no job planned"
     line = f"evaluation{where}: {counts}"
+    if evaluation.counts.get("refused"):
+        line += " (refused: reports/results/failed/ records why; --retry-failed runs them)"
     if evaluation.left:
         line += " (trajbench paper --recompute)"
     if not training_ended:

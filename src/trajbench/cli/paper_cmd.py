@@ -54,6 +54,12 @@ def register(sub) -> None:
         action="store_true",
         help="with --recompute: re-run every job; with --spec: render over --reports",
     )
+    p.add_argument(
+        "--retry-failed",
+        action="store_true",
+        help="with --recompute: also re-run jobs whose recorded failure "
+        "(results/failed/) was made with their settings now",
+    )
     p.add_argument("--only", default=None, help=f"comma-separated steps: {', '.join(STEPS)}")
     p.add_argument(
         "--rows",
@@ -193,12 +199,16 @@ def run(args) -> int:
         for note in jobs.notes:
             print(f"note: {note}", file=sys.stderr)
         summary = paper_jobs.recompute(
-            jobs, reports, data_root, force=args.force, progress=not args.no_progress
-        )
+            jobs, reports, data_root, force=args.force, retry_failed=args.retry_failed,
+            progress=not args.no_progress,
+        )  # fmt: skip
         print(
             f"evaluations: {len(summary.ran)} run, {len(summary.skipped)} already current, "
             f"{len(summary.failed)} failed"
+            + (f", {len(summary.refused)} refused as before" if summary.refused else "")
         )
+        for name, err in summary.refused:
+            print(f"  refused {name} (as recorded; --retry-failed runs it): {err}", file=sys.stderr)
         for name, err in summary.failed:
             print(f"  failed {name}: {err}", file=sys.stderr)
         status = 1 if summary.failed else 0

@@ -12,7 +12,7 @@ from typing import Any
 from trajbench.paper import paper_jobs
 
 # the kinds of state, in the order a summary names them (``kind``)
-KINDS = ("current", "to cut", "to run", "cannot run")
+KINDS = ("current", "refused", "to cut", "to run", "cannot run")
 
 
 def plan_states(
@@ -33,7 +33,7 @@ def plan_states(
 
 def kind(state: str) -> str:
     """A state without its detail: "to cut from X.json" is "to cut", "cannot run: why"
-    is "cannot run"."""
+    is "cannot run", "refused: error" is "refused"."""
     return next((k for k in KINDS if state == k or state.startswith(k + " ")
                  or state.startswith(k + ":")), state)  # fmt: skip
 

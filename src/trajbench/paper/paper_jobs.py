@@ -484,14 +484,18 @@ def donor(
 
 
 def job_state(job: Job, reports: Path, data_root: Path, stored: dict | None = None) -> str:
-    """``current``, ``to cut`` (``donor`` holds its metrics), ``to run``, or ``cannot
-    run: <why>``: what ``recompute`` would do with ``job``."""
+    """``current``, ``refused: <error>`` (``refused_error``), ``to cut`` (``donor`` holds
+    its metrics), ``to run``, or ``cannot run: <why>``: what ``recompute`` would do with
+    ``job``."""
     try:
         key = job_key(job, checkpoint_digests(job, data_root), data_digests(job, data_root))
     except FileNotFoundError as e:
         return f"cannot run: {e}"
     if is_current(job.path(reports), key):
         return "current"
+    refused = refused_error(reports, job, key)
+    if refused is not None:
+        return f"refused: {refused}"
     given = donor(job, key, reports, {} if stored is None else stored)
     return "to run" if given is None else f"to cut from {given.name}"
 
@@ -584,6 +588,8 @@ class Summary:
     ran: list[str] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
     failed: list[tuple[str, str]] = field(default_factory=list)
+    # jobs left because their recorded failure has their settings now (refused_error)
+    refused: list[tuple[str, str]] = field(default_factory=list)
 
 
 def _calibration_curves(result: EvalResult, stats: dict) -> None:
@@ -811,16 +817,37 @@ def failure_path(reports: Path, protocol: str, name: str) -> Path:
     return under(reports, "results", "failed", f"{protocol}.{name}.json", what="record")
 
 
+def refused_error(reports: Path, job: Job, key: str) -> str | None:
+    """The error of ``job``'s recorded failure when it was made with exactly the job's
+    settings now (``key``: the same checkpoints, data, protocol and code versions), else
+    None. Running it again would fail the same way (a checkpoint the prediction contract
+    refuses), so ``recompute`` leaves it unless asked (``retry_failed``), and the planner
+    counts it as settled: the report names the error where the row's cell would be."""
+    path = failure_path(reports, job.where, job.name)
+    try:
+        with open(path) as f:
+            record = json.load(f)
+    except (OSError, ValueError):
+        return None
+    if not isinstance(record, dict) or record.get("key") != key:
+        return None
+    return str(record.get("error", "no error recorded"))
+
+
 def recompute(
     plan: Plan,
     reports: Path,
     data_root: Path,
     *,
     force: bool = False,
+    retry_failed: bool = False,
     progress: bool = True,
     log: Callable[[str], None] = print,
 ) -> Summary:
     """Run every job of ``plan`` whose stored result is missing or stale (all if force).
+
+    A job whose recorded failure was made with its settings now (``refused_error``) is
+    left, in ``summary.refused``, unless ``retry_failed`` or ``force``.
 
     Each result is written atomically as soon as it is done; a failing job is reported
     and the others still run. Each job's CPU and wall time go to its result's provenance
@@ -843,24 +870,27 @@ def recompute(
         path = job.path(reports)
         key = job_key(job, digests, data)
         given = None if force else donor(job, key, reports, stored)
+        refused = None if force or retry_failed else refused_error(reports, job, key)
         if not force and is_current(path, key):
             summary.skipped.append(f"{job.where}/{job.name}")
+        elif refused is not None:
+            summary.refused.append((f"{job.where}/{job.name}", refused))
         elif given is not None:
             cut.append((job, subset_result(stored[given], job, given)))  # type: ignore[arg-type]
         else:
             reason = unreadable_reason(path)
             if reason is not None:
                 log(f"recomputing {path}: the stored result cannot be read ({reason})")
-            todo.append((job, digests))
+            todo.append((job, digests, key))
     for job, result in cut:
         result.save(job.path(reports))
         summary.ran.append(f"{job.where}/{job.name}")
         source = result.provenance["subset_of"]["file"]
         log(f"wrote {job.path(reports)} (its metrics, from {source})")
     counts: dict = {}
-    total = sum(_window_count(j, data_root, counts) for j, _ in todo)
+    total = sum(_window_count(j, data_root, counts) for j, _, _ in todo)
     with tqdm(total=total, unit="win", disable=not progress, file=sys.stderr) as bar:
-        for job, digests in todo:
+        for job, digests, key in todo:
             bar.set_description(f"{job.where}/{job.name}")
             failure = failure_path(reports, job.where, job.name)
             try:
@@ -873,7 +903,8 @@ def recompute(
                 error = f"{type(e).__name__}: {e}"
                 summary.failed.append((f"{job.where}/{job.name}", error))
                 # kept for the report, so a missing row says why; cleared on success
-                record = {"job": job.name, "protocol": job.where, "error": error}
+                # the key: the same job with the same inputs is refused, not re-run
+                record = {"job": job.name, "protocol": job.where, "error": error, "key": key}
                 atomic_write_json(failure, record)
                 continue
             failure.unlink(missing_ok=True)

@@ -11,6 +11,9 @@ or other checkpoint bytes (see ``paper_jobs``). Steps, for ``--only``:
 - ``timing``: ``bench.timing.run_timing`` -> ``timing/``
 - ``tables``, ``figures``, ``readme``: the renderings (``README.md``, ``provenance.md``)
 - ``site``: the browsable page ``site/index.html`` (``trajbench.reports.site``)
+
+``--jobs N`` runs N evaluation jobs at once in worker processes (the eval jobs, then the
+latent and paired ones); results are the same as one at a time.
 """
 
 from __future__ import annotations
@@ -84,6 +87,16 @@ def register(sub) -> None:
         default=1,
         help="torch threads (default 1: results and figures then do not depend on the "
         "thread count's summation order, and small kernels run fastest on a shared machine)",
+    )
+    p.add_argument(
+        "--jobs",
+        type=positive_int,
+        default=1,
+        metavar="N",
+        help="evaluation jobs run at once, each in a worker process of its own with "
+        "--threads torch threads (default 1: one after the other in this process); the "
+        "latent and paired jobs run after every eval job. Each result equals a --jobs 1 "
+        "run's; a job that fails, or whose worker dies, is recorded and the others go on",
     )
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
@@ -200,7 +213,7 @@ def run(args) -> int:
             print(f"note: {note}", file=sys.stderr)
         summary = paper_jobs.recompute(
             jobs, reports, data_root, force=args.force, retry_failed=args.retry_failed,
-            progress=not args.no_progress,
+            progress=not args.no_progress, workers=args.jobs, threads=args.threads,
         )  # fmt: skip
         print(
             f"evaluations: {len(summary.ran)} run, {len(summary.skipped)} already current, "

@@ -26,6 +26,8 @@ from trajbench.bench.weights import OFFICIAL, resolve_weights
 from trajbench.datasets import PIPELINE_VERSION
 from trajbench.datasets.cache import file_sha256
 from trajbench.datasets.scenes import SCENES, data_checksums, load_split, split_files
+from trajbench.paper import job_pool
+from trajbench.paper.job_pool import Task
 from trajbench.paper.runs import Run
 from trajbench.paths import under
 from trajbench.protocols.evaluate import EVAL_PROTOCOL_VERSION
@@ -843,8 +845,15 @@ def recompute(
     retry_failed: bool = False,
     progress: bool = True,
     log: Callable[[str], None] = print,
+    workers: int = 1,
+    threads: int = 1,
 ) -> Summary:
     """Run every job of ``plan`` whose stored result is missing or stale (all if force).
+
+    ``workers`` > 1: the jobs run in that many worker processes (``job_pool``, each with
+    ``threads`` torch threads), the eval jobs first and then the latent and paired ones
+    (a spread-matched pair reads its sides' spread-matched results); this process records
+    each outcome. One: they run here, in plan order, as they always did.
 
     A job whose recorded failure was made with its settings now (``refused_error``) is
     left, in ``summary.refused``, unless ``retry_failed`` or ``force``.
@@ -889,43 +898,91 @@ def recompute(
         log(f"wrote {job.path(reports)} (its metrics, from {source})")
     counts: dict = {}
     total = sum(_window_count(j, data_root, counts) for j, _, _ in todo)
-    with tqdm(total=total, unit="win", disable=not progress, file=sys.stderr) as bar:
-        for job, digests, key in todo:
-            bar.set_description(f"{job.where}/{job.name}")
-            failure = failure_path(reports, job.where, job.name)
-            try:
-                with job_times.clock() as took:
-                    result = run_job(job, data_root, digests, bar.update)
-                result.provenance["job_time"] = took
-                result.save(job.path(reports))
-                times[f"{job.where}/{job.name}"] = took
-            except (FileNotFoundError, ValueError, KeyError, RuntimeError) as e:
-                error = f"{type(e).__name__}: {e}"
-                summary.failed.append((f"{job.where}/{job.name}", error))
-                # kept for the report, so a missing row says why; cleared on success
-                # the key: the same job with the same inputs is refused, not re-run
-                record = {"job": job.name, "protocol": job.where, "error": error, "key": key}
-                atomic_write_json(failure, record)
-                continue
-            failure.unlink(missing_ok=True)
-            summary.ran.append(f"{job.where}/{job.name}")
-            bar.write(f"wrote {job.path(reports)}")
-        doc_jobs = [("latent", j, latent_is_current, run_latent_job) for j in plan.latent]
-        doc_jobs += [("paired", j, paired_is_current, run_paired_job) for j in plan.paired]
-        for kind, job, is_current_doc, run_doc in doc_jobs:
-            name = f"{kind}/{job.name}"
-            if not force and is_current_doc(job, reports, data_root):
-                summary.skipped.append(name)
-                continue
-            bar.set_description(name)
-            try:
-                with job_times.clock() as took:
-                    run_doc(job, data_root, reports)
-                times[name] = took
-            except (FileNotFoundError, ValueError, KeyError, RuntimeError) as e:
-                summary.failed.append((name, f"{type(e).__name__}: {e}"))
-                continue
-            summary.ran.append(name)
-            bar.write(f"wrote {job.path(reports)}")
-    job_times.write(reports / "timing", times)
+    keys = {f"{job.where}/{job.name}": (job, key) for job, _, key in todo}
+    tasks = [
+        Task(f"{job.where}/{job.name}", _eval_task, (job, data_root, digests, reports))
+        for job, digests, _ in todo
+    ]
+    try:
+        with (
+            tqdm(total=total, unit="win", disable=not progress, file=sys.stderr) as bar,
+            job_pool.pool(workers, threads) as runner,
+        ):
+            started = lambda task: bar.set_description(task.name)  # noqa: E731
+            for out in runner.run(tasks, bar.update, started):
+                job, key = keys[out.task.name]
+                _eval_outcome(out, job, key, reports, summary, times, bar)
+            # after every eval job: a spread-matched pair reads the spread-matched results
+            doc_jobs = [("latent", j, latent_is_current, run_latent_job) for j in plan.latent]
+            doc_jobs += [("paired", j, paired_is_current, run_paired_job) for j in plan.paired]
+            docs = {}
+            for kind, job, is_current_doc, run_doc in doc_jobs:
+                name = f"{kind}/{job.name}"
+                if not force and is_current_doc(job, reports, data_root):
+                    summary.skipped.append(name)
+                else:
+                    docs[name] = Task(name, _doc_task, (run_doc, job, data_root, reports))
+            for out in runner.run(list(docs.values()), bar.update, started):
+                if out.error is not None:
+                    summary.failed.append((out.task.name, out.error))
+                    continue
+                times[out.task.name] = out.value
+                summary.ran.append(out.task.name)
+                bar.write(f"wrote {out.task.args[1].path(reports)}")
+    finally:  # a stopped recompute keeps the times of the jobs it finished
+        job_times.write(reports / "timing", times)
     return summary
+
+
+def _eval_task(
+    job: Job, data_root: Path, digests: dict[str, str], reports: Path, *, progress: Callable
+) -> dict[str, Any]:
+    """Run ``job`` and write its result (with its time); returns the time."""
+    from trajbench.paper import job_times
+
+    with job_times.clock() as took:
+        result = run_job(job, data_root, digests, progress)
+    result.provenance["job_time"] = took
+    result.save(job.path(reports))
+    return took
+
+
+def _doc_task(
+    run_doc: Callable, job: LatentJob | PairedJob, data_root: Path, reports: Path, *,
+    progress: Callable,
+) -> dict[str, Any]:  # fmt: skip
+    """Run a latent or paired job (``run_doc`` writes it); returns its time. Its windows
+    are not counted in the bar's total, so ``progress`` is left unused."""
+    from trajbench.paper import job_times
+
+    with job_times.clock() as took:
+        run_doc(job, data_root, reports)
+    return took
+
+
+def _eval_outcome(
+    out: job_pool.Outcome,
+    job: Job,
+    key: str,
+    reports: Path,
+    summary: Summary,
+    times: dict[str, dict[str, Any]],
+    bar: Any,
+) -> None:
+    """Record what became of an eval job: its time, or its failure (``results/failed``)."""
+    name = out.task.name
+    failure = failure_path(reports, job.where, job.name)
+    if out.error is not None:
+        summary.failed.append((name, out.error))
+        # kept for the report, so a missing row says why; cleared on success
+        record = {"job": job.name, "protocol": job.where, "error": out.error}
+        if not out.crashed:
+            # the key: the same job with the same inputs is refused, not re-run; a crash
+            # (a killed worker, an unexpected exception) may not recur, so it runs again
+            record["key"] = key
+        atomic_write_json(failure, record)
+        return
+    times[name] = out.value
+    failure.unlink(missing_ok=True)
+    summary.ran.append(name)
+    bar.write(f"wrote {job.path(reports)}")

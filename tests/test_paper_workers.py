@@ -19,7 +19,10 @@ from test_paper import _checkpoint, _synthetic_data
 from trajbench.cli.cli import main
 from trajbench.models.checkpoint import save_checkpoint
 
-ROWS = ["--rows", "constant_velocity*,social_stgcnn*,cvae_stgcnn.z20*,spread_matched/*,qmc/*"]
+ROWS = [
+    "--rows",
+    "constant_velocity,social_stgcnn*,cvae_stgcnn.z20*,*/social_stgcnn*,*/cvae_stgcnn.z20*",
+]
 
 
 def _setup(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> tuple[Path, Path]:

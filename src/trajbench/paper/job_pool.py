@@ -20,6 +20,7 @@ import os
 import signal
 import sys
 import time
+import traceback
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -94,6 +95,7 @@ def _worker(conn: Connection, threads: int) -> None:
         except JOB_ERRORS as e:
             reply = ("failed", f"{type(e).__name__}: {e}", False)
         except Exception as e:  # a bug or a library's own error: still this task's alone
+            traceback.print_exc()  # where it came from, as a serial run would have shown
             reply = ("failed", f"{type(e).__name__}: {e}", True)
         else:
             reply = ("done", value)
@@ -104,7 +106,8 @@ def _worker(conn: Connection, threads: int) -> None:
 class _Worker:
     def __init__(self, ctx: Any, threads: int) -> None:
         self.conn, child = ctx.Pipe()
-        self.process = ctx.Process(target=_worker, args=(child, threads), daemon=True)
+        # not daemonic: a job may start processes of its own (AMD's sklearn backend)
+        self.process = ctx.Process(target=_worker, args=(child, threads))
         self.process.start()
         child.close()  # the parent's copy: the pipe reads EOF once the worker is gone
         self.task: Task | None = None
@@ -210,11 +213,14 @@ class Pool:
         while pending or any(w.task is not None for w in self.workers):
             for i, w in enumerate(self.workers):
                 if w.task is None and pending:
-                    if not w.process.is_alive():  # a worker that died between tasks
+                    task = pending.popleft()
+                    try:
+                        w.conn.send((task.fn, task.args))
+                    except OSError:  # it died between tasks: a new one takes the task
                         w.stop()
                         w = self.workers[i] = _Worker(self.ctx, self.threads)
-                    w.task = pending.popleft()
-                    w.conn.send((w.task.fn, w.task.args))
+                        w.conn.send((task.fn, task.args))
+                    w.task = task
                     if started is not None:
                         started(w.task)
             busy = [w for w in self.workers if w.task is not None]
@@ -240,10 +246,11 @@ class Pool:
                     return Outcome(task, value=msg[1])
                 else:
                     return Outcome(task, error=msg[1], crashed=msg[2])
-        except (EOFError, OSError):
-            pass  # the pipe closed: the worker is gone
-        if w.process.is_alive():
-            return None
+        except (EOFError, OSError):  # the pipe closed: the worker is gone or going
+            pass
+        else:
+            if w.process.is_alive():
+                return None
         error = w.died()
         w.stop()
         return Outcome(task, error=error, crashed=True)

@@ -523,6 +523,20 @@ def test_a_recorded_failure_of_other_inputs_runs_again(
     capsys.readouterr()
 
 
+def test_a_job_whose_data_is_missing_fails_under_its_folder_name(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
+    monkeypatch.setenv("TRAJBENCH_REFERENCE", str(tmp_path / "no-reference"))
+    data, reports = tmp_path / "data", tmp_path / "reports"
+    _synthetic_data(data)  # ETH/UCY only: no SDD
+    args = ["paper", "--reports", str(reports), "--data-root", str(data), "--recompute",
+            "--only", "results", "--rows", "sdd/constant_velocity", "--metrics", "ade,fde",
+            "--no-progress"]  # fmt: skip
+    assert main(args) == 1
+    err = capsys.readouterr().err
+    assert "failed sdd/constant_velocity: FileNotFoundError: missing split folder" in err
+
+
 def test_rows_take_several_globs_separated_by_commas(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
 ) -> None:

@@ -874,7 +874,8 @@ def recompute(
             digests = checkpoint_digests(job, data_root)
             data = data_digests(job, data_root)
         except FileNotFoundError as e:
-            summary.failed.append((job.name, str(e)))
+            # named like the jobs that ran (sdd/x, not x: eth_ucy's own x may be fine)
+            summary.failed.append((f"{job.where}/{job.name}", f"{type(e).__name__}: {e}"))
             continue
         path = job.path(reports)
         key = job_key(job, digests, data)

@@ -261,3 +261,40 @@ def test_a_planned_pair_without_a_result_says_what_it_waits_for(tmp_path: Path) 
         "not computed: `trajbench paper --recompute`",
         "not computed: no training seed with finished runs of both rows yet",
     ]
+
+
+def test_a_pair_whose_side_is_refused_is_refused_with_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A side's spread-matched search that the prediction contract refuses (recorded with
+    its job key) never gives the pair a temperature: the pair is refused too, saying
+    which side, instead of failing on every recompute and counting as left to run."""
+    from trajbench.paper.job_states import plan_states
+    from trajbench.protocols.evaluate import NonFinitePredictionError
+
+    monkeypatch.setenv("TRAJBENCH_CACHE", str(tmp_path / "cache"))
+    data, reports = synthetic_root(tmp_path / "data"), tmp_path / "reports"
+    plan = paper_plan.plan_jobs(reports, data, spec=parse_spec(_doc()), metrics="ade,fde",
+                                latent=False)  # fmt: skip
+    real = paper_jobs.run_job
+
+    def refuse_wide(job, *a, **kw):
+        if job.where == "spread_matched" and job.name == "wide":
+            raise NonFinitePredictionError("wide predicted positions beyond 1e6 m")
+        return real(job, *a, **kw)
+
+    monkeypatch.setattr(paper_jobs, "run_job", refuse_wide)
+    first = paper_jobs.recompute(plan, reports, data, progress=False, log=lambda _: None)
+    # the pair's phase comes after the search failed: refused in the same recompute
+    assert [n for n, _ in first.failed] == ["spread_matched/wide"]
+    assert [n for n, _ in first.refused] == ["paired/wide_vs_narrow.spread_matched"]
+    again = paper_jobs.recompute(plan, reports, data, progress=False, log=lambda _: None)
+    assert not again.failed and not again.ran
+    refused = dict(again.refused)
+    assert set(refused) == {"spread_matched/wide", "paired/wide_vs_narrow.spread_matched"}
+    assert refused["paired/wide_vs_narrow.spread_matched"].startswith(
+        "spread_matched/wide is refused: NonFinitePredictionError"
+    )
+    states = {name: state for name, _, state in plan_states(plan, reports, data)}
+    assert states["paired/wide_vs_narrow.spread_matched"].startswith("refused: spread_matched/")
+    assert states["paired/wide_vs_narrow"] == "current"

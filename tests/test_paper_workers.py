@@ -105,8 +105,9 @@ def test_a_failing_job_in_a_worker_is_recorded_and_the_others_written(
         assert (reports / "results" / "eth_ucy" / f"{name}.json").is_file()
     assert (reports / "results" / "latent" / "cvae_stgcnn.z20.seed0.eth.json").is_file()
     # as after a serial run: the same job with the same inputs is refused next time
-    assert main(_args(data, reports, "--jobs", "2")) == 1  # the paired jobs lack a side
-    assert "3 refused as before" in capsys.readouterr().out
+    # (and the spread-matched pair with them; the default pair fails on the checkpoint)
+    assert main(_args(data, reports, "--jobs", "2")) == 1
+    assert "1 failed, 4 refused as before" in capsys.readouterr().out
 
 
 def test_dry_run_lists_the_same_with_jobs(

@@ -780,6 +780,32 @@ def paired_is_current(job: PairedJob, reports: Path, data_root: Path | None = No
     return _config_matches(job.path(reports), job.config(temperature), files, data_root)
 
 
+def paired_refused(job: PairedJob, reports: Path, data_root: Path) -> str | None:
+    """Why a spread-matched pair cannot run while one side's spread-matched job is
+    refused (``refused_error``: it would fail as recorded, so the temperature the pair
+    samples at never comes), else None."""
+    for side in (job.a, job.b):
+        spread = side.spread
+        if job.sampling == DEFAULT_SAMPLING or spread is None:
+            continue
+        try:  # the metrics it was run with (paper --metrics) do not decide its temperature
+            with open(failure_path(reports, spread.where, spread.name)) as f:
+                scored = json.load(f).get("metrics")
+        except (OSError, ValueError, AttributeError):
+            continue
+        if isinstance(scored, list):
+            spread = replace(spread, spec=replace(spread.spec, metrics=scored))
+        try:
+            digests = checkpoint_digests(spread, data_root)
+            key = job_key(spread, digests, data_digests(spread, data_root))
+        except FileNotFoundError:
+            continue
+        error = refused_error(reports, spread, key)
+        if error is not None:
+            return f"{spread.where}/{spread.name} is refused: {error}"
+    return None
+
+
 def _config_matches(
     path: Path,
     config: dict[str, Any],
@@ -919,8 +945,13 @@ def recompute(
             docs = {}
             for kind, job, is_current_doc, run_doc in doc_jobs:
                 name = f"{kind}/{job.name}"
+                refused = None
+                if kind == "paired" and not (force or retry_failed):
+                    refused = paired_refused(job, reports, data_root)
                 if not force and is_current_doc(job, reports, data_root):
                     summary.skipped.append(name)
+                elif refused is not None:
+                    summary.refused.append((name, refused))
                 else:
                     docs[name] = Task(name, _doc_task, (run_doc, job, data_root, reports))
             for out in runner.run(list(docs.values()), bar.update, started):
@@ -976,7 +1007,8 @@ def _eval_outcome(
     if out.error is not None:
         summary.failed.append((name, out.error))
         # kept for the report, so a missing row says why; cleared on success
-        record = {"job": job.name, "protocol": job.where, "error": out.error}
+        record = {"job": job.name, "protocol": job.where, "error": out.error,
+                  "metrics": list(job.spec.metrics)}  # fmt: skip
         if not out.crashed:
             # the key: the same job with the same inputs is refused, not re-run; a crash
             # (a killed worker, an unexpected exception) may not recur, so it runs again

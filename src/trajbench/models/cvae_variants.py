@@ -53,7 +53,14 @@ def stop_gradient(d: LatentGaussian) -> LatentGaussian:
 class KLBalancedCVAE(CVAESTGCNN):
     """The paper's CVAE trained with a KL-balanced loss (module docstring)."""
 
-    def __init__(self, z_len: int = 20, *, prior_kl_weight: float = 1.0, **kwargs: Any):
+    def __init__(
+        self, z_len: int = 20, *, prior_kl_weight: float = 1.0, kl_balance: bool = True,
+        **kwargs: Any,
+    ):  # fmt: skip
+        # kl_balance: the flag its config records (a checkpoint's model_config comes back
+        # as keyword arguments); the class is the balance, so it must be true
+        if kl_balance is not True:
+            raise ValueError(f"{type(self).__name__} is KL-balanced; got kl_balance={kl_balance!r}")
         super().__init__(z_len, **kwargs)
         self.prior_kl_weight = float(prior_kl_weight)
         self.config = {**self.config, "kl_balance": True, "prior_kl_weight": prior_kl_weight}
@@ -81,7 +88,9 @@ class KLBalancedCVAE(CVAESTGCNN):
 class PerAgentKLSPP(SPPCVAE):
     """SPP ablation whose scene KL is divided by the window's number of real agents."""
 
-    def __init__(self, latent_dim: int = 20, **kwargs: Any):
+    def __init__(self, latent_dim: int = 20, *, kl_per_agent: bool = True, **kwargs: Any):
+        if kl_per_agent is not True:  # the flag its config records (as KLBalancedCVAE's)
+            raise ValueError(f"{type(self).__name__} divides by agents; got {kl_per_agent!r}")
         super().__init__(latent_dim, **kwargs)
         self.config = {**self.config, "kl_per_agent": True}
         self.meta = _renamed(

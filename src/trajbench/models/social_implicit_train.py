@@ -40,6 +40,7 @@ from typing import Protocol
 import torch
 
 from trajbench.datasets.batch import TrajBatch
+from trajbench.models import social_pairs
 from trajbench.models.noise import keyed_normal, keyed_uniform
 
 EPS = 1e-8  # upstream's clamps of the norms and the cosines
@@ -92,6 +93,24 @@ def social_terms(pred: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor
     return (dp - dt).abs().mean(), (pairwise_angles(p) - pairwise_angles(t)).abs().mean()
 
 
+def batched_social_terms(
+    pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``social_terms`` of every window, (B,) each, from pred, target (B, T, V, 2) and the
+    mask (B, V): one ``social_pairs`` call per agent count."""
+    counts = mask.sum(1)
+    g_dist = pred.new_zeros(pred.shape[0])
+    g_angle = pred.new_zeros(pred.shape[0])
+    for n in torch.unique(counts).tolist():
+        rows = torch.nonzero(counts == n).flatten()
+        p = pred[rows, :, :n].reshape(rows.numel(), -1, 2)
+        t = target[rows, :, :n].reshape(rows.numel(), -1, 2)
+        d, a = social_pairs.social_terms(p, t)
+        g_dist = g_dist.index_put((rows,), d)
+        g_angle = g_angle.index_put((rows,), a)
+    return g_dist, g_angle
+
+
 def imle_loss(
     samples: torch.Tensor,
     target: torch.Tensor,
@@ -99,9 +118,12 @@ def imle_loss(
     w_norm: float,
     w_cos: float,
     w_trip: float,
+    batched: bool = False,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Per-window loss (B,) and its terms (B,) each, from samples (K, B, T, V, 2),
-    target (B, T, V, 2) displacements and the real agents mask (B, V)."""
+    target (B, T, V, 2) displacements and the real agents mask (B, V). ``batched``: the
+    social terms of all windows with the same agent count at once (``social_pairs``),
+    else window by window (the reference)."""
     m = mask[None, :, None, :, None].to(samples.dtype)
     diff = ((samples - target[None]).abs() * m).sum((2, 3, 4))  # (K, B)
     order = torch.argsort(diff.detach(), dim=0, stable=True)
@@ -114,10 +136,13 @@ def imle_loss(
 
     imle = l1(best, target)
     triplet = l1(best, second) - l1(best, worst)
-    counts = mask.sum(1).tolist()
-    g = [social_terms(best[i, :, :n], target[i, :, :n]) for i, n in enumerate(counts)]
-    g_dist = torch.stack([d for d, _ in g])
-    g_angle = torch.stack([a for _, a in g])
+    if batched:
+        g_dist, g_angle = batched_social_terms(best, target, mask)
+    else:
+        counts = mask.sum(1).tolist()
+        g = [social_terms(best[i, :, :n], target[i, :, :n]) for i, n in enumerate(counts)]
+        g_dist = torch.stack([d for d, _ in g])
+        g_angle = torch.stack([a for _, a in g])
     loss = imle + w_norm * g_dist + w_cos * g_angle + w_trip * triplet
     terms = {"imle": imle, "g_distance": g_dist, "g_angle": g_angle, "triplet": triplet}
     return loss, terms

@@ -4,9 +4,10 @@ one-window reference, which autograd differentiates).
 
 The terms are means over all P x P ordered pairs of a window's P = 12 N displacement
 vectors. Autograd keeps a dozen P x P matrices per window for the backward pass and
-walks them again; here the pairs are visited once, in blocks of rows small enough to stay
-in cache, and each block adds its share of the gradient with respect to the predicted
-vectors, which backward only scales. The formulas are autograd's for the reference
+walks them again, one small window at a time; here the windows of one size go together,
+each unordered pair is visited once (the terms are symmetric), in blocks of rows that
+bound the memory, and each block adds its share of the gradient with respect to the
+predicted vectors, which backward only scales. The formulas are autograd's for the reference
 (``cdist`` without the matrix-product shortcut, ``clamp``'s gradient passing at its
 bounds, ``acos``'s -1 / sqrt(1 - c^2), a zero gradient where a distance or ``abs``'s
 argument is 0), so values and gradients equal the reference's up to float64 rounding.
@@ -18,7 +19,7 @@ import torch
 
 EPS = 1e-8  # upstream's clamps of the norms and the cosines (social_implicit_train.EPS)
 HI = 1 - EPS  # -HI is the lower bound of the cosines: -1 + EPS exactly
-BLOCK = 1 << 15  # pairs per block (b x rows x P doubles): a few such matrices fit in cache
+BLOCK = 1 << 17  # pairs per block (b x rows x columns doubles): fewer, larger ops
 
 
 def _unit(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -27,8 +28,13 @@ def _unit(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def _terms(p: torch.Tensor, t: torch.Tensor, grad: bool):
-    """Sums over pairs of |distance difference| and |angle difference|, (b,) each, and
-    their gradients with respect to p (b, P, 2) each (None without ``grad``)."""
+    """Sums over ordered pairs of |distance difference| and |angle difference|, (b,) each,
+    and their gradients with respect to p (b, P, 2) each (None without ``grad``).
+
+    Both terms are symmetric in the pair, so a block of rows visits only the columns from
+    its first row on: its own square (both orders of each pair) once, the columns beyond
+    it (one order) with weight 2. Each visited pair adds its share of the gradient to its
+    row's vector and to its column's."""
     b, n, _ = p.shape
     up, norm = _unit(p)
     ut, _ = _unit(t)
@@ -40,41 +46,55 @@ def _terms(p: torch.Tensor, t: torch.Tensor, grad: bool):
     g_unit = torch.zeros_like(p) if grad else None
     rows = max(1, BLOCK // max(1, b * n))
     for r0 in range(0, n, rows):
-        r = slice(r0, min(n, r0 + rows))
+        r1 = min(n, r0 + rows)
+        r, c, k = slice(r0, r1), slice(r0, n), r1 - r0  # rows, columns, square's width
         # distances: sqrt of the summed squared differences, as cdist's exact mode
-        dp = p0[:, r, None] - p0[:, None, :]
-        dp.mul_(dp).addcmul_(*(2 * [p1[:, r, None] - p1[:, None, :]])).sqrt_()
-        dt = t0[:, r, None] - t0[:, None, :]
-        dt.mul_(dt).addcmul_(*(2 * [t1[:, r, None] - t1[:, None, :]])).sqrt_()
+        dp = p0[:, r, None] - p0[:, None, c]
+        dp.mul_(dp).addcmul_(*(2 * [p1[:, r, None] - p1[:, None, c]])).sqrt_()
+        dt = t0[:, r, None] - t0[:, None, c]
+        dt.mul_(dt).addcmul_(*(2 * [t1[:, r, None] - t1[:, None, c]])).sqrt_()
         diff = dt.neg_().add_(dp)
-        dist += diff.abs().sum((1, 2))
+        dist += _weighted_sum(diff.abs(), k)
         if grad:
-            # d|dp - dt| / dp_ij = sign, and d dp_ij / d p_i = (p_i - p_j) / dp_ij (0 at
-            # dp_ij = 0); each pair counts twice (ij and ji), cdist(p, p) differentiates
-            # both arguments
+            # d|dp - dt| / dp_ij = sign, d dp_ij / d p_i = (p_i - p_j) / dp_ij (0 at
+            # dp_ij = 0), d dp_ij / d p_j its opposite
             s = diff.sign_().div_(dp).masked_fill_(dp == 0, 0)
-            g_dist[:, r] += p[:, r] * s.sum(2, keepdim=True) - torch.bmm(s, p)
-            del s
+            s[:, :, k:] *= 2
+            g_dist[:, r] += p[:, r] * s.sum(2, keepdim=True) - torch.bmm(s, p[:, c])
+            off = s[:, :, k:]
+            g_dist[:, r1:] += p[:, r1:] * off.sum(1)[..., None] - torch.bmm(
+                off.transpose(1, 2), p[:, r]
+            )
+            g_dist[:, r] += p[:, r] * s[:, :, :k].sum(1)[..., None] - torch.bmm(
+                s[:, :, :k].transpose(1, 2), p[:, r]
+            )
+            del s, off
         # angles: acos of the clamped cosine of the normalised vectors
-        cp = torch.bmm(up[:, r], up_t)
+        cp = torch.bmm(up[:, r], up_t[:, :, c])
         inside = cp.abs() <= HI if grad else None
         cp.clamp_(-HI, HI)
-        ct = torch.bmm(ut[:, r], ut_t).clamp_(-HI, HI)
+        ct = torch.bmm(ut[:, r], ut_t[:, :, c]).clamp_(-HI, HI)
         da = torch.acos(cp).sub_(ct.acos_())
-        angle += da.abs().sum((1, 2))
+        angle += _weighted_sum(da.abs(), k)
         if grad:
-            # d acos(c) / dc = -1 / sqrt(1 - c^2) where the clamp passes the gradient
+            # d acos(c) / dc = -1 / sqrt(1 - c^2) where the clamp passes the gradient;
+            # c_ij = u_i . u_j
             factor = cp.mul_(cp).neg_().add_(1).rsqrt_().neg_()
             f = da.sign_().mul_(factor).mul_(inside)
-            # c_ij = u_i . u_j: the row block's u_i and every u_j (the block's columns)
-            g_unit[:, r] += torch.bmm(f, up)
-            g_unit += torch.bmm(f.transpose(1, 2), up[:, r])
+            f[:, :, k:] *= 2
+            g_unit[:, r] += torch.bmm(f, up[:, c])
+            g_unit[:, c] += torch.bmm(f.transpose(1, 2), up[:, r])
     if not grad:
         return dist, angle, None, None
     # through u = x / max(|x|, EPS): (g - u (u . g)) / |x|, or g / EPS below the clamp
     radial = (up * g_unit).sum(-1, keepdim=True)
     g_angle = torch.where(norm >= EPS, (g_unit - up * radial) / norm, g_unit / EPS)
-    return dist, angle, 2 * g_dist, g_angle
+    return dist, angle, g_dist, g_angle
+
+
+def _weighted_sum(x: torch.Tensor, k: int) -> torch.Tensor:
+    """Per window, the first k columns (the block's square) once, the rest twice."""
+    return x[:, :, :k].sum((1, 2)) + 2 * x[:, :, k:].sum((1, 2))
 
 
 class _SocialTerms(torch.autograd.Function):

@@ -68,9 +68,13 @@ def model_with_live_cells():
 def test_fast_training_loss_and_gradients_equal_the_per_window_path():
     # mixed agent counts, augmented (extra agents make some windows much larger)
     store = WindowStore(random_windows([1, 2, 3, 3, 5, 8, 2, 13, 4, 3], 21), dtype=torch.float64)
-    seeds = torch.arange(10, dtype=torch.int64) * 7919 + 3
-    batch = obj.augment(store.batch(torch.arange(10)), seeds, store)
-    assert len(set(batch.mask.sum(1).tolist())) >= 6
+    # seeds drawing all seven kinds: agents, mirror, rotate, agents, agents, jitter, none,
+    # reverse, speed, speed
+    seeds = torch.tensor([0, 1, 3, 4, 6, 8, 10, 11, 5, 9])
+    plain = store.batch(torch.arange(10))
+    batch = obj.augment(plain, seeds, store)
+    grown = batch.mask.sum(1) - plain.mask.sum(1)
+    assert int((grown > 0).sum()) == 3 and len(set(batch.mask.sum(1).tolist())) >= 6
     model = model_with_live_cells()
     results = []
     for fast in (False, True):

@@ -1,6 +1,6 @@
 """Social-Implicit's fast training path (``social_pairs``' batched social terms with their
-gradient, the local stream as one convolution) against the per-window reference it
-replaces: losses, gradients and a short training run, in float64. Synthetic data only."""
+gradient) against the per-window reference it replaces: losses, gradients and a short
+training run, in float64. Synthetic data only."""
 
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ from test_social_implicit_train import config, data
 
 from trajbench.models import social_implicit_train as obj
 from trajbench.models import social_pairs
+from trajbench.models.checkpoint import load_meta
 from trajbench.models.registry import create_model
 from trajbench.train.train import STATE_FILE, WindowStore, train
 
@@ -94,16 +95,6 @@ def test_fast_training_loss_and_gradients_equal_the_per_window_path():
     assert all(close(ga[k], gb[k]) for k in ga), [k for k in ga if not close(ga[k], gb[k])]
 
 
-def test_the_training_layout_of_the_local_stream_equals_upstreams():
-    # prediction keeps upstream's Conv1d layout (the official samples equal the authors'
-    # bit for bit with it); training's one-convolution layout differs by rounding only
-    model = model_with_live_cells().eval()
-    batch = WindowStore(random_windows([3, 6, 1], 2), dtype=torch.float64).batch(torch.arange(3))
-    eps = obj.training_noise(torch.tensor([1, 2, 3]), 5)
-    mask = batch.mask.bool()
-    assert close(model(batch.obs_rel, mask, eps, True), model(batch.obs_rel, mask, eps), 1e-12)
-
-
 def test_a_short_run_trains_the_same_weights_both_ways(tmp_path: Path, monkeypatch):
     from trajbench.models.social_implicit import SocialImplicit
 
@@ -117,6 +108,8 @@ def test_a_short_run_trains_the_same_weights_both_ways(tmp_path: Path, monkeypat
 
     monkeypatch.setattr(SocialImplicit, "__init__", reference_init)
     ref = train(config(tmp_path / "ref"), data=d, progress=False)
+    for run, used in ((fast, True), (ref, False)):  # the provenance says which path ran
+        assert load_meta(run / "last")["provenance"]["trainer"]["fast_training"] is used
     wa, wb = (torch.load(r / "last" / STATE_FILE, weights_only=True)["model"] for r in (fast, ref))
     assert wa.keys() == wb.keys()
     # six SGD steps at lr 1.0 grow the rounding differences (noise_w's most: 1e-10

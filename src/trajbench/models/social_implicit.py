@@ -92,10 +92,9 @@ class SocialCell(_Stages):
         self.local_w = nn.Parameter(torch.zeros(1))
         self.pred_len = pred_len
 
-    def forward(self, v: torch.Tensor, mask: torch.Tensor, rows: bool = False) -> torch.Tensor:
+    def forward(self, v: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """v: noisy displacements (N, 2, T_obs, V); mask (N, V) of real agents.
-        Returns displacements (N, 2, T_pred, V). ``rows``: the local stream as one
-        convolution over all agents' rows (training, ``_local_rows``)."""
+        Returns displacements (N, 2, T_pred, V)."""
         m = mask[:, None, None, :].to(v.dtype)
         v = v * m
         g = torch.relu(self.feat(v)) + self.highway_input(v)
@@ -104,30 +103,9 @@ class SocialCell(_Stages):
         n, c, t, a = v.shape
         x = v.permute(0, 3, 1, 2).reshape(n * a, c, t)  # one row per agent
         p = self.ped
-        if rows:
-            x = _local_rows(p, x)
-        else:
-            x = (torch.relu(p.feat(x)) + p.highway_input(x)).transpose(1, 2)  # (n a, T_obs, 2)
-            x = p.tpcnn(x) + p.highway(x)
-        x = x.reshape(n, a, self.pred_len, c).permute(0, 3, 2, 1)
+        x = (torch.relu(p.feat(x)) + p.highway_input(x)).transpose(1, 2)  # (n a, T_obs, 2)
+        x = (p.tpcnn(x) + p.highway(x)).reshape(n, a, self.pred_len, c).permute(0, 3, 2, 1)
         return self.global_w * g + self.local_w * x
-
-
-def _conv_rows(conv: nn.Conv1d, x: torch.Tensor) -> torch.Tensor:
-    """``conv`` on x (M, C, L) as one 2-d convolution of a single image whose M rows are
-    the samples: the same sums as M 1-d convolutions, but one matrix product instead of
-    M small ones (a float64 convolution loops over its batch). Differs from ``conv(x)``
-    by float rounding only."""
-    w = conv.weight[:, :, None]
-    y = nn.functional.conv2d(x.transpose(0, 1)[None], w, conv.bias, padding=(0, conv.padding[0]))
-    return y[0].transpose(0, 1)
-
-
-def _local_rows(p: _Stages, x: torch.Tensor) -> torch.Tensor:
-    """The local stream's two stages on x (M, 2, T_obs), each convolution by
-    ``_conv_rows``; (M, T_pred, 2)."""
-    x = (torch.relu(_conv_rows(p.feat, x)) + _conv_rows(p.highway_input, x)).transpose(1, 2)
-    return _conv_rows(p.tpcnn, x) + _conv_rows(p.highway, x)
 
 
 class SocialImplicit(nn.Module):
@@ -157,8 +135,8 @@ class SocialImplicit(nn.Module):
         self.noise_weight = tuple(float(w) for w in noise_weight)
         self.bins = tuple(float(b) for b in bins)
         self.implicit_cells = nn.ModuleList(SocialCell(obs_len, pred_len) for _ in bins)
-        # training's fast path (batched social terms, the local stream as one convolution);
-        # False: the per-window reference it is tested against
+        # training's social terms batched by agent count (social_pairs); False: the
+        # per-window reference they are tested against
         self.fast_training = True
         self.pred_len = pred_len
         self.double()
@@ -182,13 +160,9 @@ class SocialImplicit(nn.Module):
         edges = torch.tensor(self.bins, dtype=rel.dtype, device=rel.device)
         return torch.bucketize(norm, edges, right=True) - 1
 
-    def forward(
-        self, rel: torch.Tensor, mask: torch.Tensor, eps: torch.Tensor, rows: bool = False
-    ) -> torch.Tensor:
+    def forward(self, rel: torch.Tensor, mask: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
         """rel: observed displacements (B, T_obs, V, 2) float64; mask (B, V); eps (K, B, 2)
-        the standard normals. Returns displacements (K, B, T_pred, V, 2). ``rows``: the
-        training layout of the local stream (``SocialCell``), equal to float rounding;
-        prediction keeps upstream's, whose samples equal the authors' bit for bit."""
+        the standard normals. Returns displacements (K, B, T_pred, V, 2)."""
         k, b = eps.shape[:2]
         v = rel.permute(0, 3, 1, 2)  # (B, 2, T_obs, V)
         zones = self.zones(rel)
@@ -205,8 +179,7 @@ class SocialImplicit(nn.Module):
             mz = torch.gather(sel, 1, take)
             scale = cell.noise_w * self.noise_weight[z]
             noisy = vz[None] + scale * eps[..., None, None]  # (K, B, 2, T_obs, n)
-            y = cell(noisy.flatten(0, 1), mz.repeat(k, 1), rows)
-            y = y.view(k, b, 2, self.pred_len, n)
+            y = cell(noisy.flatten(0, 1), mz.repeat(k, 1)).view(k, b, 2, self.pred_len, n)
             y = y * mz[None, :, None, None].to(y.dtype)
             idx = take[None, :, None, None].expand(k, -1, 2, self.pred_len, -1)
             out.scatter_add_(4, idx, y)
@@ -254,11 +227,11 @@ class SocialImplicit(nn.Module):
             rows = torch.tensor(idx, device=rel.device)
             v = int(mask[rows].sum(1).max())
             sub_rel, sub_mask = rel[rows][:, :, :v], mask[rows][:, :v]
-            fast = self.fast_training
-            disp = self(sub_rel[:, :o], sub_mask, eps[:, rows.cpu()].to(rel.device), fast)
+            disp = self(sub_rel[:, :o], sub_mask, eps[:, rows.cpu()].to(rel.device))
             loss, terms = objective.imle_loss(
-                disp, sub_rel[:, o:], sub_mask, self.w_norm, self.w_cos, self.w_trip, fast
-            )
+                disp, sub_rel[:, o:], sub_mask, self.w_norm, self.w_cos, self.w_trip,
+                self.fast_training,
+            )  # fmt: skip
             losses.append(loss)
             parts.append(terms)
         order = torch.tensor([i for g in groups for i in g])

@@ -38,7 +38,6 @@ def _terms(p: torch.Tensor, t: torch.Tensor, grad: bool):
     b, n, _ = p.shape
     up, norm = _unit(p)
     ut, _ = _unit(t)
-    up_t, ut_t = up.transpose(1, 2).contiguous(), ut.transpose(1, 2).contiguous()
     p0, p1, t0, t1 = p[..., 0], p[..., 1], t[..., 0], t[..., 1]
     dist = p.new_zeros(b)
     angle = p.new_zeros(b)
@@ -50,9 +49,9 @@ def _terms(p: torch.Tensor, t: torch.Tensor, grad: bool):
         r, c, k = slice(r0, r1), slice(r0, n), r1 - r0  # rows, columns, square's width
         # distances: sqrt of the summed squared differences, as cdist's exact mode
         dp = p0[:, r, None] - p0[:, None, c]
-        dp.mul_(dp).addcmul_(*(2 * [p1[:, r, None] - p1[:, None, c]])).sqrt_()
+        dp.mul_(dp).add_((p1[:, r, None] - p1[:, None, c]).square_()).sqrt_()
         dt = t0[:, r, None] - t0[:, None, c]
-        dt.mul_(dt).addcmul_(*(2 * [t1[:, r, None] - t1[:, None, c]])).sqrt_()
+        dt.mul_(dt).add_((t1[:, r, None] - t1[:, None, c]).square_()).sqrt_()
         diff = dt.neg_().add_(dp)
         dist += _weighted_sum(diff.abs(), k)
         if grad:
@@ -70,10 +69,10 @@ def _terms(p: torch.Tensor, t: torch.Tensor, grad: bool):
             )
             del s, off
         # angles: acos of the clamped cosine of the normalised vectors
-        cp = torch.bmm(up[:, r], up_t[:, :, c])
+        cp = _cosines(up, r, c)
         inside = cp.abs() <= HI if grad else None
         cp.clamp_(-HI, HI)
-        ct = torch.bmm(ut[:, r], ut_t[:, :, c]).clamp_(-HI, HI)
+        ct = _cosines(ut, r, c).clamp_(-HI, HI)
         da = torch.acos(cp).sub_(ct.acos_())
         angle += _weighted_sum(da.abs(), k)
         if grad:
@@ -90,6 +89,14 @@ def _terms(p: torch.Tensor, t: torch.Tensor, grad: bool):
     radial = (up * g_unit).sum(-1, keepdim=True)
     g_angle = torch.where(norm >= EPS, (g_unit - up * radial) / norm, g_unit / EPS)
     return dist, angle, g_dist, g_angle
+
+
+def _cosines(u: torch.Tensor, r: slice, c: slice) -> torch.Tensor:
+    """u_i . u_j for rows r and columns c, one rounded product and one rounded sum per
+    entry: a matrix product's rounding depends on its shape, and acos amplifies it for
+    nearly parallel vectors, which would make training depend on how windows are packed."""
+    cos = u[:, r, None, 0] * u[:, None, c, 0]
+    return cos.add_(u[:, r, None, 1] * u[:, None, c, 1])
 
 
 def _weighted_sum(x: torch.Tensor, k: int) -> torch.Tensor:

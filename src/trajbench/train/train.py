@@ -400,8 +400,13 @@ class Trainer:
 
     def trainer_name(self) -> dict[str, Any]:
         """The path that computes this run's steps: ``packing`` as it ran (a model
-        without a packed form asked for "packed" runs "bucket")."""
-        return {"packing": self.packing}
+        without a packed form asked for "packed" runs "bucket"), and for a model with a
+        fast training path (Social-Implicit's ``fast_training``) whether it ran."""
+        name: dict[str, Any] = {"packing": self.packing}
+        fast = getattr(self.model, "fast_training", None)
+        if fast is not None:
+            name["fast_training"] = bool(fast)
+        return name
 
     # -- one epoch
     def _loss(

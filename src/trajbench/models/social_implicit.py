@@ -135,6 +135,9 @@ class SocialImplicit(nn.Module):
         self.noise_weight = tuple(float(w) for w in noise_weight)
         self.bins = tuple(float(b) for b in bins)
         self.implicit_cells = nn.ModuleList(SocialCell(obs_len, pred_len) for _ in bins)
+        # training's social terms batched by agent count (social_pairs); False: the
+        # per-window reference they are tested against
+        self.fast_training = True
         self.pred_len = pred_len
         self.double()
         self.meta = ModelMeta(
@@ -226,8 +229,9 @@ class SocialImplicit(nn.Module):
             sub_rel, sub_mask = rel[rows][:, :, :v], mask[rows][:, :v]
             disp = self(sub_rel[:, :o], sub_mask, eps[:, rows.cpu()].to(rel.device))
             loss, terms = objective.imle_loss(
-                disp, sub_rel[:, o:], sub_mask, self.w_norm, self.w_cos, self.w_trip
-            )
+                disp, sub_rel[:, o:], sub_mask, self.w_norm, self.w_cos, self.w_trip,
+                self.fast_training,
+            )  # fmt: skip
             losses.append(loss)
             parts.append(terms)
         order = torch.tensor([i for g in groups for i in g])

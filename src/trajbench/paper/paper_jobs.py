@@ -788,11 +788,11 @@ def paired_refused(job: PairedJob, reports: Path, data_root: Path) -> str | None
         spread = side.spread
         if job.sampling == DEFAULT_SAMPLING or spread is None:
             continue
-        try:  # the metrics it was run with (paper --metrics) do not decide its temperature
-            with open(failure_path(reports, spread.where, spread.name)) as f:
-                scored = json.load(f).get("metrics")
-        except (OSError, ValueError, AttributeError):
+        record = failure_record(reports, spread)
+        if record is None:
             continue
+        # the metrics it was run with (paper --metrics) do not decide its temperature
+        scored = record.get("metrics")
         if isinstance(scored, list):
             spread = replace(spread, spec=replace(spread.spec, metrics=scored))
         try:
@@ -800,8 +800,8 @@ def paired_refused(job: PairedJob, reports: Path, data_root: Path) -> str | None
             key = job_key(spread, digests, data_digests(spread, data_root))
         except FileNotFoundError:
             continue
-        error = refused_error(reports, spread, key)
-        if error is not None:
+        if record.get("key") == key:
+            error = record.get("error", "no error recorded")
             return f"{spread.where}/{spread.name} is refused: {error}"
     return None
 
@@ -851,15 +851,20 @@ def refused_error(reports: Path, job: Job, key: str) -> str | None:
     None. Running it again would fail the same way (a checkpoint the prediction contract
     refuses), so ``recompute`` leaves it unless asked (``retry_failed``), and the planner
     counts it as settled: the report names the error where the row's cell would be."""
-    path = failure_path(reports, job.where, job.name)
+    record = failure_record(reports, job)
+    if record is None or record.get("key") != key:
+        return None
+    return str(record.get("error", "no error recorded"))
+
+
+def failure_record(reports: Path, job: Job) -> dict[str, Any] | None:
+    """``job``'s recorded failure (``failure_path``), None when there is none readable."""
     try:
-        with open(path) as f:
+        with open(failure_path(reports, job.where, job.name)) as f:
             record = json.load(f)
     except (OSError, ValueError):
         return None
-    if not isinstance(record, dict) or record.get("key") != key:
-        return None
-    return str(record.get("error", "no error recorded"))
+    return record if isinstance(record, dict) else None
 
 
 def recompute(
@@ -906,10 +911,9 @@ def recompute(
         path = job.path(reports)
         key = job_key(job, digests, data)
         given = None if force else donor(job, key, reports, stored)
-        refused = None if force or retry_failed else refused_error(reports, job, key)
         if not force and is_current(path, key):
             summary.skipped.append(f"{job.where}/{job.name}")
-        elif refused is not None:
+        elif not (force or retry_failed) and (refused := refused_error(reports, job, key)):
             summary.refused.append((f"{job.where}/{job.name}", refused))
         elif given is not None:
             cut.append((job, subset_result(stored[given], job, given)))  # type: ignore[arg-type]

@@ -84,6 +84,16 @@ class FarOnReal(_Plugin):
         return Prediction(s)
 
 
+class FarInFreshDraws(_Plugin):
+    """Sane at the evaluation's K, diverging only in a metric's larger fresh draw."""
+
+    def predict(self, batch, *, num_samples, noise):
+        s = super().predict(batch, num_samples=num_samples, noise=noise).samples.clone()
+        if num_samples > 20:
+            s[-1, -1, 5, 0, 1] = 3e19
+        return Prediction(s)
+
+
 class WrongDtype(_Plugin):
     def predict(self, batch, *, num_samples, noise):
         return Prediction(
@@ -157,6 +167,14 @@ def test_a_finite_position_beyond_the_data_bound_names_the_window():
     assert not torch.isfinite(torch.tensor(3e19) ** 2)
     with pytest.raises(NonFinitePredictionError, match=r"beyond ±1e\+06 m.*synthetic4 frame 0"):
         _eval(FarOnReal("far"), metrics=("ade", "fde", "ade_joint"))
+
+
+def test_a_divergence_in_a_metrics_fresh_draw_names_the_file_and_frame():
+    # kde_nll draws its own 1000 samples from the model; the error once said only
+    # "window 38 of the batch" there (spread-matched SPP refit, HOTEL)
+    with pytest.raises(NonFinitePredictionError, match=r"synthetic\d+ frame \d+ \(1 agents\)"):
+        _eval(FarInFreshDraws("fresh"), metrics=("ade", "kde_nll"))
+    _eval(FarInFreshDraws("fresh"), metrics=("ade",))  # K = 20 alone is sane
 
 
 def test_contract_errors_reach_the_user_as_one_line(capsys, monkeypatch):

@@ -199,8 +199,14 @@ def predict_chunks(
     noise = context_noise(ctx).derive(SALT_DRAW)
     for sl, sub in _chunks(ctx, num_samples):
         obs = sub.observed()
+        windows = None if ctx.windows is None else list(ctx.windows)[sl]
         pred = predict_checked(
-            ctx.model, obs, num_samples=num_samples, noise=noise.subset(sl), density=density
+            ctx.model,
+            obs,
+            num_samples=num_samples,
+            noise=noise.subset(sl),
+            windows=windows,
+            density=density,
         )
         yield sl, pred, sub
 

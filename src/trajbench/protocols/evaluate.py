@@ -137,6 +137,7 @@ def evaluate_windows(
                 generator=noise,
                 model=model,
                 options=options or {},
+                windows=chunk,
             )
             for name in metrics:
                 if name in undefined:

@@ -9,7 +9,7 @@ and lets a paired bootstrap resample windows.
 from __future__ import annotations
 
 import difflib
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -28,6 +28,8 @@ class MetricContext:
     model: Any = None
     options: dict[str, Any] = field(default_factory=dict)
     cache: dict[str, Any] = field(default_factory=dict)  # shared work between metrics
+    # the batch's windows (datasets.Window), so an error in a fresh draw names file and frame
+    windows: Sequence[Any] | None = None
 
     def memo(self, key: str, make: Callable[[], Any]) -> Any:
         if key not in self.cache:

@@ -161,3 +161,47 @@ def test_amd_amv_kde_at_1000_samples_within_upstream_spread(scene):
         theirs = [r[metric] for r in UPSTREAM["amd_amv_kde"][scene]]
         ok, why = within_spread(values, theirs)
         assert ok, f"{scene} {metric}: {why}"
+
+
+def upstream_stream_amd_amv_kde(scene: str, seed: int, every: int, k: int = 1000):
+    """AMD, AMV and KDE-NLL of upstream's K = 1000 run (its noise stream as in
+    :func:`upstream_stream_ade_fde`, one (K, 2) draw per window it covered, every
+    ``every``-th in loader order), scored by trajbench's own building blocks: the GMM
+    search and distance of ``protocols.amd``, ``kde_logpdf`` without its 1 cm floor and
+    with upstream's clip at -20, each averaged over the window's (step, agent), then
+    over windows, as upstream does."""
+    from trajbench.protocols.amd import fit_best_gmm, gmm_mahalanobis
+    from trajbench.protocols.draws import max_eigenvalue_2x2
+    from trajbench.protocols.kde import kde_logpdf
+
+    model, windows = _model(scene), _windows(scene)[::every]
+    torch.manual_seed(seed)
+    normal = torch.distributions.MultivariateNormal(torch.zeros(2), torch.eye(2))
+    torch.empty((), dtype=torch.int64).random_()  # the DataLoader iterator's base seed
+    amd, amv, kde = [], [], []
+    for w in windows:
+        eps = normal.sample((k,)).double()[:, None]
+        batch = collate([w], dtype=torch.float64).observed()
+        with torch.no_grad():
+            disp = model(batch.obs_rel, batch.mask, eps)
+        samples = (disp.cumsum(2) + batch.last_obs[None, :, None])[:, 0]  # (K, 12, V, 2)
+        x = samples.reshape(k, -1, 2).permute(0, 2, 1)  # (K, 2, 12 V): one group per (step, agent)
+        truth = w.positions64[w.obs_len :].reshape(-1, 2)
+        gmm = fit_best_gmm(x)
+        amd.append(float(gmm_mahalanobis(gmm, truth).mean()))
+        amv.append(float(max_eigenvalue_2x2(gmm.moments()[1].mean(0)[None])[0]))
+        logp, _ = kde_logpdf(x, truth.T[None], min_var=0.0)
+        kde.append(float(-logp.clamp_min(-20).mean()))
+    return [sum(v) / len(v) for v in (amd, amv, kde)]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scene", [_scene(s) for s in sorted(UPSTREAM["amd_amv_kde"])])
+def test_upstream_noise_stream_gives_upstream_amd_amv_kde_exactly(scene):
+    # with upstream's samples the two codes agree: both scenes' mixtures are unimodal
+    # enough that the k-means start (random upstream, deterministic here) plays no part
+    for run in UPSTREAM["amd_amv_kde"][scene]:
+        amd, amv, kde = upstream_stream_amd_amv_kde(scene, run["seed"], run["every"])
+        assert amd == pytest.approx(run["amd"], rel=1e-9)
+        assert amv == pytest.approx(run["amv"], rel=1e-9)
+        assert kde == pytest.approx(run["kde"], rel=1e-9)

@@ -243,7 +243,11 @@ def mutated_arrays(draw) -> dict[str, np.ndarray]:
         a = arrays[key]
         if op == "value" and a.size:
             a = a.copy()
-            a.flat[draw(st.integers(0, a.size - 1))] = draw(ARRAY_VALUES)
+            index, value = draw(st.integers(0, a.size - 1)), draw(ARRAY_VALUES)
+            try:  # after a dtype change numpy may not hold the value (NaN in int8)
+                a.flat[index] = value
+            except (ValueError, OverflowError):
+                continue
         elif op == "shape":
             dims = list(a.shape)
             dims[draw(st.integers(0, len(dims) - 1))] = draw(st.integers(0, 4))
@@ -255,7 +259,11 @@ def mutated_arrays(draw) -> dict[str, np.ndarray]:
             del arrays[key]
             key = draw(st.sampled_from(["junk", "samples/nowhere:0", "mu/" + key, key + "x"]))
         elif op == "dtype":
-            a = a.astype(draw(st.sampled_from(["float32", "int8", "complex64", "bool", "U3"])))
+            dtype = draw(st.sampled_from(["float32", "int8", "complex64", "bool", "U3"]))
+            try:  # a second change may not parse: 'U3' text such as '0.0' into int8
+                a = a.astype(dtype)
+            except (ValueError, OverflowError):
+                continue
         arrays[key] = a
     return arrays
 

@@ -74,20 +74,28 @@ def _windows(scene: str):
     return sorted(windows, key=lambda w: (rank[Path(w.source).name], w.start_frame))
 
 
-def upstream_stream_ade_fde(scene: str, seed: int, k: int = 20) -> tuple[float, float]:
-    """Best-of-k ADE/FDE with upstream's noise stream (module docstring)."""
-    model, windows = _model(scene), _windows(scene)
+def upstream_stream_samples(scene: str, seed: int, k: int, every: int = 1):
+    """(window, samples (K, 12, V, 2)) for each window upstream's run covered (every
+    ``every``-th, in upstream's loader order), from upstream's noise stream: the global
+    torch RNG after ``manual_seed(seed)``, one draw for the DataLoader iterator's base
+    seed, then one (K, 2) sample per covered window."""
+    model, windows = _model(scene), _windows(scene)[::every]
     torch.manual_seed(seed)
     normal = torch.distributions.MultivariateNormal(torch.zeros(2), torch.eye(2))
     torch.empty((), dtype=torch.int64).random_()  # the DataLoader iterator's base seed
-    ade, fde = [], []
-    for w in windows:  # in upstream's loader order (``_windows``)
+    for w in windows:
         eps = normal.sample((k,)).double()[:, None]  # (K, 1, 2): drawn in float32, cast
         batch = collate([w], dtype=torch.float64).observed()
         with torch.no_grad():
             disp = model(batch.obs_rel, batch.mask, eps)
-        samples = disp.cumsum(2) + batch.last_obs[None, :, None]
-        err = (samples[:, 0] - w.positions64[w.obs_len :]).norm(dim=-1)  # (K, 12, V)
+        yield w, (disp.cumsum(2) + batch.last_obs[None, :, None])[:, 0]
+
+
+def upstream_stream_ade_fde(scene: str, seed: int, k: int = 20) -> tuple[float, float]:
+    """Best-of-k ADE/FDE with upstream's noise stream (module docstring)."""
+    ade, fde = [], []
+    for w, samples in upstream_stream_samples(scene, seed, k):
+        err = (samples - w.positions64[w.obs_len :]).norm(dim=-1)  # (K, 12, V)
         ade += err.mean(1).min(0).values.tolist()
         fde += err[:, -1].min(0).values.tolist()
     return sum(ade) / len(ade), sum(fde) / len(fde)
@@ -164,9 +172,8 @@ def test_amd_amv_kde_at_1000_samples_within_upstream_spread(scene):
 
 
 def upstream_stream_amd_amv_kde(scene: str, seed: int, every: int, k: int = 1000):
-    """AMD, AMV and KDE-NLL of upstream's K = 1000 run (its noise stream as in
-    :func:`upstream_stream_ade_fde`, one (K, 2) draw per window it covered, every
-    ``every``-th in loader order), scored by trajbench's own building blocks: the GMM
+    """AMD, AMV and KDE-NLL of upstream's K = 1000 run (:func:`upstream_stream_samples`),
+    scored by trajbench's own building blocks: the GMM
     search and distance of ``protocols.amd``, ``kde_logpdf`` without its 1 cm floor and
     with upstream's clip at -20, each averaged over the window's (step, agent), then
     over windows, as upstream does."""
@@ -174,17 +181,8 @@ def upstream_stream_amd_amv_kde(scene: str, seed: int, every: int, k: int = 1000
     from trajbench.protocols.draws import max_eigenvalue_2x2
     from trajbench.protocols.kde import kde_logpdf
 
-    model, windows = _model(scene), _windows(scene)[::every]
-    torch.manual_seed(seed)
-    normal = torch.distributions.MultivariateNormal(torch.zeros(2), torch.eye(2))
-    torch.empty((), dtype=torch.int64).random_()  # the DataLoader iterator's base seed
     amd, amv, kde = [], [], []
-    for w in windows:
-        eps = normal.sample((k,)).double()[:, None]
-        batch = collate([w], dtype=torch.float64).observed()
-        with torch.no_grad():
-            disp = model(batch.obs_rel, batch.mask, eps)
-        samples = (disp.cumsum(2) + batch.last_obs[None, :, None])[:, 0]  # (K, 12, V, 2)
+    for w, samples in upstream_stream_samples(scene, seed, k, every):
         x = samples.reshape(k, -1, 2).permute(0, 2, 1)  # (K, 2, 12 V): one group per (step, agent)
         truth = w.positions64[w.obs_len :].reshape(-1, 2)
         gmm = fit_best_gmm(x)

@@ -1,6 +1,7 @@
 """Social-Implicit's fast training path (``social_pairs``' batched social terms with their
-gradient) against the per-window reference it replaces: losses, gradients and a short
-training run, in float64. Synthetic data only."""
+gradient, and each cell's first stage run once per window instead of once per sample:
+``SocialCell.noisy``) against the per-window reference it replaces: losses, gradients and
+a short training run, in float64. Synthetic data only."""
 
 from __future__ import annotations
 
@@ -54,6 +55,32 @@ def test_blocks_of_rows_change_nothing(monkeypatch):
     split = social_pairs.social_terms(p, t)
     (g_split,) = torch.autograd.grad(sum(x.sum() for x in split), p)
     assert all(close(a, b) for a, b in zip(whole, split, strict=True)) and close(g_split, g_whole)
+
+
+@pytest.mark.parametrize("k,b,v", [(1, 1, 1), (3, 2, 4), (20, 3, 9)])
+def test_the_noise_stage_once_per_window_equals_each_samples_forward(k, b, v):
+    from trajbench.models.social_implicit import SocialCell
+
+    g = torch.Generator().manual_seed(k * 100 + b * 10 + v)
+    cell = SocialCell().double()
+    with torch.no_grad():  # every weight random and live, biases included
+        for p in cell.parameters():
+            p.copy_(torch.randn(p.shape, generator=g, dtype=torch.float64))
+    x = torch.randn(b, 2, 8, v, generator=g, dtype=torch.float64, requires_grad=True)
+    mask = torch.ones(b, v, dtype=torch.bool)
+    mask[0, v // 2 :] = False  # padded agents, as a group's smaller windows have
+    x.data[0, :, :, v // 2 :] = 7.0  # whatever lies there must not matter
+    eps = torch.randn(k, b, 2, generator=g, dtype=torch.float64)
+    scale = cell.noise_w * 0.175
+    ref = cell((x[None] + scale * eps[..., None, None]).flatten(0, 1), mask.repeat(k, 1))
+    ref = ref.view(k, b, 2, 12, v)
+    fast = cell.noisy(x, mask, eps, scale)
+    assert fast.shape == ref.shape and close(fast, ref, 1e-12)
+    w = torch.randn(ref.shape, generator=g, dtype=torch.float64)
+    inputs = [x, *cell.parameters()]
+    g_ref = torch.autograd.grad((w * ref).sum(), inputs, retain_graph=True)
+    g_fast = torch.autograd.grad((w * fast).sum(), inputs)
+    assert all(close(a, c, 1e-11) for a, c in zip(g_fast, g_ref, strict=True))
 
 
 def model_with_live_cells():

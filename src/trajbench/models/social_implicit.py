@@ -48,6 +48,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from trajbench.datasets.batch import ObsBatch, TrajBatch
@@ -106,6 +107,60 @@ class SocialCell(_Stages):
         x = (torch.relu(p.feat(x)) + p.highway_input(x)).transpose(1, 2)  # (n a, T_obs, 2)
         x = (p.tpcnn(x) + p.highway(x)).reshape(n, a, self.pred_len, c).permute(0, 3, 2, 1)
         return self.global_w * g + self.local_w * x
+
+    def noisy(
+        self, v: torch.Tensor, mask: torch.Tensor, eps: torch.Tensor, scale: torch.Tensor
+    ) -> torch.Tensor:
+        """``forward(v + scale * eps, mask)`` of every sample at once: v (B, 2, T_obs, V)
+        noise-free, mask (B, V), eps (K, B, 2). Returns (K, B, 2, T_pred, V).
+
+        The noise is one 2-vector per sample, and the first stage of each stream is
+        linear before its ReLU, so its convolutions run once per window on the
+        noise-free input and on the mask (what a unit of noise in each coordinate adds),
+        not once per sample; the sample's pre-activation is their combination. Training's
+        fast path: equal to ``forward`` up to float64 rounding (test_social_implicit_fast)."""
+        k, b = eps.shape[:2]
+        _, c, t, a = v.shape
+        m = mask[:, None, None, :].to(v.dtype)
+        v = v * m
+        e = scale * eps  # (K, B, 2)
+
+        def spread(unit: torch.Tensor) -> torch.Tensor:
+            # sum over input channels of e times the channel's unit response (B | 1, C, ...)
+            return sum(
+                e[:, :, i].reshape(k, b, *[1] * (unit.dim() - 2)) * unit[:, i] for i in range(c)
+            )
+
+        def mix(h: torch.Tensor) -> torch.Tensor:
+            # e through a 1x1 convolution's weights h (O, C): (K, B, O); elementwise, as a
+            # matrix product's rounding would depend on the batch's shape
+            return sum(e[:, :, i, None] * h[:, i] for i in range(c))
+
+        # global stream: a unit of noise in channel i is the mask in that channel
+        w = self.feat.weight  # (O, C, 3, 3)
+        unit = F.conv2d(
+            m.expand(b, 1, t, a), w.transpose(0, 1).reshape(-1, 1, *w.shape[2:]), padding=1
+        )
+        unit = unit.view(b, c, w.shape[0], t, a)  # (B, C, O, T, V)
+        hm = mix(self.highway_input.weight[:, :, 0, 0])[..., None, None] * m  # (K, B, O, 1, V)
+        g = torch.relu(self.feat(v) + spread(unit)) + (self.highway_input(v) + hm)
+        g = (g * m).transpose(2, 3).flatten(0, 1)  # (K B, T_obs, 2, V)
+        g = (self.tpcnn(g) + self.highway(g)).transpose(1, 2)
+        # local stream, one row per agent: a unit of noise is constant over time
+        p = self.ped
+        x = v.permute(0, 3, 1, 2).reshape(b * a, c, t)
+        w1 = p.feat.weight  # (O, C, 3)
+        ones = v.new_ones(1, 1, t)
+        unit1 = F.conv1d(ones, w1.transpose(0, 1).reshape(-1, 1, w1.shape[2]), padding=1)
+        ml = mask.to(v.dtype)[:, :, None, None]  # (B, V, 1, 1)
+        unit1 = unit1.view(1, c, 1, w1.shape[0], t) * ml[:, None]  # (B, C, V, O, T)
+        hl = mix(p.highway_input.weight[:, :, 0])[:, :, None, :, None] * ml  # (K, B, V, O, 1)
+        feat = p.feat(x).view(b, a, c, t)
+        x = torch.relu(feat + spread(unit1)) + (p.highway_input(x).view(b, a, c, t) + hl)
+        x = x.transpose(3, 4).reshape(k * b * a, t, c)  # (K B V, T_obs, 2)
+        x = (p.tpcnn(x) + p.highway(x)).reshape(k * b, a, self.pred_len, c).permute(0, 3, 2, 1)
+        y = self.global_w * g + self.local_w * x
+        return y.view(k, b, c, self.pred_len, a)
 
 
 class SocialImplicit(nn.Module):
@@ -178,8 +233,11 @@ class SocialImplicit(nn.Module):
             vz = torch.gather(v, 3, take[:, None, None].expand(-1, 2, v.shape[2], -1))
             mz = torch.gather(sel, 1, take)
             scale = cell.noise_w * self.noise_weight[z]
-            noisy = vz[None] + scale * eps[..., None, None]  # (K, B, 2, T_obs, n)
-            y = cell(noisy.flatten(0, 1), mz.repeat(k, 1)).view(k, b, 2, self.pred_len, n)
+            if self.training and self.fast_training:
+                y = cell.noisy(vz, mz, eps, scale)
+            else:
+                noisy = vz[None] + scale * eps[..., None, None]  # (K, B, 2, T_obs, n)
+                y = cell(noisy.flatten(0, 1), mz.repeat(k, 1)).view(k, b, 2, self.pred_len, n)
             y = y * mz[None, :, None, None].to(y.dtype)
             idx = take[None, :, None, None].expand(k, -1, 2, self.pred_len, -1)
             out.scatter_add_(4, idx, y)

@@ -328,6 +328,7 @@ def test_with_ray_the_refits_run_on_the_driver_after_the_ray_runs(
     source = Run(MODEL, "eth", 0)
     _trained(tmp_path, source)
     sent = []
+
     def fake_ray(runs, *args, **kwargs):
         sent.append(runs)
         return []

@@ -142,13 +142,16 @@ CASES = {
     ),
     # issue 27: arguments checked before any work
     "campaign epochs 0": (
-        ["campaign", "run", "--epochs", "0", "--reports", "{root}/c0"], "--epochs: 0 is not allowed"
+        ["campaign", "run", "--epochs", "0", "--reports", "{root}/c0"],
+        "--epochs: 0 is not allowed",
     ),
     "campaign retries -1": (
-        ["campaign", "run", "--retries", "-1", "--reports", "{root}/c1"], "--retries: -1"
+        ["campaign", "run", "--retries", "-1", "--reports", "{root}/c1"],
+        "--retries: -1",
     ),
     "campaign seed -1": (
-        ["campaign", "status", "--seed", "-1", "--reports", "{root}"], "--seed: -1 is not allowed"
+        ["campaign", "status", "--seed", "-1", "--reports", "{root}"],
+        "--seed: -1 is not allowed",
     ),
     "unknown model before the data": (
         ["eval", "--model", "socal_stgcnn", "--data-root", "{root}/nowhere", "--no-progress"],

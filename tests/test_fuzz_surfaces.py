@@ -44,8 +44,10 @@ SCALARS = st.one_of(
 )
 JSON = st.recursive(
     SCALARS,
-    lambda inner: st.lists(inner, max_size=3)
-    | st.dictionaries(st.sampled_from(ODD_STRINGS[5:] + ["k", "min", "max"]), inner, max_size=3),
+    lambda inner: (
+        st.lists(inner, max_size=3)
+        | st.dictionaries(st.sampled_from(ODD_STRINGS[5:] + ["k", "min", "max"]), inner, max_size=3)
+    ),
     max_leaves=6,
 )
 
@@ -219,8 +221,9 @@ WINDOWS = [
     replace(random_window(n, seed), source="eth_ucy/eth/test/a.txt", start_frame=10.0 * seed)
     for seed, n in enumerate((2, 3, 2))
 ]
-ARRAY_VALUES = st.sampled_from([0.0, 1.0, -1.0, 0.5, float("nan"), float("inf"), 1e308, 3e38,
-                                1e-300, 2.0, 1e7])
+ARRAY_VALUES = st.sampled_from(
+    [0.0, 1.0, -1.0, 0.5, float("nan"), float("inf"), 1e308, 3e38, 1e-300, 2.0, 1e7]
+)
 
 
 def good_arrays() -> dict[str, np.ndarray]:

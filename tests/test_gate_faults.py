@@ -61,7 +61,7 @@ def test_a_bad_case_is_named_with_its_file(tmp_path, change, message):
     "text, message",
     [
         ('{"batched_speedup": {"min": 4', r"timing_bounds.json: not a gate file"),
-        ('[1]', r"timing_bounds.json: expected an object of gate name -> bounds"),
+        ("[1]", r"timing_bounds.json: expected an object of gate name -> bounds"),
         ('{"batched_speedup": {"min": "4"}}', r"batched_speedup min is '4'; expected a finite"),
         ('{"batched_speedup": 4}', r"batched_speedup is 4; expected an object"),
         ('{"batched_speedup": {"mn": 4}}', r"batched_speedup: unknown key\(s\) mn"),
@@ -69,7 +69,7 @@ def test_a_bad_case_is_named_with_its_file(tmp_path, change, message):
         ('{"x": {"model": "a", "reference": "b", "windows": 0}}', r"x windows is 0; expected a"),
         ('{"x": {"model": "a", "reference": "b", "options": []}}', r"x options is a list"),
         ('{"x": {"max": 2}}', r"'x' is neither a built-in ratio"),
-        ('\xff', r"timing_bounds.json: not a gate file"),
+        ("\xff", r"timing_bounds.json: not a gate file"),
     ],
 )
 def test_a_bad_timing_file_is_named(tmp_path, text, message):
@@ -85,4 +85,6 @@ def test_the_committed_gate_files_load():
     gates = Path(__file__).resolve().parents[1] / "reports" / "gates"
     assert load_cases(gates / "metric_gate.json")[0]
     assert set(load_bounds(gates / "timing_bounds.json")) == {
-        "cvae_over_stgcnn_latency", "batched_speedup"}
+        "cvae_over_stgcnn_latency",
+        "batched_speedup",
+    }

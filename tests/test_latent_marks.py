@@ -80,9 +80,7 @@ def test_diagnostics_made_before_a_diagnostic_existed_are_older_code(tmp_path: P
     z20 = ROWS[0]
     _best(tmp_path, z20, "eth", 0, PIPELINE_VERSION)
     older = _doc(z20, 0, diagnostics=diagnostic_fields()[:-1])  # lacks the newest one
-    assert _labels(latent_table(_inputs(tmp_path, [older]))) == [
-        "z20 [evaluated by older code]"
-    ]
+    assert _labels(latent_table(_inputs(tmp_path, [older]))) == ["z20 [evaluated by older code]"]
     assert _labels(latent_table(_inputs(tmp_path, [_doc(z20, 0)]))) == ["z20"]
 
 

@@ -87,12 +87,16 @@ def test_a_fixed_split_is_planned_from_its_description(data: Path, tmp_path: Pat
     assert lab.path(reports) == reports / "results" / "mylab" / "stgcnn.seed0.json"
     expected = paper_plan.expected_results(reports, spec=spec)
     assert {n for n in expected["mylab"] if not n.endswith(MIXTURE_SUFFIX)} == {
-        "cv", "cv_both", "cv_lab", "stgcnn.seed0"
+        "cv",
+        "cv_both",
+        "cv_lab",
+        "stgcnn.seed0",
     }
     # --rows names a dataset's jobs <dataset>/<job or row>
     only = paper_plan.plan_jobs(reports, data, spec=spec, rows=["mylab/stgcnn"])
     assert [(j.where, j.name) for j in only.jobs] == [
-        ("mylab", "stgcnn.seed0"), ("mylab", "stgcnn.seed0.amd")
+        ("mylab", "stgcnn.seed0"),
+        ("mylab", "stgcnn.seed0.amd"),
     ]
     # the robot protocol plans no dataset job, and no dataset's run counts as a scene there
     robot = paper_plan.plan_jobs(reports, data, spec=spec, protocols=("robot",))

@@ -162,7 +162,9 @@ def hostile(tmp_path, monkeypatch):
     a, b = tmp_path / "a", tmp_path / "b"
     a.mkdir(), b.mkdir()
     (a / "hostile_none.py").write_text("def make(**kw):\n    return None\n")
-    (a / "hostile_exit.py").write_text("import argparse\nargparse.ArgumentParser().parse_args(['--x'])\n")  # noqa: E501
+    (a / "hostile_exit.py").write_text(
+        "import argparse\nargparse.ArgumentParser().parse_args(['--x'])\n"
+    )  # noqa: E501
     (a / "twin_a.py").write_text(PLUGIN.replace("fw_lin", "twin"))
     (b / "twin_b.py").write_text(PLUGIN.replace("fw_lin", "twin"))
     _dist(a, "hostile", "1.0", "h_none = hostile_none:make\nh_exit = hostile_exit:make\n"

@@ -197,8 +197,12 @@ def test_amd_and_amv_are_a_job_of_their_own(tmp_path: Path):
          "probabilistic_seeds": [1], "tables": ["table1_compare", "probabilistic"]},
     ]}  # fmt: skip
     spec = checked(parse_spec(doc))
-    jobs = {j.name: j for j in paper_plan.plan_jobs(tmp_path, None, spec=spec,
-                                                    protocols=("eth_ucy",), sampling=False).jobs}
+    jobs = {
+        j.name: j
+        for j in paper_plan.plan_jobs(
+            tmp_path, None, spec=spec, protocols=("eth_ucy",), sampling=False
+        ).jobs
+    }
     assert list(jobs) == ["cv", "cv.amd", "cvp", "cvp.prob", "cvp.prob.amd"]
     mixture = set(paper_jobs.MIXTURE_METRICS)
     every = set(paper_plan.list_metrics(None))
@@ -207,12 +211,15 @@ def test_amd_and_amv_are_a_job_of_their_own(tmp_path: Path):
     assert jobs["cv.amd"].spec.seeds == jobs["cv"].spec.seeds == [0, 1]
     assert set(jobs["cvp.prob.amd"].spec.metrics) == mixture
     assert jobs["cvp.prob.amd"].spec.seeds == [1] and not mixture & set(jobs["cvp"].spec.metrics)
-    one = paper_plan.plan_jobs(tmp_path, None, spec=spec, protocols=("eth_ucy",),
-                               metrics="all", sampling=False).jobs
+    one = paper_plan.plan_jobs(
+        tmp_path, None, spec=spec, protocols=("eth_ucy",), metrics="all", sampling=False
+    ).jobs
     assert [j.name for j in one] == ["cv", "cvp"]
-    left = paper_plan.plan_jobs(tmp_path, None, spec=spec, protocols=("eth_ucy",),
-                                rows=["!*.amd"], sampling=False).jobs
+    left = paper_plan.plan_jobs(
+        tmp_path, None, spec=spec, protocols=("eth_ucy",), rows=["!*.amd"], sampling=False
+    ).jobs
     assert [j.name for j in left] == ["cv", "cvp", "cvp.prob"]
-    only = paper_plan.plan_jobs(tmp_path, None, spec=spec, protocols=("eth_ucy",),
-                                rows=["cv*", "!cvp*"], sampling=False).jobs
+    only = paper_plan.plan_jobs(
+        tmp_path, None, spec=spec, protocols=("eth_ucy",), rows=["cv*", "!cvp*"], sampling=False
+    ).jobs
     assert [j.name for j in only] == ["cv", "cv.amd"]

@@ -26,8 +26,7 @@ def name_problem(name: object) -> str | None:
         return "expected a non-empty string"
     if not NAME_PATTERN.fullmatch(name) or ".." in name:
         return (
-            "expected letters, digits, '_', '.' and '-' only, not starting with '.', "
-            "with no '..'"
+            "expected letters, digits, '_', '.' and '-' only, not starting with '.', with no '..'"
         )
     return None
 

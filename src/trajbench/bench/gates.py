@@ -130,9 +130,7 @@ def _case(path: Path, i: int, c: Any) -> MetricCase:
         what += ("; " if unknown and missing else "") + (
             f"missing {', '.join(missing)}" if missing else ""
         )
-        raise GateError(
-            f"{path}: case {i}: {what}; a case takes {', '.join(sorted(_CASE_FIELDS))}"
-        )
+        raise GateError(f"{path}: case {i}: {what}; a case takes {', '.join(sorted(_CASE_FIELDS))}")
     where = f"{path}: case {i} ({c.get('model')}:{c.get('scene')})"
     _check_case_values(where, c)
     return MetricCase(**{"weights": None, **c})

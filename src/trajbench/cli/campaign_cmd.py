@@ -29,9 +29,7 @@ def register(sub) -> None:
         default=None,
         help="training seeds 0..N-1 of the built-in grid (then no spec is read; default 3)",
     )
-    p.add_argument(
-        "--seed", type=nonnegative_int, default=None, help="only this training seed"
-    )
+    p.add_argument("--seed", type=nonnegative_int, default=None, help="only this training seed")
     p.add_argument("--jobs", type=positive_int, default=2, help="runs at a time (one thread each)")
     p.add_argument("--models", default=None, help="comma-separated subset of models")
     p.add_argument(

@@ -464,9 +464,7 @@ def _donors(job: Job, reports: Path) -> list[Path]:
     return [own, base.path(reports)]
 
 
-def donor(
-    job: Job, key: str, reports: Path, stored: dict[Path, EvalResult | None]
-) -> Path | None:
+def donor(job: Job, key: str, reports: Path, stored: dict[Path, EvalResult | None]) -> Path | None:
     """A stored result holding ``job``'s metrics among others, made with the job's
     settings otherwise (``subset_key``); None when the job's own file is current."""
     for path in _donors(job, reports):

@@ -158,8 +158,15 @@ def dataset_sources(
         return [Source(row, row.name, row.model, row.weights, scenes, dict(row.options))]
     found = row_runs(row, reports, unfinished=unfinished, scenes=scenes)
     return [
-        Source(row, run.name, row.model, run.weights_spec(reports), tuple(run.checkpoints),
-               run.overrides(), run)  # fmt: skip
+        Source(
+            row,
+            run.name,
+            row.model,
+            run.weights_spec(reports),
+            tuple(run.checkpoints),
+            run.overrides(),
+            run,
+        )  # fmt: skip
         for run in found
     ]
 
@@ -373,8 +380,10 @@ def plan_jobs(
         out = []
         for s in found:
             want = scenes or s.scenes
-            if data_root is not None and s.weights == OFFICIAL and not _official_available(
-                data_root, s.model, want
+            if (
+                data_root is not None
+                and s.weights == OFFICIAL
+                and not _official_available(data_root, s.model, want)
             ):
                 missing.setdefault(s.model, []).append(s.row.short_label or s.model)
                 continue

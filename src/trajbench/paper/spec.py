@@ -458,7 +458,7 @@ def _row(raw: Any, where: str) -> SpecRow:
     _unique(tables, "tables", where)
     if "weights" in raw and not isinstance(raw["weights"], str):
         raise SpecError(
-            f"{where}: weights must be a checkpoint, a folder or \"official\" (a string), "
+            f'{where}: weights must be a checkpoint, a folder or "official" (a string), '
             f"got {raw['weights']!r}"
         )
     if "weights" in raw and "train" in raw:

@@ -358,9 +358,13 @@ class Trainer:
         )
         dtype = input_dtype(self.model)
         same = same and like.train_store.dtype == dtype
-        stores = (like.train_store, like.val_store) if same else (
-            WindowStore(data.train, config.kernel, dtype),
-            WindowStore(data.val, config.kernel, dtype),
+        stores = (
+            (like.train_store, like.val_store)
+            if same
+            else (
+                WindowStore(data.train, config.kernel, dtype),
+                WindowStore(data.val, config.kernel, dtype),
+            )
         )
         self.train_store, self.val_store = stores
         # a model that augments its training windows (Social-Implicit) gets each training

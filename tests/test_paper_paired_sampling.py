@@ -87,6 +87,10 @@ def test_a_spread_matched_pair_samples_each_side_at_its_chosen_temperature(
     assert default.path(reports) == reports / "results/paired/wide_vs_narrow.json"
     assert spread.path(reports) == reports / "results/paired/wide_vs_narrow.spread_matched.json"
     assert "sampling" not in default.config()  # default results keep their config
+    # a paired job answers to the name the dry run prints (paired/<job>) as well
+    only = paper_plan.plan_jobs(reports, data, spec=spec, rows=["paired/*.spread_matched"],
+                                metrics="ade,fde", latent=False)  # fmt: skip
+    assert [j.name for j in only.paired] == [spread.name]
     # without the spread-matched results it cannot run, and says which is missing
     assert not paper_jobs.paired_is_current(spread, reports, data)
     with pytest.raises(ValueError, match="spread_matched/wide.json: no spread-matched result"):

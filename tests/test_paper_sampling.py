@@ -86,6 +86,10 @@ def test_sampling_jobs_have_their_own_folders_and_rows(
         ("eth_ucy", "cvae_stgcnn.z20.seed0.amd"),
     ]
     qmc_only = paper_plan.plan_jobs(tmp_path, tmp_path / "data", rows=["qmc/*"], latent=False)
+    # latent jobs answer to the name the dry run prints (latent/<job>) as well as the bare one
+    for glob in ("latent/cvae_stgcnn.z20.seed0.hotel", "*/cvae_stgcnn.z20*.hotel"):
+        one = paper_plan.plan_jobs(tmp_path, tmp_path / "data", rows=[glob])
+        assert [j.name for j in one.latent] == ["cvae_stgcnn.z20.seed0.hotel"], glob
     assert {j.where for j in qmc_only.jobs} == {"qmc"} and len(qmc_only.jobs) == 3
     expected = paper_plan.expected_results(tmp_path)
     for folder, extra in (("spread_matched", ["spp_cvae.seed0"]), ("qmc", [])):

@@ -415,12 +415,13 @@ def plan_jobs(
         for row in (r for r in spec.rows if r.latent):
             for source in main[row.name]:
                 for job in (LatentJob(source.run, scene) for scene in source.run.checkpoints):  # type: ignore[union-attr]
-                    # a glob may name the run (all its scenes) or one scene's job
-                    if selected(rows, source.name, job.name, row.name):
+                    # a glob may name the run (all its scenes) or one scene's job, bare
+                    # or as the dry run prints it (latent/<job>)
+                    if selected(rows, source.name, job.name, f"latent/{job.name}", row.name):
                         plan.latent.append(job)
     for pair in spec.paired:
         for job in paired_jobs(pair, main[pair.a], main[pair.b], data_root):
-            if selected(rows, job.name, job.a_name, job.b_name):
+            if selected(rows, job.name, f"paired/{job.name}", job.a_name, job.b_name):
                 plan.paired.append(job)
     return plan
 

@@ -36,8 +36,10 @@ def sampling(inp: Inputs) -> Table:
             label = f"{inp.label(srow.name)}, trained (seed{plural} {shown})"
             for name, row in (("spread-matched", spread), ("QMC", qmc)):
                 have = {train_seed_of(r) for r in row.results} if row else set()
-                if have != seeds:
-                    got = ", ".join(str(s) for s in sorted(have)) or "none"
+                if not have:
+                    notes.append(f"{label}: no {name} evaluation.")
+                elif have != seeds:
+                    got = ", ".join(str(s) for s in sorted(have))
                     notes.append(f"{label}: {name} has training seeds {got} only.")
             # marked as every table marks stale rows, from the results it shows
             shown_rows = [(row, row.results) for row in (spread, qmc) if row]

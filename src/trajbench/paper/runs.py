@@ -57,12 +57,21 @@ class Run:
         ).as_posix()
 
     def overrides(self) -> dict[str, Any]:
-        """The ``model_kwargs`` the run was trained with (equal across its scenes)."""
-        found = {scene: checkpoint_model_kwargs(path) for scene, path in self.checkpoints.items()}
-        distinct = {json.dumps(v, sort_keys=True) for v in found.values()}
-        if len(distinct) > 1:
-            raise ValueError(f"{self.name}: the scenes' checkpoints disagree on model_kwargs")
-        return next(iter(found.values()), {})
+        """The ``model_kwargs`` the run was trained with that are equal across its scenes.
+
+        A value that differs by scene (Social-Implicit's ``noise_weight``: ETH's is not the
+        other scenes') is left out: each scene's checkpoint supplies its own, since
+        ``create_model`` applies a checkpoint's stored ``model_kwargs`` before options.
+        """
+        found = [checkpoint_model_kwargs(path) for path in self.checkpoints.values()]
+        if not found:
+            return {}
+        shared = {}
+        for key, value in found[0].items():
+            encoded = json.dumps(value, sort_keys=True)
+            if all(key in kw and json.dumps(kw[key], sort_keys=True) == encoded for kw in found):
+                shared[key] = value
+        return shared
 
 
 def checkpoint_model_kwargs(path: Path) -> dict[str, Any]:

@@ -134,18 +134,17 @@ def sources(
         return []
     if row.run_folder is None:
         return [Source(row, row.name, row.model, row.weights, scenes, dict(row.options))]
-    return [
-        Source(
-            row,
-            run.name,
-            row.model,
-            run.weights_spec(reports),
-            tuple(run.checkpoints),
-            run.overrides(),
-            run,
-        )  # fmt: skip
-        for run in row_runs(row, reports, unfinished=unfinished, scenes=scenes)
-    ]
+    found = row_runs(row, reports, unfinished=unfinished, scenes=scenes)
+    return [_run_source(row, run, reports) for run in found]
+
+
+def _run_source(row: SpecRow, run: Run, reports: Path) -> Source:
+    """One trained run of ``row`` as an evaluation source: its checkpoints per scene and
+    the model options its scenes share (``Run.overrides``)."""
+    return Source(
+        row, run.name, row.model, run.weights_spec(reports), tuple(run.checkpoints),
+        run.overrides(), run,
+    )  # fmt: skip
 
 
 def dataset_sources(
@@ -157,18 +156,7 @@ def dataset_sources(
     if row.run_folder is None:
         return [Source(row, row.name, row.model, row.weights, scenes, dict(row.options))]
     found = row_runs(row, reports, unfinished=unfinished, scenes=scenes)
-    return [
-        Source(
-            row,
-            run.name,
-            row.model,
-            run.weights_spec(reports),
-            tuple(run.checkpoints),
-            run.overrides(),
-            run,
-        )  # fmt: skip
-        for run in found
-    ]
+    return [_run_source(row, run, reports) for run in found]
 
 
 def _metrics(spec: str | Sequence[str]) -> list[str]:
